@@ -1,0 +1,7 @@
+"""Warp kernels of mocap-archive and the numpy references they are tested against.
+
+Installed as ``mocap_archive.kernels``. Each module holds one pipeline stage: private
+``@wp.func`` helpers, an ``<op>_kernel``, a launch wrapper ``<op>()`` that follows its inputs'
+device, and a numpy twin ``<op>_numpy()`` with the same meaning. Only ``cli/`` and
+``benchmarks/`` choose a device.
+"""
