@@ -1,0 +1,447 @@
+"""Entropy coding of a clip's integer residual streams (one int64 stream per channel).
+
+The caller knows every stream's length, so coded bytes never store lengths. Two coders:
+
+* :class:`ZstdStreamCoder` (default, id 1): zigzag bytes + LEB128 escapes, a zstd frame per
+  magnitude group of streams.
+* :class:`RansStreamCoder` (id 2): a per-stream discretised Laplace model (1 byte) coded with
+  rANS via the optional ``constriction`` package; wins on short clips where zstd cannot
+  learn the statistics.
+
+:func:`entropy_bits` and :func:`per_stream_entropy_bits` give the order-0 bounds that
+benchmarks compare coded sizes against.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+import zstandard
+
+from ..errors import CorruptClipError, SettingsError
+
+__all__ = [
+    "StreamCoder",
+    "ZstdStreamCoder",
+    "RansStreamCoder",
+    "CODER_IDS",
+    "DEFAULT_CODER",
+    "get_coder",
+    "coder_from_id",
+    "encode",
+    "decode",
+    "entropy_bits",
+    "per_stream_entropy_bits",
+]
+
+#: One-byte coder ids stored in the container header. Format constants: never renumber.
+CODER_IDS: dict[str, int] = {"zstd": 1, "rans": 2}
+DEFAULT_CODER = "zstd"
+
+_ESC = 255  # zstd coder: byte value that announces an escaped (large) value
+_MAX_VARINT = 10  # LEB128 bytes of a 64-bit value
+
+
+@runtime_checkable
+class StreamCoder(Protocol):
+    """Turns a list of int64 streams into bytes and back (lengths are supplied on decode)."""
+
+    name: str
+
+    def encode(self, streams: Sequence[np.ndarray]) -> bytes: ...
+
+    def decode(self, data: bytes, lengths: Sequence[int]) -> list[np.ndarray]: ...
+
+
+# ---------------------------------------------------------------------------- helpers
+
+
+def _as_streams(streams: Sequence[np.ndarray]) -> list[np.ndarray]:
+    out = []
+    for s in streams:
+        a = np.asarray(s)
+        if a.ndim != 1 or a.dtype.kind not in "iu":
+            raise SettingsError(f"residual streams must be 1-D integer arrays, got {a.dtype} {a.shape}")
+        if a.dtype == np.uint64 and a.size and int(a.max()) > np.iinfo(np.int64).max:
+            raise SettingsError("residual values must fit in int64")
+        out.append(a.astype(np.int64, copy=False))
+    return out
+
+
+def _check_lengths(lengths: Sequence[int]) -> list[int]:
+    ls = [int(n) for n in lengths]
+    if any(n < 0 for n in ls):
+        raise SettingsError("stream lengths must be >= 0")
+    return ls
+
+
+def _zigzag(x: np.ndarray) -> np.ndarray:
+    return ((x << 1) ^ (x >> 63)).view(np.uint64)
+
+
+def _unzigzag(u: np.ndarray) -> np.ndarray:
+    return (u >> np.uint64(1)).view(np.int64) ^ -(u & np.uint64(1)).view(np.int64)
+
+
+def _varint_encode(v: np.ndarray) -> bytes:
+    """LEB128 (7 bits a byte, little end first, high bit = more) of uint64 values, vectorised."""
+    if v.size == 0:
+        return b""
+    v = v.astype(np.uint64, copy=False)
+    nbytes = np.ones(v.size, np.int64)
+    for k in range(1, _MAX_VARINT):
+        nbytes += v >= np.uint64(1 << (7 * k))
+    starts = np.cumsum(nbytes) - nbytes
+    out = np.empty(int(nbytes.sum()), np.uint8)
+    for j in range(int(nbytes.max())):
+        m = nbytes > j
+        byte = (v[m] >> np.uint64(7 * j)) & np.uint64(0x7F)
+        byte |= np.where(nbytes[m] - 1 > j, np.uint64(0x80), np.uint64(0))
+        out[starts[m] + j] = byte.astype(np.uint8)
+    return out.tobytes()
+
+
+def _varint_decode(buf: np.ndarray, count: int) -> np.ndarray:
+    """Exactly ``count`` canonical LEB128 values filling all of ``buf``, else CorruptClipError."""
+    if count == 0:
+        if buf.size:
+            raise CorruptClipError("trailing bytes after the escape section")
+        return np.zeros(0, np.uint64)
+    ends = np.flatnonzero(buf < 0x80)
+    if ends.size != count or ends[-1] != buf.size - 1:
+        raise CorruptClipError("escape section does not hold the expected number of values")
+    starts = np.concatenate(([0], ends[:-1] + 1))
+    glen = ends - starts + 1
+    last = buf[ends]
+    if glen.max() > _MAX_VARINT or np.any((glen == _MAX_VARINT) & (last > 1)) or np.any((glen > 1) & (last == 0)):
+        raise CorruptClipError("malformed escape value")
+    shift = (np.arange(buf.size) - np.repeat(starts, glen)).astype(np.uint64) * np.uint64(7)
+    parts = (buf.astype(np.uint64) & np.uint64(0x7F)) << shift
+    return np.bitwise_or.reduceat(parts, starts)
+
+
+def _read_varint(data: bytes, pos: int) -> tuple[int, int]:
+    """One LEB128 value at ``pos`` (header fields); returns (value, next position)."""
+    value = 0
+    for i in range(_MAX_VARINT):
+        if pos + i >= len(data):
+            raise CorruptClipError("truncated header")
+        b = data[pos + i]
+        value |= (b & 0x7F) << (7 * i)
+        if b < 0x80:
+            return value, pos + i + 1
+    raise CorruptClipError("malformed header varint")
+
+
+def _split(flat: np.ndarray, lengths: list[int]) -> list[np.ndarray]:
+    return np.split(flat, np.cumsum(lengths)[:-1]) if lengths else []
+
+
+# ---------------------------------------------------------------------------- zstd
+
+
+class ZstdStreamCoder:
+    """zstd over zigzag bytes, streams grouped by magnitude. Layout::
+
+        groups   ceil(n/4) bytes: each stream's 2-bit group, stream i in bits 2*(i%4) of byte i//4
+        frames   for each group 0..3 holding any value: one zstd frame (with content size) of
+                   main     min(zigzag(v), 255) for the group's streams, stream after stream
+                   escapes  LEB128(zigzag(v) - 255) for every 255 in ``main``, in order
+
+    A stream's group is set by its mean byte (thresholds 1, 4, 16, i.e. mean |v| about 0.5, 2,
+    8); separate frames give each group its own literal statistics. On Laplace streams with
+    b in 0.1..20 this coded 4-8 % smaller than one channel-major frame (1 % on 30-value
+    streams); a frame-major transpose was 3-8 % larger and sorting streams within one frame
+    gained nothing.
+    """
+
+    name = "zstd"
+    _EDGES = np.array([1.0, 4.0, 16.0])
+
+    def __init__(self, level: int = 19) -> None:
+        if not 1 <= level <= 22:
+            raise SettingsError(f"zstd level must be 1..22, got {level}")
+        self.level = level
+        self._cctx = zstandard.ZstdCompressor(level=level, write_content_size=True)
+        self._dctx = zstandard.ZstdDecompressor()
+
+    def encode(self, streams: Sequence[np.ndarray]) -> bytes:
+        zz = [_zigzag(s) for s in _as_streams(streams)]
+        mains = [np.minimum(z, _ESC).astype(np.uint8) for z in zz]
+        groups = np.array([np.searchsorted(self._EDGES, m.mean()) if m.size else 0 for m in mains], np.uint8)
+        out = [_pack2(groups)]
+        for g in range(4):
+            idx = np.flatnonzero(groups == g)
+            main = np.concatenate([mains[i] for i in idx]) if idx.size else np.zeros(0, np.uint8)
+            if main.size:
+                z = np.concatenate([zz[i] for i in idx])
+                out.append(self._cctx.compress(main.tobytes() + _varint_encode(z[z >= _ESC] - np.uint64(_ESC))))
+        return b"".join(out)
+
+    def decode(self, data: bytes, lengths: Sequence[int]) -> list[np.ndarray]:
+        ls = _check_lengths(lengths)
+        rest = bytes(data)
+        nhead = (len(ls) + 3) // 4
+        if len(rest) < nhead:
+            raise CorruptClipError("truncated stream group table")
+        groups = _unpack2(rest[:nhead], len(ls))
+        rest = rest[nhead:]
+        out: list[np.ndarray] = [np.zeros(0, np.int64)] * len(ls)
+        for g in range(4):
+            idx = np.flatnonzero(groups == g)
+            glens = [ls[i] for i in idx]
+            total = sum(glens)
+            if not total:
+                continue
+            raw, rest = self._decompress(rest, total, total + _MAX_VARINT * total)
+            buf = np.frombuffer(raw, np.uint8)
+            main = buf[:total]
+            esc = main == _ESC
+            vals = main.astype(np.uint64)
+            vals[esc] = _varint_decode(buf[total:], int(esc.sum())) + np.uint64(_ESC)
+            for i, s in zip(idx, _split(_unzigzag(vals), glens)):
+                out[i] = s
+        if rest:
+            raise CorruptClipError("trailing bytes after the last zstd frame")
+        return out
+
+    def _decompress(self, data: bytes, min_size: int, max_size: int) -> tuple[bytes, bytes]:
+        """One whole frame off the front of ``data``: (content, remaining bytes)."""
+        try:
+            size = zstandard.frame_content_size(data)
+        except zstandard.ZstdError as e:
+            raise CorruptClipError(f"not a zstd frame: {e}") from None
+        if size < 0 or not min_size <= size <= max_size:
+            raise CorruptClipError(f"zstd frame content size {size} outside {min_size}..{max_size}")
+        obj = self._dctx.decompressobj()
+        try:
+            raw = obj.decompress(data)
+        except zstandard.ZstdError as e:
+            raise CorruptClipError(f"zstd frame does not decompress: {e}") from None
+        if not obj.eof or len(raw) != size:
+            raise CorruptClipError("truncated zstd frame")
+        return raw, obj.unused_data
+
+
+def _pack2(groups: np.ndarray) -> bytes:
+    g = np.zeros(-(-groups.size // 4) * 4, np.uint8)
+    g[: groups.size] = groups
+    g = g.reshape(-1, 4)
+    return (g[:, 0] | g[:, 1] << 2 | g[:, 2] << 4 | g[:, 3] << 6).astype(np.uint8).tobytes()
+
+
+def _unpack2(head: bytes, n: int) -> np.ndarray:
+    b = np.frombuffer(head, np.uint8)
+    g = np.stack([(b >> k) & 3 for k in (0, 2, 4, 6)], axis=1).ravel()
+    if g[n:].any():
+        raise CorruptClipError("nonzero padding in the stream group table")
+    return g[:n]
+
+
+# ---------------------------------------------------------------------------- rANS
+
+
+def _constriction() -> Any:
+    try:
+        import constriction
+    except ImportError:
+        raise SettingsError(
+            "the 'rans' coder needs the optional package constriction: pip install 'mocap-archive[rans]'"
+        ) from None
+    return constriction
+
+
+_P_ZERO = 0  # parameter byte: stream is all zeros, nothing coded
+_P_BIAS = 64  # parameter byte p in 1..255: Laplace scale b = 2 ** ((p - 64) / 16)
+_PREC_BITS = 24.0  # constriction's default ANS probability precision (floor of the model)
+_R_MAX = 1 << 20
+
+
+def _scale(p: int) -> float:
+    return 2.0 ** ((p - _P_BIAS) / 16)
+
+
+def _radius(p: int) -> int:
+    """Escape radius of parameter ``p``: symbols +-R mean |v| >= R, rest in the escape section."""
+    return min(_R_MAX, 4 + math.ceil(24 * _scale(p)))
+
+
+def _laplace_pmf(mag: np.ndarray, b: np.ndarray | float, r: np.ndarray | int) -> np.ndarray:
+    """Probability of a value of magnitude ``mag`` (one sign) under the escape-capped model.
+
+    Discretised Laplace: P(0) = 1 - e^(-1/2b), P(k) = (e^(-(|k|-1/2)/b) - e^(-(|k|+1/2)/b)) / 2
+    for 0 < |k| < R, and each escape symbol +-R carries its whole tail, e^(-(R-1/2)/b) / 2.
+    """
+    a = np.minimum(mag, r).astype(np.float64)
+    lo, hi = np.exp(-np.maximum(a - 0.5, 0.0) / b), np.exp(-(a + 0.5) / b)
+    return np.where(a == 0, 1.0 - hi, 0.5 * (lo - np.where(a >= r, 0.0, hi)))
+
+
+def _laplace_bits(values: np.ndarray, counts: np.ndarray, ps: np.ndarray) -> np.ndarray:
+    """Approximate coded bits of a histogram under each candidate parameter (model choice only)."""
+    b = (2.0 ** ((ps - _P_BIAS) / 16))[:, None]
+    r = np.array([_radius(int(p)) for p in ps], np.float64)[:, None]
+    mag = np.abs(values).astype(np.float64)[None, :]
+    prob = np.maximum(_laplace_pmf(mag, b, r), 2.0**-_PREC_BITS)
+    bits = -np.log2(prob) + np.where(mag >= r, 8.0, 0.0)
+    return bits @ counts.astype(np.float64)
+
+
+def _choose_param(s: np.ndarray) -> int:
+    """Parameter byte minimising the estimated size: coarse grid, then refine around the best."""
+    if not s.any():
+        return _P_ZERO
+    values, counts = np.unique(np.clip(s, -_R_MAX - 1, _R_MAX + 1), return_counts=True)
+    coarse = np.arange(1, 256, 8)
+    best = int(coarse[np.argmin(_laplace_bits(values, counts, coarse))])
+    fine = np.arange(max(1, best - 7), min(255, best + 7) + 1)
+    return int(fine[np.argmin(_laplace_bits(values, counts, fine))])
+
+
+def _signed(neg: np.ndarray, extra: np.ndarray, r: int) -> np.ndarray:
+    """Escaped values from their signs and LEB128 extras (|v| - r), range-checked for int64."""
+    if extra.size and int(extra.max()) > (1 << 63) - r:
+        raise CorruptClipError("escaped value out of range")
+    mag = extra + np.uint64(r)
+    if np.any(~neg & (mag > np.uint64((1 << 63) - 1))):
+        raise CorruptClipError("escaped value out of range")
+    return np.where(neg, ~mag + np.uint64(1), mag).view(np.int64)
+
+
+class RansStreamCoder:
+    """Static order-0 rANS with a fitted discretised Laplace (mean 0) per stream. Layout::
+
+        params   one byte per stream: 0 = all zeros (not coded), else scale b = 2**((p-64)/16)
+        W        LEB128 count of 32-bit words
+        words    W little-endian uint32: constriction's AnsCoder stack, stream 0 decodes first
+        escapes  LEB128(|v| - R) for every symbol coded as +-R (R = escape radius of p),
+                 in stream order; the sign rides on the coded symbol
+
+    Each model is a constriction ``Categorical`` over -R..R (table decoding: about 5x faster
+    than its ``QuantizedLaplace``); the escape symbols carry the model's tail mass. The
+    bytes depend on constriction's 24-bit quantisation of the float pmf: pin its version.
+    """
+
+    name = "rans"
+
+    def __init__(self) -> None:
+        self._c = _constriction()
+        self._models: dict[int, Any] = {}
+
+    def _model(self, p: int) -> Any:
+        m = self._models.get(p)
+        if m is None:
+            r = _radius(p)
+            pmf = _laplace_pmf(np.abs(np.arange(-r, r + 1)), _scale(p), r)
+            m = self._models[p] = self._c.stream.model.Categorical(pmf / pmf.sum(), perfect=False)
+        return m
+
+    def encode(self, streams: Sequence[np.ndarray]) -> bytes:
+        arrs = _as_streams(streams)
+        params = [_choose_param(s) for s in arrs]
+        coder = self._c.stream.stack.AnsCoder()
+        escapes = []
+        for s, p in zip(arrs, params):
+            if p != _P_ZERO:
+                r = _radius(p)
+                mag = np.abs(s).view(np.uint64)  # |int64 min| wraps to 2**63: right as uint64
+                escapes.append(mag[mag >= np.uint64(r)] - np.uint64(r))
+        for s, p in zip(reversed(arrs), reversed(params)):
+            if p != _P_ZERO:
+                r = _radius(p)
+                coder.encode_reverse((np.clip(s, -r, r) + r).astype(np.int32), self._model(p))
+        words = coder.get_compressed().astype("<u4")
+        esc = np.concatenate(escapes) if escapes else np.zeros(0, np.uint64)
+        return bytes(params) + _varint_encode(np.array([words.size], np.uint64)) + words.tobytes() + _varint_encode(esc)
+
+    def decode(self, data: bytes, lengths: Sequence[int]) -> list[np.ndarray]:
+        ls = _check_lengths(lengths)
+        data = bytes(data)
+        n = len(ls)
+        if len(data) < n:
+            raise CorruptClipError("truncated rANS parameters")
+        params = data[:n]
+        nwords, pos = _read_varint(data, n)
+        if pos + 4 * nwords > len(data):
+            raise CorruptClipError("truncated rANS body")
+        words = np.frombuffer(data, "<u4", nwords, pos).astype(np.uint32)
+        pos += 4 * nwords
+        try:
+            coder = self._c.stream.stack.AnsCoder(words)
+            syms = [
+                np.zeros(k, np.int64) if p == _P_ZERO else coder.decode(self._model(p), k).astype(np.int64) - _radius(p)
+                for p, k in zip(params, ls)
+            ]
+            empty = coder.is_empty()
+        except Exception as e:  # constriction reports bad words as ValueError and the like
+            raise CorruptClipError(f"rANS body does not decode: {e}") from None
+        if not empty:
+            raise CorruptClipError("rANS body has unused words")
+        radii = [_radius(p) if p != _P_ZERO else 0 for p in params]
+        is_esc = [(np.abs(s) == r) & (r > 0) for s, r in zip(syms, radii)]
+        nesc = sum(int(m.sum()) for m in is_esc)
+        extra = _varint_decode(np.frombuffer(data, np.uint8, offset=pos), nesc)
+        out, i = [], 0
+        for s, r, m in zip(syms, radii, is_esc):
+            k = int(m.sum())
+            if k:
+                s[m] = _signed(s[m] < 0, extra[i : i + k], r)
+                i += k
+            out.append(s)
+        return out
+
+
+# ---------------------------------------------------------------------------- registry, shorthands
+
+_CODERS: dict[str, type] = {"zstd": ZstdStreamCoder, "rans": RansStreamCoder}
+
+
+def get_coder(name: str = DEFAULT_CODER, **opts: Any) -> StreamCoder:
+    """A coder by registry name ("zstd", "rans"); ``opts`` go to its constructor."""
+    try:
+        cls = _CODERS[name]
+    except KeyError:
+        raise SettingsError(f"unknown entropy coder {name!r}; known: {sorted(_CODERS)}") from None
+    return cls(**opts)
+
+
+def coder_from_id(coder_id: int, **opts: Any) -> StreamCoder:
+    """The coder a container header's one-byte id names; unknown ids are corrupt data."""
+    for name, i in CODER_IDS.items():
+        if i == coder_id:
+            return get_coder(name, **opts)
+    raise CorruptClipError(f"unknown entropy coder id {coder_id}")
+
+
+def encode(streams: Sequence[np.ndarray], coder: str = DEFAULT_CODER, **opts: Any) -> bytes:
+    """One-shot :meth:`StreamCoder.encode` with a fresh coder of that name."""
+    return get_coder(coder, **opts).encode(streams)
+
+
+def decode(data: bytes, lengths: Sequence[int], coder: str = DEFAULT_CODER, **opts: Any) -> list[np.ndarray]:
+    """One-shot :meth:`StreamCoder.decode` with a fresh coder of that name."""
+    return get_coder(coder, **opts).decode(data, lengths)
+
+
+# ---------------------------------------------------------------------------- entropy bounds
+
+
+def _h0_bits(x: np.ndarray) -> float:
+    if x.size == 0:
+        return 0.0
+    _, c = np.unique(x, return_counts=True)
+    return float(-(c * np.log2(c / x.size)).sum())
+
+
+def entropy_bits(streams: Sequence[np.ndarray]) -> float:
+    """Order-0 empirical entropy (bits) of all residuals pooled into one histogram."""
+    arrs = _as_streams(streams)
+    return _h0_bits(np.concatenate(arrs)) if arrs else 0.0
+
+
+def per_stream_entropy_bits(streams: Sequence[np.ndarray]) -> float:
+    """Sum of each stream's own order-0 entropy (bits): the bound for per-stream models."""
+    return sum(_h0_bits(s) for s in _as_streams(streams))

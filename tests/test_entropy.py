@@ -1,0 +1,178 @@
+"""Entropy coders: exact round trips, deterministic bytes, damage detection, size vs H0."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from mocap_archive.codec import entropy
+from mocap_archive.codec.entropy import (
+    CODER_IDS,
+    RansStreamCoder,
+    ZstdStreamCoder,
+    coder_from_id,
+    entropy_bits,
+    get_coder,
+    per_stream_entropy_bits,
+)
+from mocap_archive.errors import CorruptClipError, SettingsError
+
+try:
+    import constriction  # noqa: F401
+
+    CODERS = ["zstd", "rans"]
+except ImportError:
+    CODERS = ["zstd"]
+
+I64 = np.iinfo(np.int64)
+
+_value = st.one_of(
+    st.integers(-3, 3),
+    st.integers(-300, 300),
+    st.sampled_from([2**40, -(2**40), I64.max, I64.min, 254, 255, 256, -128, 127]),
+    st.integers(I64.min, I64.max),
+)
+_stream = st.one_of(
+    st.lists(_value, max_size=60),
+    st.builds(lambda v, n: [v] * n, _value, st.integers(0, 300)),  # constant runs
+)
+_streams = st.lists(_stream, max_size=8)
+
+
+def _laplace(rng: np.random.Generator, n: int, length: int, lo: float, hi: float) -> list[np.ndarray]:
+    scales = np.exp(rng.uniform(np.log(lo), np.log(hi), n))
+    return [np.round(rng.laplace(0.0, b, length)).astype(np.int64) for b in scales]
+
+
+def _roundtrip(coder: entropy.StreamCoder, streams: list[np.ndarray]) -> bytes:
+    data = coder.encode(streams)
+    out = coder.decode(data, [s.size for s in streams])
+    assert len(out) == len(streams)
+    for a, b in zip(out, streams):
+        assert a.dtype == np.int64
+        np.testing.assert_array_equal(a, b)
+    return data
+
+
+@pytest.fixture(scope="module", params=CODERS)
+def coder(request: pytest.FixtureRequest) -> entropy.StreamCoder:
+    return get_coder(request.param)
+
+
+@settings(max_examples=150, deadline=None)
+@given(_streams)
+def test_roundtrip_random(streams: list[list[int]]) -> None:
+    arrs = [np.array(s, np.int64) for s in streams]
+    for name in CODERS:
+        _roundtrip(get_coder(name), arrs)
+
+
+@pytest.mark.parametrize(
+    "streams",
+    [
+        [],
+        [np.zeros(0, np.int64)],
+        [np.zeros(0, np.int64), np.zeros(5, np.int64), np.zeros(0, np.int64)],
+        [np.array([7])],
+        [np.zeros(10_000, np.int64)] * 3,
+        [np.array([I64.min, I64.max, 0, -1, 2**40, -(2**40)])],
+        [np.full(5000, 2**40, np.int64), np.full(5000, -(2**40), np.int64)],
+    ],
+)
+def test_roundtrip_edge_cases(coder: entropy.StreamCoder, streams: list[np.ndarray]) -> None:
+    _roundtrip(coder, streams)
+
+
+def test_accepts_other_integer_dtypes(coder: entropy.StreamCoder) -> None:
+    s = [np.array([1, -2, 3], np.int16), np.array([4, 5], np.uint8)]
+    out = coder.decode(coder.encode(s), [3, 2])
+    assert [o.tolist() for o in out] == [[1, -2, 3], [4, 5]]
+
+
+def test_rejects_non_integer(coder: entropy.StreamCoder) -> None:
+    with pytest.raises(SettingsError):
+        coder.encode([np.array([0.5])])
+
+
+def test_deterministic_bytes(coder: entropy.StreamCoder) -> None:
+    streams = _laplace(np.random.default_rng(3), 30, 500, 0.1, 20)
+    fresh = get_coder(coder.name)
+    assert coder.encode(streams) == coder.encode(streams) == fresh.encode(streams)
+
+
+def _damaged(data: bytes) -> list[bytes]:
+    rng = np.random.default_rng(5)
+    cases = [data[:k] for k in range(len(data)) if k < 40 or k % 37 == 0]
+    cases += [data + b"\x00", data + data[-3:]]
+    for _ in range(200):
+        b = bytearray(data)
+        b[int(rng.integers(len(b)))] ^= 1 << int(rng.integers(8))
+        cases.append(bytes(b))
+    return cases
+
+
+def test_damaged_bytes_raise_corrupt_or_decode_to_right_lengths(coder: entropy.StreamCoder) -> None:
+    """Damage never escapes as a foreign exception; truncation and trailing bytes are caught.
+
+    A bit flip inside the rANS body may decode to other values (no checksum at this layer:
+    the container's checksum catches that), but never to wrong lengths.
+    """
+    streams = _laplace(np.random.default_rng(4), 12, 300, 0.3, 5) + [np.array([2**40, -5, I64.min])]
+    lengths = [s.size for s in streams]
+    data = coder.encode(streams)
+    for bad in _damaged(data):
+        if len(bad) != len(data):
+            with pytest.raises(CorruptClipError):
+                coder.decode(bad, lengths)
+            continue
+        try:
+            out = coder.decode(bad, lengths)
+        except CorruptClipError:
+            continue
+        assert [o.size for o in out] == lengths
+
+
+def test_wrong_lengths_raise_corrupt(coder: entropy.StreamCoder) -> None:
+    streams = _laplace(np.random.default_rng(6), 5, 200, 0.5, 3)
+    data = coder.encode(streams)
+    with pytest.raises(CorruptClipError):
+        coder.decode(data, [200] * 4 + [201])
+    with pytest.raises(CorruptClipError):
+        coder.decode(b"", [200] * 5)
+
+
+def test_zstd_size_near_h0() -> None:
+    streams = _laplace(np.random.default_rng(7), 20, 2000, 1.0, 1.0)
+    bits = 8 * len(ZstdStreamCoder().encode(streams))
+    assert bits <= 1.25 * per_stream_entropy_bits(streams)
+
+
+@pytest.mark.skipif("rans" not in CODERS, reason="constriction not installed")
+def test_rans_size_near_h0() -> None:
+    streams = _laplace(np.random.default_rng(7), 20, 2000, 1.0, 1.0)
+    bits = 8 * len(RansStreamCoder().encode(streams))
+    assert bits <= 1.05 * per_stream_entropy_bits(streams)
+
+
+def test_entropy_functions() -> None:
+    a, b = np.array([0, 0, 1, 1]), np.array([5, 5, 5, 5])
+    assert entropy_bits([a, b]) == pytest.approx(8 * (-(0.25 * np.log2(0.25)) * 2 - 0.5 * np.log2(0.5)))
+    assert per_stream_entropy_bits([a, b]) == pytest.approx(4.0)
+    assert entropy_bits([]) == per_stream_entropy_bits([np.zeros(0, np.int64)]) == 0.0
+
+
+def test_registry_and_ids() -> None:
+    assert CODER_IDS == {"zstd": 1, "rans": 2}  # format constants: never renumber
+    assert isinstance(get_coder(), ZstdStreamCoder)
+    assert get_coder("zstd", level=3).level == 3
+    assert coder_from_id(1).name == "zstd"
+    with pytest.raises(SettingsError):
+        get_coder("lzma")
+    with pytest.raises(SettingsError):
+        get_coder("zstd", level=0)
+    with pytest.raises(CorruptClipError):
+        coder_from_id(0)
+    s = [np.arange(-5, 5)]
+    assert entropy.decode(entropy.encode(s), [10])[0].tolist() == list(range(-5, 5))
