@@ -1,0 +1,109 @@
+"""The decoder: coded bytes + skeleton -> local rotations, translations, world positions, BVH.
+
+It imports nothing from the encoder: everything it needs is in the container and the skeleton.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from mocap_archive.clip import Clip
+from mocap_archive.codec.entropy import coder_from_id
+from mocap_archive.codec.format import (
+    PREDICTOR_IDS,
+    REPRESENTATION_IDS,
+    ByteReader,
+    decode_step,
+    unpack_container,
+)
+from mocap_archive.codec.layout import Layout, RotMode, TransMode
+from mocap_archive.codec.reconstruct import reconstruct
+from mocap_archive.errors import CorruptClipError
+from mocap_archive.kernels.fk import fk_numpy
+from mocap_archive.kernels.predict import integrate_numpy
+from mocap_archive.skeleton import Skeleton
+
+__all__ = ["DecodedClip", "Decoder", "decode"]
+
+
+@dataclass
+class DecodedClip:
+    """Decoded motion: local transforms, with world positions and a BVH-ready Clip on demand."""
+
+    skeleton: Skeleton
+    rotations: np.ndarray  # local, (F, J, 4) xyzw
+    translations: np.ndarray  # local, (F, J, 3)
+    frame_time: float
+    frame_time_text: str
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.rotations.shape[0])
+
+    @property
+    def root_translation(self) -> np.ndarray:
+        """(F, R, 3) for the skeleton's R roots."""
+        return self.translations[:, self.skeleton.roots]
+
+    def world(self) -> tuple[np.ndarray, np.ndarray]:
+        return fk_numpy(self.skeleton.parents, self.rotations, self.translations)
+
+    def world_positions(self) -> np.ndarray:
+        return self.world()[0]
+
+    def to_clip(self, source: str | None = None) -> Clip:
+        return Clip.from_local(
+            self.skeleton, self.rotations, self.translations, self.frame_time, self.frame_time_text, source
+        )
+
+
+class Decoder:
+    """Reusable decoder (stateless apart from the coders it has met)."""
+
+    def decode(self, data: bytes, skeleton: Skeleton, frames: slice | None = None) -> DecodedClip:
+        c = unpack_container(data)
+        if c.representation_id not in REPRESENTATION_IDS.values():
+            raise CorruptClipError(f"unknown representation id {c.representation_id}")
+        coder = coder_from_id(c.coder_id)
+        r = ByteReader(c.header)
+        frame_time_text = r.text()
+        try:
+            frame_time = float(frame_time_text)
+        except ValueError:
+            raise CorruptClipError(f"bad frame time {frame_time_text!r}") from None
+        modes = r.array(skeleton.num_joints, "u1")
+        rot_mode, trans_mode = modes & 0x0F, modes >> 4
+        if rot_mode.max(initial=0) > max(RotMode) or trans_mode.max(initial=0) > max(TransMode):
+            raise CorruptClipError("unknown joint coding mode")
+        try:
+            layout = Layout(skeleton, rot_mode, trans_mode)
+        except (KeyError, IndexError, ValueError) as exc:
+            raise CorruptClipError(f"coded clip does not fit this skeleton: {exc}") from None
+        fixed = r.array(len(layout.fixed_columns()), "<f8")
+        steps = decode_step(r.array(len(layout.groups), "<u2"))
+        pred_ids = r.array(layout.num_streams, "u1")
+        if pred_ids.max(initial=0) > max(PREDICTOR_IDS.values()):
+            raise CorruptClipError("unknown predictor id")
+        first = r.ints(layout.num_streams)
+        direction = np.flatnonzero(layout.rot_mode == RotMode.DIRECTION)
+        poles = np.zeros((skeleton.num_joints, 3))
+        if len(direction):
+            p = r.array(len(direction) * 3, "<f4").astype(np.float64).reshape(-1, 3)
+            poles[direction] = p / np.linalg.norm(p, axis=1, keepdims=True)
+        r.done()
+        n = max(c.frames - 1, 0)
+        streams = coder.decode(c.payload, [n] * layout.num_streams)
+        resid = np.stack(streams, axis=1) if streams else np.zeros((n, 0), np.int64)
+        q = integrate_numpy(first, resid, pred_ids) if c.frames else np.zeros((0, layout.num_streams), np.int64)
+        if frames is not None:
+            q = q[frames]
+        values = q * steps[layout.stream_groups()][None, :]
+        lrot, ltrans = reconstruct(layout, values, fixed, poles)
+        return DecodedClip(skeleton, lrot, ltrans, frame_time, frame_time_text)
+
+
+def decode(data: bytes, skeleton: Skeleton, frames: slice | None = None) -> DecodedClip:
+    """One-shot shorthand for ``Decoder().decode(data, skeleton, frames)``."""
+    return Decoder().decode(data, skeleton, frames)

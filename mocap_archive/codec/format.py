@@ -1,0 +1,209 @@
+"""The coded-clip container: magic, version, header, payload, checksum.
+
+Byte layout (little endian)::
+
+    magic "MCAC" | u8 version | u8 coder id | u8 representation id | u8 reserved
+    u32 frames | u32 header bytes | u32 payload bytes
+    header  (zstd frame: modes, fixed values, steps, predictors, first values, extras)
+    payload (the entropy coder's bytes of the residual streams)
+    8-byte blake2b of everything before it
+
+Untrusted bytes are checked (lengths, checksum) before anything is decoded, so a damaged clip
+raises :class:`CorruptClipError` instead of turning into wrong motion.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import struct
+from dataclasses import dataclass
+
+import numpy as np
+import zstandard
+
+from mocap_archive.errors import CorruptClipError, FormatVersionError
+
+__all__ = [
+    "MAGIC",
+    "FORMAT_VERSION",
+    "REPRESENTATION_IDS",
+    "PREDICTOR_IDS",
+    "Container",
+    "pack_container",
+    "unpack_container",
+    "ByteWriter",
+    "ByteReader",
+    "encode_step",
+    "decode_step",
+]
+
+MAGIC = b"MCAC"
+FORMAT_VERSION = 1
+_FIXED = struct.Struct("<4sBBBBIII")
+_CHECK = 8
+
+#: format constants: never renumber, only append
+REPRESENTATION_IDS = {"local": 0, "two-angle": 1}
+PREDICTOR_IDS = {"last": 0, "linear": 1, "damped": 2, "ik": 3, "ik-velocity": 4}
+
+_zc = zstandard.ZstdCompressor(level=19, write_content_size=True)
+_zd = zstandard.ZstdDecompressor()
+
+
+def _checksum(data: bytes | memoryview) -> bytes:
+    return hashlib.blake2b(data, digest_size=_CHECK).digest()
+
+
+@dataclass
+class Container:
+    coder_id: int
+    representation_id: int
+    frames: int
+    header: bytes  # uncompressed header body
+    payload: bytes
+
+
+def pack_container(c: Container) -> bytes:
+    header = _zc.compress(c.header)
+    body = _FIXED.pack(
+        MAGIC, FORMAT_VERSION, c.coder_id, c.representation_id, 0, c.frames, len(header), len(c.payload)
+    ) + header + c.payload
+    return body + _checksum(body)
+
+
+def unpack_container(data: bytes) -> Container:
+    if len(data) < _FIXED.size + _CHECK:
+        raise CorruptClipError(f"coded clip too short ({len(data)} bytes)")
+    magic, version, coder_id, rep_id, _, frames, hlen, plen = _FIXED.unpack_from(data)
+    if magic != MAGIC:
+        raise CorruptClipError("not a coded clip (bad magic)")
+    if version > FORMAT_VERSION:
+        raise FormatVersionError(f"clip format version {version} is newer than this reader ({FORMAT_VERSION})")
+    end = _FIXED.size + hlen + plen
+    if end + _CHECK != len(data):
+        raise CorruptClipError(f"coded clip length {len(data)} does not match its header ({end + _CHECK})")
+    view = memoryview(data)
+    if _checksum(view[:end]) != bytes(view[end:]):
+        raise CorruptClipError("coded clip checksum mismatch")
+    try:
+        header = _zd.decompress(bytes(view[_FIXED.size : _FIXED.size + hlen]))
+    except zstandard.ZstdError as exc:
+        raise CorruptClipError(f"coded clip header does not decompress: {exc}") from None
+    return Container(coder_id, rep_id, frames, header, bytes(view[_FIXED.size + hlen : end]))
+
+
+# ---- header body primitives -------------------------------------------------------------
+
+
+class ByteWriter:
+    """Appends varints, strings and numpy arrays; the reader mirrors each call."""
+
+    def __init__(self) -> None:
+        self._parts: list[bytes] = []
+
+    def uint(self, v: int) -> None:
+        self._parts.append(_leb128(np.array([v], dtype=np.uint64)))
+
+    def ints(self, values: np.ndarray) -> None:
+        """Signed integers as zigzag LEB128 varints (count not stored)."""
+        v = np.asarray(values, dtype=np.int64)
+        self._parts.append(_leb128(((v << 1) ^ (v >> 63)).astype(np.uint64)))
+
+    def text(self, s: str) -> None:
+        b = s.encode("utf-8")
+        self.uint(len(b))
+        self._parts.append(b)
+
+    def array(self, a: np.ndarray, dtype: str) -> None:
+        """Raw little-endian array of a known length (the reader is told the count)."""
+        self._parts.append(np.ascontiguousarray(a, dtype=dtype).tobytes())
+
+    def getvalue(self) -> bytes:
+        return b"".join(self._parts)
+
+
+class ByteReader:
+    def __init__(self, data: bytes) -> None:
+        self._buf = np.frombuffer(data, dtype=np.uint8)
+        self._data = data
+        self._pos = 0
+
+    def uint(self) -> int:
+        return int(self._varints(1)[0])
+
+    def ints(self, count: int) -> np.ndarray:
+        u = self._varints(count)
+        return (u >> np.uint64(1)).astype(np.int64) ^ -(u & np.uint64(1)).astype(np.int64)
+
+    def text(self) -> str:
+        n = self.uint()
+        raw = self._take(n)
+        try:
+            return raw.decode("utf-8")
+        except UnicodeDecodeError:
+            raise CorruptClipError("coded clip header holds invalid text") from None
+
+    def array(self, count: int, dtype: str) -> np.ndarray:
+        size = np.dtype(dtype).itemsize * count
+        return np.frombuffer(self._take(size), dtype=dtype).copy()
+
+    def done(self) -> None:
+        if self._pos != len(self._data):
+            raise CorruptClipError(f"coded clip header has {len(self._data) - self._pos} trailing bytes")
+
+    def _take(self, n: int) -> bytes:
+        if n < 0 or self._pos + n > len(self._data):
+            raise CorruptClipError("coded clip header is truncated")
+        out = self._data[self._pos : self._pos + n]
+        self._pos += n
+        return out
+
+    def _varints(self, count: int) -> np.ndarray:
+        if count == 0:
+            return np.zeros(0, dtype=np.uint64)
+        buf = self._buf[self._pos :]
+        ends = np.flatnonzero(buf < 0x80)
+        if len(ends) < count:
+            raise CorruptClipError("coded clip header is truncated (varints)")
+        ends = ends[:count]
+        starts = np.concatenate([[0], ends[:-1] + 1])
+        if np.any(ends - starts > 9):
+            raise CorruptClipError("coded clip header holds an oversized varint")
+        out = np.zeros(count, dtype=np.uint64)
+        width = ends - starts + 1
+        for k in range(int(width.max())):
+            sel = width > k
+            out[sel] |= (buf[starts[sel] + k].astype(np.uint64) & np.uint64(0x7F)) << np.uint64(7 * k)
+        self._pos += int(ends[-1]) + 1
+        return out
+
+
+def _leb128(u: np.ndarray) -> bytes:
+    """Vectorised unsigned LEB128 of a uint64 array."""
+    u = np.asarray(u, dtype=np.uint64)
+    if u.size == 0:
+        return b""
+    nbytes = np.ones(u.shape, dtype=np.int64)
+    for k in range(1, 10):
+        nbytes += u >= (np.uint64(1) << np.uint64(7 * k))
+    out = np.zeros((u.size, 10), dtype=np.uint8)
+    for k in range(10):
+        out[:, k] = ((u >> np.uint64(7 * k)) & np.uint64(0x7F)).astype(np.uint8)
+        out[:, k] |= np.where(nbytes > k + 1, 0x80, 0).astype(np.uint8)
+    mask = np.arange(10)[None, :] < nbytes[:, None]
+    return out[mask].tobytes()
+
+
+# ---- step sizes: 1/256-octave log codes, always rounded down (finer is safe) -------------
+
+_STEP_BIAS = 64 * 256
+
+
+def encode_step(step: np.ndarray) -> np.ndarray:
+    """uint16 codes of step sizes, rounded down so a coded step never exceeds the asked one."""
+    code = np.floor((np.log2(np.asarray(step, dtype=np.float64)) * 256.0) + _STEP_BIAS)
+    return np.clip(code, 0, 65535).astype(np.uint16)
+
+
+def decode_step(code: np.ndarray) -> np.ndarray:
+    return np.exp2((np.asarray(code, dtype=np.float64) - _STEP_BIAS) / 256.0)

@@ -1,0 +1,148 @@
+"""Layout of one coded clip: which joint is coded how, and the integer streams that follow.
+
+Encoder and decoder derive the same stream list from the per-joint modes and the skeleton, so
+only the modes travel in the header. Streams are ordered joint by joint (topological), rotation
+streams before translation streams.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from enum import IntEnum
+from functools import cached_property
+
+import numpy as np
+
+from mocap_archive.skeleton import Skeleton
+
+__all__ = ["RotMode", "TransMode", "StreamKind", "Stream", "Layout", "axis_children"]
+
+#: links shorter than this (file units) carry no direction: twist/share bones of some rigs.
+MIN_LINK = 1e-5
+
+
+class RotMode(IntEnum):
+    """How a joint's rotation is coded. Values are format constants: never renumber."""
+
+    NONE = 0  # no rotation channels: identity
+    FIXED = 1  # constant over the clip: channel values stored exactly
+    LOCAL = 2  # rotation vector of the local rotation, 3 streams sharing one step
+    DIRECTION = 3  # two-angle: spherical direction of the axis link (2 streams) + twist (1)
+
+
+class TransMode(IntEnum):
+    NONE = 0  # no position channels: the OFFSET
+    FIXED = 1  # constant: channel values stored exactly
+    CODED = 2  # one stream per position channel, sharing one step
+
+
+class StreamKind(IntEnum):
+    ROTVEC = 0
+    THETA = 1  # polar angle of the axis direction in the joint's pole frame
+    PHI = 2  # azimuth: periodic
+    TWIST = 3  # periodic
+    TRANS = 4
+
+
+@dataclass(frozen=True)
+class Stream:
+    joint: int
+    kind: StreamKind
+    component: int  # 0..2 (rotvec / translation axis)
+    group: int  # index into the step table
+
+
+@dataclass
+class Layout:
+    """Per-joint coding modes and the derived streams and step groups."""
+
+    skeleton: Skeleton
+    rot_mode: np.ndarray  # uint8 (J,)
+    trans_mode: np.ndarray  # uint8 (J,)
+    streams: list[Stream] = field(init=False)
+    #: (joint, kind) of every step group; DIRECTION joints own a direction and a twist group
+    groups: list[tuple[int, str]] = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.rot_mode = np.asarray(self.rot_mode, dtype=np.uint8)
+        self.trans_mode = np.asarray(self.trans_mode, dtype=np.uint8)
+        streams: list[Stream] = []
+        groups: list[tuple[int, str]] = []
+        for j in range(self.skeleton.num_joints):
+            mode = self.rot_mode[j]
+            if mode == RotMode.LOCAL:
+                g = len(groups)
+                groups.append((j, "rot"))
+                streams += [Stream(j, StreamKind.ROTVEC, c, g) for c in range(3)]
+            elif mode == RotMode.DIRECTION:
+                g = len(groups)
+                groups += [(j, "dir"), (j, "twist")]
+                streams += [
+                    Stream(j, StreamKind.THETA, 0, g),
+                    Stream(j, StreamKind.PHI, 0, g),
+                    Stream(j, StreamKind.TWIST, 0, g + 1),
+                ]
+            if self.trans_mode[j] == TransMode.CODED:
+                g = len(groups)
+                groups.append((j, "trans"))
+                streams += [
+                    Stream(j, StreamKind.TRANS, a, g) for a in self.skeleton.position_axes(j)
+                ]
+        self.streams = streams
+        self.groups = groups
+
+    @cached_property
+    def axis_child(self) -> np.ndarray:
+        return axis_children(self.skeleton)
+
+    @cached_property
+    def rest_axis(self) -> np.ndarray:
+        """float64 (J, 3): unit rest direction of each joint's axis link (zero where none)."""
+        out = np.zeros((self.skeleton.num_joints, 3))
+        has = self.axis_child >= 0
+        off = self.skeleton.offsets[self.axis_child[has]]
+        out[has] = off / np.linalg.norm(off, axis=1, keepdims=True)
+        return out
+
+    @cached_property
+    def columns(self) -> dict[tuple[int, int, int], int]:
+        """(joint, kind, component) -> stream index."""
+        return {(s.joint, int(s.kind), s.component): i for i, s in enumerate(self.streams)}
+
+    @property
+    def num_streams(self) -> int:
+        return len(self.streams)
+
+    def stream_groups(self) -> np.ndarray:
+        """int64 (S,): step group of every stream."""
+        return np.array([s.group for s in self.streams], dtype=np.int64)
+
+    def fixed_columns(self) -> np.ndarray:
+        """Motion columns whose values are stored exactly (FIXED joints), in column order."""
+        sk = self.skeleton
+        cols: list[int] = []
+        for j in range(sk.num_joints):
+            start = int(sk.channel_start[j])
+            for k, name in enumerate(sk.channels[j]):
+                rot = name.endswith("rotation")
+                if (rot and self.rot_mode[j] == RotMode.FIXED) or (
+                    not rot and self.trans_mode[j] == TransMode.FIXED
+                ):
+                    cols.append(start + k)
+        return np.array(cols, dtype=np.int64)
+
+
+def axis_children(skeleton: Skeleton) -> np.ndarray:
+    """int32 (J,): each joint's axis child (longest child link, >= MIN_LINK), or -1 if none.
+
+    The two-angle form codes the direction of this link; a joint without one needs a full
+    rotation stream.
+    """
+    out = np.full(skeleton.num_joints, -1, dtype=np.int32)
+    lengths = np.linalg.norm(skeleton.offsets, axis=1)
+    for j, kids in enumerate(skeleton.children):
+        if kids:
+            best = max(kids, key=lambda c: lengths[c])
+            if lengths[best] >= MIN_LINK:
+                out[j] = best
+    return out

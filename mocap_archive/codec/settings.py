@@ -1,0 +1,76 @@
+"""Codec settings: one object, validated once, serialisable into archive manifests."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields, replace
+from typing import Any
+
+from mocap_archive.errors import SettingsError
+
+__all__ = ["CodecSettings", "REPRESENTATIONS", "PREDICTORS", "METRICS"]
+
+REPRESENTATIONS = ("local", "two-angle")
+#: "auto" picks per stream (last / linear / damped) and, on the two-angle form, per chain IK.
+PREDICTORS = ("auto", "last", "linear", "damped", "ik", "ik-velocity")
+METRICS = ("position", "shell")
+
+
+@dataclass(frozen=True)
+class CodecSettings:
+    """How clips are coded.
+
+    Attributes:
+        error_bound: eps, the largest world-space error allowed for any joint, End Site (or
+            shell vertex) in any frame, in the clip's own length unit. Defaults to 0.01.
+        metric: "position" bounds joint and End Site positions; "shell" bounds ACL's shell
+            error (virtual vertices ``shell_distance`` out along each joint's local axes), which
+            also bounds twist.
+        shell_distance: distance of the shell vertices, in the clip's length unit.
+        representation: "local" (rotation vector of each local rotation) or "two-angle" (the
+            paper's spherical direction of each joint's axis link plus its twist).
+        predictor: temporal predictor of the integer streams, see ``PREDICTORS``.
+        coder: entropy coder name ("zstd" or "rans").
+        zstd_level: zstd level for the "zstd" coder.
+        gain_search: loosen all steps by one verified gain per clip (the bound still holds).
+        ik_ee_step: end-effector grid step of the IK predictors, as a multiple of eps.
+    """
+
+    error_bound: float = 0.01
+    metric: str = "position"
+    shell_distance: float = 3.0
+    representation: str = "local"
+    predictor: str = "auto"
+    coder: str = "zstd"
+    zstd_level: int = 19
+    gain_search: bool = True
+    ik_ee_step: float = 1.0
+
+    def __post_init__(self) -> None:
+        if not (self.error_bound > 0 and self.error_bound < float("inf")):
+            raise SettingsError(f"error_bound must be a positive number, got {self.error_bound!r}")
+        for name, allowed in (
+            ("metric", METRICS),
+            ("representation", REPRESENTATIONS),
+            ("predictor", PREDICTORS),
+        ):
+            if getattr(self, name) not in allowed:
+                raise SettingsError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
+        if self.predictor.startswith("ik") and self.representation != "two-angle":
+            raise SettingsError("the IK predictors work on the two-angle representation")
+        if not self.shell_distance > 0:
+            raise SettingsError("shell_distance must be positive")
+        if not 1 <= self.zstd_level <= 22:
+            raise SettingsError("zstd_level must be in 1..22")
+        if not self.ik_ee_step > 0:
+            raise SettingsError("ik_ee_step must be positive")
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "CodecSettings":
+        known = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in data.items() if k in known})
+
+    def with_(self, **changes: Any) -> "CodecSettings":
+        return replace(self, **changes)
