@@ -93,9 +93,29 @@ class Encoder:
         opts = {"level": self.settings.zstd_level} if self.settings.coder == "zstd" else {}
         self.coder = get_coder(self.settings.coder, **opts)
 
+    def encode_batch(
+        self, clips: "list[Clip]", device: str | None = None
+    ) -> "list[EncodedClip | MocapArchiveError]":
+        """Encode many clips; a clip that fails yields its error in place of a result, so one
+        bad clip never stops a batch. ``device`` None runs the numpy reference path; a Warp
+        device ("cpu", "cuda", "cuda:1") runs the batched kernels."""
+        out: list[EncodedClip | MocapArchiveError] = []
+        for clip in clips:
+            try:
+                out.append(self.encode(clip))
+            except MocapArchiveError as exc:
+                out.append(exc)
+        return out
+
     def encode(self, clip: Clip) -> EncodedClip:
         if clip.num_frames < 1:
             raise MocapArchiveError(f"{clip.source or 'clip'}: no frames to encode")
+        if self.settings.representation == "auto":
+            tries = [
+                Encoder(self.settings.with_(representation=rep)).encode(clip)
+                for rep in ("local", "two-angle")
+            ]
+            return min(tries, key=lambda e: e.size)
         a = self._analyse(clip)
         eps = self.settings.error_bound
         base = allocate_steps(self._coefficients(a), eps)

@@ -9,7 +9,8 @@ from mocap_archive.errors import SettingsError
 
 __all__ = ["CodecSettings", "REPRESENTATIONS", "PREDICTORS", "METRICS"]
 
-REPRESENTATIONS = ("local", "two-angle")
+#: "auto" codes both forms and keeps the smaller (twice the encode time).
+REPRESENTATIONS = ("local", "two-angle", "auto")
 #: "auto" picks per stream (last / linear / damped) and, on the two-angle form, per chain IK.
 PREDICTORS = ("auto", "last", "linear", "damped", "ik", "ik-velocity")
 METRICS = ("position", "shell")
@@ -26,8 +27,9 @@ class CodecSettings:
             error (virtual vertices ``shell_distance`` out along each joint's local axes), which
             also bounds twist.
         shell_distance: distance of the shell vertices, in the clip's length unit.
-        representation: "local" (rotation vector of each local rotation) or "two-angle" (the
-            paper's spherical direction of each joint's axis link plus its twist).
+        representation: "local" (rotation vector of each local rotation), "two-angle" (the
+            paper's spherical direction of each joint's axis link plus its twist), or "auto"
+            (both, keeping the smaller).
         predictor: temporal predictor of the integer streams, see ``PREDICTORS``.
         coder: entropy coder name ("zstd" or "rans").
         zstd_level: zstd level for the "zstd" coder.
@@ -55,7 +57,7 @@ class CodecSettings:
         ):
             if getattr(self, name) not in allowed:
                 raise SettingsError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
-        if self.predictor.startswith("ik") and self.representation != "two-angle":
+        if self.predictor.startswith("ik") and self.representation == "local":
             raise SettingsError("the IK predictors work on the two-angle representation")
         if not self.shell_distance > 0:
             raise SettingsError("shell_distance must be positive")
