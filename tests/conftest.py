@@ -1,0 +1,36 @@
+"""Shared fixtures: the real dev corpus (skipped with a reason when absent) and a Warp CPU setup."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+# Warp compiles kernels on first use; keep its cache inside the run, not in the user's home.
+os.environ.setdefault("WARP_CACHE_PATH", str(Path(__file__).resolve().parent.parent / ".cache" / "warp"))
+
+from mocap_archive.devdata import DEV_DATA_MISSING, dev_bvh_files, dev_bvh_root  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def dev_root() -> Path:
+    root = dev_bvh_root()
+    if root is None:
+        pytest.skip(DEV_DATA_MISSING)
+    return root
+
+
+@pytest.fixture(scope="session")
+def dev_files(dev_root: Path) -> list[Path]:
+    return dev_bvh_files()
+
+
+@pytest.fixture(scope="session")
+def warp_cpu():
+    """Warp initialised quietly, with the CPU device."""
+    import warp as wp
+
+    wp.config.quiet = True
+    wp.init()
+    return "cpu"
