@@ -1,0 +1,502 @@
+"""BVH reading and writing.
+
+The HIERARCHY is small and parsed token by token; the MOTION block is most of the bytes and is
+parsed in one vectorised pass by pyarrow's CSV reader (whose float conversion is correctly
+rounded, so values equal Python's ``float(token)``). Only when that pass fails, a slower pass
+walks the rows to name the offending line, so errors stay precise without slowing clean files.
+
+The writer emits LF line endings and tab indentation, keeps names, channel orders and the
+``Frame Time`` text, and by default prints just enough digits for every value to read back to
+the identical float64.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from functools import lru_cache
+from pathlib import Path
+from typing import NoReturn
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.csv as pacsv
+
+from mocap_archive.clip import Clip
+from mocap_archive.errors import BVHParseError, SettingsError
+from mocap_archive.skeleton import VALID_CHANNELS, Skeleton
+
+__all__ = ["read_bvh", "parse_bvh_text", "write_bvh", "hierarchy_text", "read_hierarchy"]
+
+END_SITE = "End Site"
+_CHANNEL_BY_LOWER = {c.lower(): c for c in VALID_CHANNELS}
+_NUMBER = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?")
+_TOKEN = re.compile(r"[{}]|[^\s{}]+")
+_MOTION_LINE = re.compile(rb"(?im)(?:^|(?<=\r))[ \t]*motion[ \t]*(?=\r|$)")  # any line ending
+_FRAME_TIME_END = re.compile(rb"(?i)frame[ \t]*time[^\r\n]*(?:\r\n?|\n|\Z)")
+_FRAMES_LINE = re.compile(rb"(?i)^\s*frames\s*:?\s*(\S+)\s*$")
+_FRAME_TIME_LINE = re.compile(rb"(?i)^\s*frame\s*time\s*:?\s*(\S+)\s*$")
+_FIRST_ROW = re.compile(rb"[\r\n]*([^\r\n]*)")
+_BLOCK_SIZE = 1 << 20  # fits in L2; ~30% faster than one huge block
+
+
+# ----------------------------------------------------------------------------------- reading
+
+
+def read_bvh(source: str | Path | bytes, *, name: str | None = None) -> Clip:
+    """Read a BVH file (a path, or its bytes); ``name`` labels the clip and its messages."""
+    if isinstance(source, (bytes, bytearray, memoryview)):
+        return parse_bvh_text(bytes(source), name)
+    return parse_bvh_text(Path(source).read_bytes(), name if name is not None else str(source))
+
+
+def parse_bvh_text(data: bytes, path: str | Path | None) -> Clip:
+    """Parse a whole BVH file's bytes; ``path`` only names the source in the clip and errors.
+
+    Raises :class:`BVHParseError` (with the 1-based line) for anything that is not a usable BVH.
+    """
+    if not data or data.isspace():
+        raise BVHParseError(path, 1, "empty file")
+    # Only the header (up to the Frame Time line) is line-normalised; the MOTION rows go to the
+    # CSV reader as they are, since it takes LF, CRLF and CR alike: no copy of the bulk.
+    match = _MOTION_LINE.search(data)
+    split = match and _FRAME_TIME_END.search(data, match.end())
+    split_at = split.end() if split else len(data)
+    head = _lf(data[:split_at])
+    match = _MOTION_LINE.search(head)
+    header_end = match.start() if match else len(head)
+    skeleton = _parse_hierarchy(_decode(head[:header_end]), path)
+    if match is None:
+        raise BVHParseError(path, head.count(b"\n", 0, len(head.rstrip())) + 1, "no MOTION section")
+
+    line = head.count(b"\n", 0, header_end) + 1  # the MOTION line
+    pos = match.end() + 1
+    frames_text, pos, line = _header_value(head, pos, line, _FRAMES_LINE, "Frames:", path)
+    if not frames_text.isdigit():
+        raise BVHParseError(path, line, f"Frames: {frames_text!r} is not a whole number")
+    frames = int(frames_text)
+    time_text, pos, line = _header_value(head, pos, line, _FRAME_TIME_LINE, "Frame Time:", path)
+    frame_time = float(time_text) if _NUMBER.fullmatch(time_text) else math.nan
+    if not (math.isfinite(frame_time) and frame_time > 0):
+        raise BVHParseError(path, line, f"Frame Time {time_text!r} must be a finite number > 0")
+    if frames == 0:
+        raise BVHParseError(path, line, "no frames (Frames: 0)")
+    if skeleton.num_channels == 0:
+        raise BVHParseError(path, line, "the hierarchy declares no channels")
+
+    body = data[split_at:] if pos >= len(head) else head[pos:] + data[split_at:]
+    motion, extra_rows = _parse_motion(body, frames, skeleton.num_channels, path, line + 1)
+    warnings = []
+    if extra_rows:
+        label = Path(path).name if path is not None else "<bvh>"
+        warnings.append(
+            f"{label}: {frames + extra_rows} motion rows, {frames} declared; extra rows ignored"
+        )
+    return Clip(
+        skeleton,
+        motion,
+        frame_time,
+        frame_time_text=time_text,
+        source=str(path) if path is not None else None,
+        warnings=warnings,
+    )
+
+
+def read_hierarchy(text: str, path: str | Path | None = None) -> Skeleton:
+    """Parse a HIERARCHY section (as :func:`hierarchy_text` writes it) into a Skeleton."""
+    return _parse_hierarchy(text.replace("\r\n", "\n").replace("\r", "\n"), path)
+
+
+def _lf(data: bytes) -> bytes:
+    """CRLF, CR-only or mixed line endings to LF, counting lines as universal newlines do."""
+    return data.replace(b"\r\n", b"\n").replace(b"\r", b"\n") if b"\r" in data else data
+
+
+def _decode(header: bytes) -> str:
+    """UTF-8, else Latin-1: old exporters write joint names in the local code page."""
+    try:
+        return header.decode("utf-8")
+    except UnicodeDecodeError:
+        return header.decode("latin-1")
+
+
+def _header_value(
+    data: bytes, pos: int, line: int, pattern: re.Pattern[bytes], label: str, path: str | Path | None
+) -> tuple[str, int, int]:
+    """The value of the next non-blank line, which must match ``pattern``; returns it, the
+    offset after that line and its line number."""
+    while True:
+        line += 1
+        end = data.find(b"\n", pos)
+        end = len(data) if end < 0 else end
+        text = data[pos:end]
+        if text.strip():
+            found = pattern.match(text)
+            if found is None:
+                shown = text.decode("utf-8", "replace").strip()[:60]
+                raise BVHParseError(path, line, f"expected {label!r}, found {shown!r}")
+            return found.group(1).decode("ascii", "replace"), end + 1, line
+        if end >= len(data):
+            raise BVHParseError(path, line, f"file ends before {label!r}")
+        pos = end + 1
+
+
+class _Tokens:
+    """HIERARCHY tokens with their line numbers; braces are tokens even when glued to words."""
+
+    def __init__(self, text: str, path: str | Path | None) -> None:
+        self.items = [
+            (tok, n) for n, ln in enumerate(text.split("\n"), start=1) for tok in _TOKEN.findall(ln)
+        ]
+        self.i = 0
+        self.path = path
+        self.last_line = text.count("\n") + 1
+
+    def take(self) -> tuple[str | None, int]:
+        if self.i >= len(self.items):
+            return None, self.last_line
+        self.i += 1
+        return self.items[self.i - 1]
+
+    def peek(self) -> str | None:
+        return self.items[self.i][0] if self.i < len(self.items) else None
+
+    def name(self, keyword: str, line: int) -> str:
+        """The rest of ``line`` up to a brace: joint names may contain spaces."""
+        words = []
+        while self.i < len(self.items) and self.items[self.i][1] == line:
+            tok = self.items[self.i][0]
+            if tok in "{}":
+                break
+            words.append(tok)
+            self.i += 1
+        if not words:
+            self.fail(line, f"{keyword} without a name")
+        return " ".join(words)
+
+    def expect(self, want: str, context: str) -> None:
+        tok, line = self.take()
+        if tok is None or tok.lower() != want.lower():
+            self.fail(line, f"expected {want!r} {context}, found {_shown(tok)}")
+
+    def number(self, context: str) -> float:
+        tok, line = self.take()
+        if tok is None or not _NUMBER.fullmatch(tok):
+            self.fail(line, f"expected a number {context}, found {_shown(tok)}")
+        value = float(tok)
+        if not math.isfinite(value):
+            self.fail(line, f"non-finite value {tok!r} {context}")
+        return value
+
+    def fail(self, line: int, reason: str) -> NoReturn:
+        raise BVHParseError(self.path, line, reason)
+
+
+def _shown(tok: str | None) -> str:
+    return "end of file" if tok is None else repr(tok[:40])
+
+
+def _parse_hierarchy(text: str, path: str | Path | None) -> Skeleton:
+    """HIERARCHY text to a Skeleton, stopping at the end or at MOTION; iterative, so deeply
+    nested junk cannot overflow the Python stack."""
+    toks = _Tokens(text, path)
+    names: list[str] = []
+    parents: list[int] = []
+    offsets: list[list[float] | None] = []
+    channels: list[tuple[str, ...]] = []
+    end_site: list[bool] = []
+    opened_at: dict[str, int] = {}
+    stack: list[int] = []
+
+    def open_joint(name: str, parent: int, line: int, is_end: bool) -> None:
+        if name in opened_at:
+            toks.fail(line, f"duplicate joint name {name!r} (first at line {opened_at[name]})")
+        opened_at[name] = line
+        toks.expect("{", f"after {name!r}")
+        stack.append(len(names))
+        names.append(name)
+        parents.append(parent)
+        offsets.append(None)
+        channels.append(())
+        end_site.append(is_end)
+
+    tok, line = toks.take()
+    if tok is None or tok.lower() != "hierarchy":
+        toks.fail(line, f"expected 'HIERARCHY', found {_shown(tok)}")
+    while True:
+        tok, line = toks.take()
+        key = tok.lower() if tok is not None else None
+        if not stack:
+            if key == "root":
+                open_joint(toks.name("ROOT", line), -1, line, False)
+                continue
+            if names and key in (None, "motion"):
+                break
+            toks.fail(line, f"expected 'ROOT', found {_shown(tok)}")
+        j = stack[-1]
+        if key is None:
+            kind = END_SITE if end_site[j] else "JOINT"
+            toks.fail(line, f"file ends inside {kind} {names[j]!r} (opened at line {opened_at[names[j]]})")
+        elif key == "}":
+            if offsets[j] is None:
+                toks.fail(line, f"{names[j]!r} has no OFFSET")
+            stack.pop()
+        elif key == "offset":
+            if offsets[j] is not None:
+                toks.fail(line, f"second OFFSET in {names[j]!r}")
+            offsets[j] = [toks.number(f"in OFFSET of {names[j]!r}") for _ in range(3)]
+        elif end_site[j]:
+            toks.fail(line, f"unexpected {_shown(tok)} in End Site of {names[parents[j]]!r}")
+        elif key == "channels":
+            channels[j] = _read_channels(toks, names[j], line)
+        elif key == "joint":
+            open_joint(toks.name("JOINT", line), j, line, False)
+        elif key in ("end", "endsite"):
+            if key == "end":
+                toks.expect("Site", "after 'End'")
+            open_joint(f"{names[j]}/{END_SITE}", j, line, True)
+        else:
+            toks.fail(line, f"unexpected {_shown(tok)} in JOINT {names[j]!r}")
+    try:
+        return Skeleton(tuple(names), np.array(parents), np.array(offsets), tuple(channels), np.array(end_site))
+    except ValueError as exc:  # duplicate channels within a joint and the like
+        raise BVHParseError(path, None, f"invalid hierarchy: {exc}") from exc
+
+
+def _read_channels(toks: _Tokens, joint: str, line: int) -> tuple[str, ...]:
+    tok, _ = toks.take()
+    if tok is None or not tok.isdigit():
+        toks.fail(line, f"CHANNELS of {joint!r} needs a count, found {_shown(tok)}")
+    count = int(tok)
+    found: list[str] = []
+    while len(found) < count and (toks.peek() or "").lower() in _CHANNEL_BY_LOWER:
+        found.append(_CHANNEL_BY_LOWER[toks.take()[0].lower()])  # type: ignore[union-attr]
+    extra = 0
+    while (toks.peek() or "").lower() in _CHANNEL_BY_LOWER:
+        toks.take()
+        extra += 1
+    if len(found) != count or extra:
+        toks.fail(line, f"CHANNELS of {joint!r} declares {count} channels but lists {len(found) + extra}")
+    if len(set(found)) != len(found):
+        toks.fail(line, f"CHANNELS of {joint!r} repeats a channel: {' '.join(found)}")
+    return tuple(found)
+
+
+@lru_cache(maxsize=64)
+def _csv_options(
+    columns: int, lead: bool, trail: bool
+) -> tuple[pacsv.ReadOptions, pacsv.ParseOptions, pacsv.ConvertOptions]:
+    """Options for ``columns`` numbers per row, with an empty text column where every row has
+    one leading / trailing space (common exporter output, cheaper to read than to strip)."""
+    names = ["lead"] * lead + [f"c{k}" for k in range(columns)] + ["trail"] * trail
+    types = {n: (pa.string() if n in ("lead", "trail") else pa.float64()) for n in names}
+    return (
+        # single-threaded: clips are parsed in parallel by the archive's worker pool
+        pacsv.ReadOptions(column_names=names, use_threads=False, block_size=_BLOCK_SIZE),
+        pacsv.ParseOptions(delimiter=" ", quote_char=False, escape_char=False, double_quote=False),
+        # no null spellings: "NA" or "" must fail, not become a silent NaN
+        pacsv.ConvertOptions(column_types=types, null_values=[], strings_can_be_null=False),
+    )
+
+
+def _fast_table(body: bytes, columns: int) -> np.ndarray | None:
+    """Rows of single-space separated numbers to float64 ``(rows, columns)``; None if any row
+    does not fit (wrong count, stray spaces, a non-number). Blank lines are skipped."""
+    first = _FIRST_ROW.match(body).group(1)  # type: ignore[union-attr]  # always matches
+    lead, trail = first.startswith(b" "), first.endswith(b" ")
+    read, parse, convert = _csv_options(columns, lead, trail)
+    try:
+        table = pacsv.read_csv(pa.py_buffer(body), read_options=read, parse_options=parse, convert_options=convert)
+    except pa.ArrowException:
+        return None
+    for pad in [name for name, on in (("lead", lead), ("trail", trail)) if on]:
+        if pc.max(pc.binary_length(table.column(pad))).as_py() not in (None, 0):
+            return None  # some row held a value where the others have a blank
+    out = np.empty((columns, table.num_rows))
+    for k in range(columns):  # one copy per column, not per value
+        out[k] = table.column(f"c{k}").to_numpy()
+    return np.ascontiguousarray(out.T)
+
+
+def _collapse_spaces(body: bytes) -> bytes:
+    """Tabs and space runs to single spaces, none at line ends: the form the fast path takes."""
+    body = body.replace(b"\t", b" ")
+    while b"  " in body:
+        body = body.replace(b"  ", b" ")
+    return body.replace(b" \n", b"\n").replace(b"\n ", b"\n").strip(b" ")
+
+
+def _parse_motion(
+    body: bytes, frames: int, columns: int, path: str | Path | None, first_line: int
+) -> tuple[np.ndarray, int]:
+    """The first ``frames`` non-blank rows as float64 and the count of rows beyond them."""
+    table = _fast_table(body, columns)
+    if table is not None and table.shape[0] >= frames and np.isfinite(table[:frames]).all():
+        return table[:frames], table.shape[0] - frames
+
+    body = _lf(body)
+    clean = _collapse_spaces(body)  # keeps every newline, so line numbers still hold
+    codes = np.frombuffer(clean, dtype=np.uint8)
+    newlines = np.flatnonzero(codes == 10)
+    starts = np.concatenate([[0], newlines + 1])
+    ends = np.concatenate([newlines, [len(clean)]])
+    rows = np.flatnonzero(ends > starts)  # line indices of non-blank rows
+    if len(rows) < frames:
+        at = first_line + (int(rows[-1]) + 1 if len(rows) else 0)
+        raise BVHParseError(path, at, f"{len(rows)} motion rows, {frames} declared")
+    table = _fast_table(clean[: ends[rows[frames - 1]]], columns)
+    if table is None or table.shape[0] != frames or not np.isfinite(table).all():
+        _locate_motion_error(body, frames, columns, path, first_line)
+    return table, len(rows) - frames
+
+
+def _locate_motion_error(
+    body: bytes, frames: int, columns: int, path: str | Path | None, first_line: int
+) -> NoReturn:
+    """Slow path, run only after the fast one failed: raise for the first bad row."""
+    seen = 0
+    for index, raw in enumerate(body.split(b"\n")):
+        tokens = raw.replace(b"\t", b" ").split(b" ")
+        tokens = [t for t in tokens if t]
+        if not tokens:
+            continue
+        line = first_line + index
+        if len(tokens) != columns:
+            raise BVHParseError(path, line, f"motion row has {len(tokens)} values, expected {columns}")
+        for tok in tokens:
+            text = tok.decode("utf-8", "replace")
+            if not _NUMBER.fullmatch(text):
+                if text.lower().lstrip("+-") in ("nan", "inf", "infinity"):
+                    raise BVHParseError(path, line, f"non-finite value {text!r} (nan/inf not allowed)")
+                raise BVHParseError(path, line, f"not a number: {text[:40]!r}")
+            if not math.isfinite(float(text)):
+                raise BVHParseError(path, line, f"non-finite value {text!r} (overflows float64)")
+        seen += 1
+        if seen == frames:
+            break
+    raise BVHParseError(path, None, "motion data could not be parsed")
+
+
+# ----------------------------------------------------------------------------------- writing
+
+
+def write_bvh(clip: Clip, dest: str | Path | None, *, precision: int | None = None) -> str | None:
+    """Write ``clip`` as BVH to ``dest`` (LF endings), or return the text when ``dest`` is None.
+
+    ``precision=None`` picks the fewest significant digits (6 to 17) with which every motion
+    value reads back to the identical float64; an int writes that many digits instead.
+    """
+    if precision is not None and not (isinstance(precision, int) and 1 <= precision <= 17):
+        raise SettingsError(f"precision must be an int in 1..17 or None, got {precision!r}")
+    motion = np.ascontiguousarray(clip.motion, dtype=np.float64)
+    if not np.isfinite(motion).all():
+        raise ValueError("motion holds nan or inf, which BVH cannot represent")
+    if precision is None:
+        rows = _exact_rows(motion)
+    else:
+        rows = _format_rows(motion, precision)
+    text = (
+        f"{hierarchy_text(clip.skeleton)}MOTION\nFrames: {clip.num_frames}\n"
+        f"Frame Time: {clip.frame_time_text}\n{rows}"
+    )
+    if dest is None:
+        return text
+    Path(dest).write_bytes(text.encode("utf-8"))
+    return None
+
+
+def _format_rows(motion: np.ndarray, digits: int) -> str:
+    """One ``%`` call for the whole matrix: the formatting loop runs in C, not per value in Python."""
+    frames, columns = motion.shape
+    row = " ".join([f"%.{digits}g"] * columns) + "\n"
+    return (row * frames) % tuple(motion.ravel().tolist())
+
+
+def _exact_rows(motion: np.ndarray) -> str:
+    """Rows at the fewest digits that round-trip, verified by reading them back."""
+    for digits in range(_predict_digits(motion.ravel()), 18):
+        rows = _format_rows(motion, digits)
+        if digits == 17:  # %.17g always round-trips a float64
+            return rows
+        back = _fast_table(rows.encode("ascii"), motion.shape[1])
+        if back is not None and np.array_equal(back.view(np.int64), motion.view(np.int64)):
+            return rows
+    raise AssertionError("unreachable: 17 digits always round-trip")
+
+
+def _predict_digits(values: np.ndarray) -> int:
+    """A cheap first guess (6..16) at the digits every value needs, from a numpy test of
+    ``round(v * 10**k) / 10**k == v``; :func:`_exact_rows` verifies it, so it may err."""
+    pending = np.abs(values[values != 0])
+    exponent = np.floor(np.log10(pending)).astype(np.int64)
+    for digits in range(6, 16):
+        scale = digits - 1 - exponent
+        usable = np.abs(scale) <= 22  # powers of ten up to 1e22 are exact in float64
+        power = 10.0 ** np.minimum(np.abs(scale), 22)
+        with np.errstate(over="ignore", invalid="ignore"):  # huge values are not usable anyway
+            mantissa = np.where(scale >= 0, np.rint(pending * power), np.rint(pending / power))
+            back = np.where(scale >= 0, mantissa / power, mantissa * power)
+        keep = usable & (back != pending)
+        pending, exponent = pending[keep], exponent[keep]
+        if pending.size == 0:
+            return digits
+    return 16
+
+
+def hierarchy_text(skeleton: Skeleton) -> str:
+    """The HIERARCHY section for ``skeleton`` (tab-indented, LF, ends with a newline).
+
+    Offsets are written with ``repr`` digits, so :func:`read_hierarchy` gives back a skeleton
+    with the same fingerprint. Raises ValueError for skeletons BVH cannot express (joints not
+    in depth-first order, names with stray whitespace or braces, End Sites with channels).
+    """
+    _check_writable(skeleton)
+    lines = ["HIERARCHY"]
+    closing: list[tuple[int, int]] = []  # (joint, depth) whose '}' is still due
+    for j in range(skeleton.num_joints):
+        depth = int(skeleton.depth[j])
+        while closing and closing[-1][1] >= depth:
+            lines.append("\t" * closing.pop()[1] + "}")
+        pad = "\t" * depth
+        if skeleton.end_site[j]:
+            lines.append(f"{pad}{END_SITE}")
+        else:
+            lines.append(f"{pad}{'ROOT' if skeleton.parents[j] < 0 else 'JOINT'} {skeleton.names[j]}")
+        lines.append(f"{pad}{{")
+        lines.append(f"{pad}\tOFFSET {' '.join(_exact_number(v) for v in skeleton.offsets[j])}")
+        if not skeleton.end_site[j]:
+            chans = skeleton.channels[j]
+            lines.append(f"{pad}\tCHANNELS {len(chans)}{''.join(' ' + c for c in chans)}")
+        closing.append((j, depth))
+    while closing:
+        lines.append("\t" * closing.pop()[1] + "}")
+    return "\n".join(lines) + "\n"
+
+
+def _exact_number(value: float) -> str:
+    """Shortest text that reads back to the same float64 (``repr``), without a bare ``.0``."""
+    text = repr(float(value))
+    if not math.isfinite(float(value)):
+        raise ValueError(f"offset {text} cannot be written to BVH")
+    return text[:-2] if text.endswith(".0") else text
+
+
+def _check_writable(skeleton: Skeleton) -> None:
+    order: list[int] = []
+    todo = [int(r) for r in reversed(skeleton.roots)]
+    while todo:
+        j = todo.pop()
+        order.append(j)
+        todo.extend(reversed(skeleton.children[j]))
+    if order != list(range(skeleton.num_joints)):
+        raise ValueError("joints are not in depth-first file order, so BVH cannot keep their columns")
+    for j, name in enumerate(skeleton.names):
+        parent = int(skeleton.parents[j])
+        if skeleton.end_site[j]:
+            if parent < 0 or skeleton.channels[j] or skeleton.children[j]:
+                raise ValueError(f"End Site {name!r} needs a parent and no channels or children")
+            if name != f"{skeleton.names[parent]}/{END_SITE}":
+                raise ValueError(f"End Site {name!r} must be named '<parent>/{END_SITE}'")
+        elif not name or name != " ".join(name.split()) or "{" in name or "}" in name:
+            raise ValueError(f"joint name {name!r} would not read back from BVH")
