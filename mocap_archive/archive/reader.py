@@ -1,0 +1,200 @@
+"""Reading an archive: open through the manifest, query the index, decode clips by id, verify.
+
+Opening reads only ``manifest.json`` and the two Parquet tables it names; decoding one clip
+reads only that clip's byte range (seek + read) and checks it against the index checksum
+before decoding, so a damaged clip raises :class:`CorruptClipError` and never becomes wrong
+motion, while every other clip stays readable.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import pyarrow as pa
+
+from mocap_archive.archive.index import CLIP_SCHEMA, SKELETON_SCHEMA, read_table
+from mocap_archive.archive.layout import Manifest, read_manifest
+from mocap_archive.archive.query import QuerySyntaxError, filter_table
+from mocap_archive.archive.shards import read_range
+from mocap_archive.bvh import read_hierarchy
+from mocap_archive.clip import Clip
+from mocap_archive.codec import DecodedClip, Decoder
+from mocap_archive.errors import ClipNotFoundError, CorruptArchiveError, MocapArchiveError
+from mocap_archive.skeleton import Skeleton
+
+__all__ = ["Archive", "VerifyReport"]
+
+
+@dataclass
+class VerifyReport:
+    """Outcome of :meth:`Archive.verify`: ``damaged`` maps each bad clip id to the reason."""
+
+    archive: str
+    clips_checked: int
+    damaged: dict[str, str] = field(default_factory=dict)
+    problems: list[str] = field(default_factory=list)  # archive-level (shard sizes, files)
+
+    @property
+    def ok(self) -> bool:
+        return not self.damaged and not self.problems
+
+    def to_dict(self) -> dict:
+        return {**asdict(self), "ok": self.ok}
+
+
+class Archive:
+    """A read-only view of an archive's committed state (as of :meth:`open`)."""
+
+    def __init__(self, root: Path, manifest: Manifest, index: pa.Table, skeletons: pa.Table) -> None:
+        self.root = root
+        self.manifest = manifest
+        self.index = index
+        self._row = {cid: i for i, cid in enumerate(index.column("clip_id").to_pylist())}
+        self._hierarchies = dict(
+            zip(skeletons.column("skeleton_id").to_pylist(), skeletons.column("hierarchy_text").to_pylist())
+        )
+        self._skeletons: dict[str, Skeleton] = {}
+        self._decoder = Decoder()
+
+    @classmethod
+    def open(cls, path: str | Path) -> "Archive":
+        root = Path(path)
+        m = read_manifest(root)
+        index = read_table(root / m.index, CLIP_SCHEMA)
+        skeletons = read_table(root / m.skeletons, SKELETON_SCHEMA)
+        if index.num_rows != m.counts.get("clips", index.num_rows):
+            raise CorruptArchiveError(f"{root}: index has {index.num_rows} rows, manifest says {m.counts['clips']}")
+        return cls(root, m, index, skeletons)
+
+    # ---- index
+
+    @property
+    def index_path(self) -> Path:
+        """The committed clip index (Parquet), for pandas / polars / DuckDB."""
+        return self.root / self.manifest.index
+
+    @property
+    def skeletons_path(self) -> Path:
+        return self.root / self.manifest.skeletons
+
+    def __len__(self) -> int:
+        return self.index.num_rows
+
+    def __contains__(self, clip_id: object) -> bool:
+        return clip_id in self._row
+
+    @property
+    def clip_ids(self) -> list[str]:
+        return self.index.column("clip_id").to_pylist()
+
+    def query(self, where: str | None = None, columns: Sequence[str] | None = None) -> pa.Table:
+        """Index rows matching ``where`` (see :mod:`mocap_archive.archive.query`), optionally
+        only ``columns``; e.g. ``query("frames > 1000 and fps == 120", ["clip_id", "frames"])``."""
+        table = filter_table(self.index, where)
+        if columns is not None:
+            unknown = [c for c in columns if c not in table.column_names]
+            if unknown:
+                raise QuerySyntaxError(f"unknown columns {unknown}; columns: {', '.join(table.column_names)}")
+            table = table.select(list(columns))
+        return table
+
+    def row(self, clip_id: str) -> dict[str, Any]:
+        """The index row of one clip."""
+        try:
+            return self.index.slice(self._row[clip_id], 1).to_pylist()[0]
+        except KeyError:
+            raise ClipNotFoundError(f"no clip {clip_id!r} in {self.root}") from None
+
+    def info(self, clip_id: str | None = None) -> dict[str, Any]:
+        """JSON-ready summary of the archive, or of one clip (its index row plus joint names)."""
+        if clip_id is not None:
+            row = self.row(clip_id)
+            row["packed_at"] = row["packed_at"].isoformat()
+            row["joint_names"] = list(self.skeleton(row["skeleton_id"]).names)
+            return row
+        m = self.manifest
+        t = self.index
+
+        def total(col: str) -> float:
+            return sum(t.column(col).to_pylist())
+
+        coded = total("coded_bytes")
+        return {
+            "path": str(self.root),
+            "format_version": m.format_version,
+            "generation": m.generation,
+            "created_at": m.created_at,
+            "updated_at": m.updated_at,
+            "library_version": m.library_version,
+            "codec": m.codec,
+            "clips": t.num_rows,
+            "frames": int(total("frames")),
+            "duration_s": total("duration"),
+            "skeletons": len(self._hierarchies),
+            "shards": len(m.shards),
+            "shard_bytes": sum(s.bytes for s in m.shards),
+            "coded_bytes": int(coded),
+            "bvh_bytes": int(total("bvh_bytes")),
+            "acl_raw_bytes": int(total("acl_raw_bytes")),
+            "ratio_vs_bvh": total("bvh_bytes") / coded if coded else 0.0,
+            "ratio_vs_acl_raw": total("acl_raw_bytes") / coded if coded else 0.0,
+            "max_error": max(t.column("max_error").to_pylist(), default=0.0),
+            "index": m.index,
+        }
+
+    def skeleton(self, skeleton_id: str) -> Skeleton:
+        sk = self._skeletons.get(skeleton_id)
+        if sk is None:
+            text = self._hierarchies.get(skeleton_id)
+            if text is None:
+                raise CorruptArchiveError(f"{self.root}: skeleton {skeleton_id[:12]} is not in the skeleton table")
+            sk = read_hierarchy(text)
+            if sk.fingerprint != skeleton_id:
+                raise CorruptArchiveError(f"{self.root}: skeleton {skeleton_id[:12]} does not match its fingerprint")
+            self._skeletons[skeleton_id] = sk
+        return sk
+
+    # ---- decoding
+
+    def coded_bytes(self, clip_id: str) -> bytes:
+        """One clip's coded bytes, checked against the index checksum."""
+        return self._read(self.row(clip_id))
+
+    def _read(self, row: dict[str, Any]) -> bytes:
+        return read_range(self.root / row["shard"], row["offset"], row["length"], row["checksum"])
+
+    def decode(self, clip_id: str, frames: slice | None = None) -> DecodedClip:
+        """Decode one clip (optionally only ``frames``); raises :class:`CorruptClipError` if damaged."""
+        row = self.row(clip_id)
+        return self._decoder.decode(self._read(row), self.skeleton(row["skeleton_id"]), frames)
+
+    def decode_many(self, clip_ids: Iterable[str]) -> Iterable[tuple[str, DecodedClip]]:
+        """(id, decoded clip) pairs, lazily, in the order given."""
+        for cid in clip_ids:
+            yield cid, self.decode(cid)
+
+    def get_clip(self, clip_id: str, frames: slice | None = None) -> Clip:
+        """A BVH-ready :class:`Clip` (write it with :func:`mocap_archive.bvh.write_bvh`)."""
+        return self.decode(clip_id, frames).to_clip(source=clip_id)
+
+    def verify(self) -> VerifyReport:
+        """Check every clip's checksum and decode it; names exactly the damaged clips."""
+        report = VerifyReport(str(self.root), self.index.num_rows)
+        for s in self.manifest.shards:
+            path = self.root / s.file
+            size = path.stat().st_size if path.is_file() else None
+            if size != s.bytes:
+                report.problems.append(f"{s.file}: {'missing' if size is None else f'{size} bytes'}, manifest says {s.bytes}")
+        in_file_order = self.index.sort_by([("shard", "ascending"), ("offset", "ascending")])
+        for cid in in_file_order.column("clip_id").to_pylist():
+            try:
+                self.decode(cid)
+            except MocapArchiveError as exc:
+                report.damaged[cid] = str(exc)
+        return report
+
+    def __repr__(self) -> str:
+        return f"Archive({str(self.root)!r}: {len(self)} clips, generation {self.manifest.generation})"
