@@ -1,0 +1,188 @@
+"""Codec round trips: the error bound holds, twist survives, bytes are deterministic and checked."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mocap_archive.bvh import read_bvh, write_bvh
+from mocap_archive.codec import CodecSettings, decode, encode
+from mocap_archive.codec.format import FORMAT_VERSION, MAGIC, PREDICTOR_IDS, REPRESENTATION_IDS
+from mocap_archive.errors import CorruptClipError, SettingsError
+from mocap_archive.metrics import position_errors, shell_vertices
+from mocap_archive.rotations import quat_angle
+from mocap_archive.synthetic import humanoid_skeleton, synthetic_humanoid, synthetic_library
+
+
+def _max_error(clip, decoded, settings: CodecSettings) -> float:
+    tp, tr = clip.world()
+    gp, gr = decoded.world()
+    if settings.metric == "shell":
+        d = settings.shell_distance
+        return position_errors(shell_vertices(tp, tr, d), shell_vertices(gp, gr, d)).max
+    return position_errors(tp, gp).max
+
+
+@pytest.fixture(scope="module")
+def walk():
+    return synthetic_humanoid(seed=3, frames=300, fps=60.0)
+
+
+@pytest.mark.parametrize("representation", ["local", "two-angle"])
+@pytest.mark.parametrize("metric", ["position", "shell"])
+@pytest.mark.parametrize("eps", [0.1, 0.01, 0.001])
+def test_bound_holds_on_every_frame(walk, representation, metric, eps):
+    settings = CodecSettings(error_bound=eps, metric=metric, representation=representation)
+    coded = encode(walk, settings)
+    decoded = decode(coded.data, walk.skeleton)
+    measured = _max_error(walk, decoded, settings)
+    assert measured <= eps
+    # what the encoder reports is what a decoder gets
+    assert measured == pytest.approx(coded.max_error, rel=1e-6, abs=1e-12)
+
+
+def test_steps_loosen_with_the_bound(walk):
+    sizes = [encode(walk, CodecSettings(error_bound=e)).size for e in (0.001, 0.01, 0.1)]
+    assert sizes[0] > sizes[1] > sizes[2]
+
+
+@pytest.mark.parametrize("predictor", ["last", "linear", "damped", "auto"])
+def test_each_predictor_decodes_what_it_encoded(walk, predictor):
+    settings = CodecSettings(error_bound=0.01, predictor=predictor)
+    coded = encode(walk, settings)
+    assert _max_error(walk, decode(coded.data, walk.skeleton), settings) <= 0.01
+    if predictor != "auto":
+        assert set(coded.predictors) == {predictor}
+
+
+def test_auto_predictor_is_no_larger_than_any_single_one(walk):
+    sizes = {p: encode(walk, CodecSettings(predictor=p)).size for p in ("last", "linear", "damped", "auto")}
+    assert sizes["auto"] <= min(sizes["last"], sizes["linear"], sizes["damped"]) * 1.02
+
+
+def test_auto_representation_keeps_the_smaller(walk):
+    local = encode(walk, CodecSettings(representation="local")).size
+    two = encode(walk, CodecSettings(representation="two-angle")).size
+    assert encode(walk, CodecSettings(representation="auto")).size == min(local, two)
+
+
+def test_shell_bound_keeps_twist(walk):
+    """A shell-error bound limits every joint's world rotation error, twist included."""
+    eps, d = 0.01, 3.0
+    for representation in ("local", "two-angle"):
+        settings = CodecSettings(error_bound=eps, metric="shell", shell_distance=d, representation=representation)
+        decoded = decode(encode(walk, settings).data, walk.skeleton)
+        _, tr = walk.world()
+        _, gr = decoded.world()
+        # a rotation by alpha moves one of the three axis points by >= 2 sin(alpha/2) d sqrt(2/3);
+        # that point's error is at most eps plus the joint's own error (<= eps)
+        limit = 2.0 * np.arcsin(eps / (d * np.sqrt(2.0 / 3.0)))
+        assert quat_angle(tr, gr).max() <= limit
+
+
+def test_written_back_bvh_meets_the_bound(walk, tmp_path):
+    settings = CodecSettings(error_bound=0.01, representation="two-angle", metric="shell")
+    decoded = decode(encode(walk, settings).data, walk.skeleton)
+    path = tmp_path / "decoded.bvh"
+    write_bvh(decoded.to_clip(), path)
+    back = read_bvh(path)
+    assert back.skeleton.is_same(walk.skeleton)
+    assert back.frame_time_text == walk.frame_time_text
+    assert _max_error(walk, back, settings) <= 0.01 * (1 + 1e-6)
+
+
+def test_joints_with_several_children_place_all_of_them(walk):
+    """Hips and chest have several children: every child, not just the axis one, is in bound."""
+    settings = CodecSettings(error_bound=0.01, representation="two-angle")
+    decoded = decode(encode(walk, settings).data, walk.skeleton)
+    sk = walk.skeleton
+    branching = [j for j, kids in enumerate(sk.children) if len(kids) > 1]
+    assert branching
+    kids = [k for j in branching for k in sk.children[j]]
+    err = np.linalg.norm(walk.world_positions()[:, kids] - decoded.world_positions()[:, kids], axis=-1)
+    assert err.max() <= 0.01
+
+
+def test_same_input_same_bytes(walk):
+    s = CodecSettings(representation="auto")
+    assert encode(walk, s).data == encode(walk, s).data
+
+
+def test_frame_range_decode_matches_full_decode(walk):
+    coded = encode(walk, CodecSettings())
+    full = decode(coded.data, walk.skeleton)
+    part = decode(coded.data, walk.skeleton, frames=slice(100, 180))
+    assert part.num_frames == 80
+    np.testing.assert_array_equal(part.rotations, full.rotations[100:180])
+
+
+def test_constant_joints_are_exact():
+    sk = humanoid_skeleton()
+    clip = synthetic_humanoid(seed=1, frames=50, style="idle", skeleton=sk)
+    clip.motion[:, sk.channel_start[5] : sk.channel_start[6]] = 12.5  # freeze one joint
+    decoded = decode(encode(clip, CodecSettings()).data, sk)
+    np.testing.assert_allclose(decoded.rotations[:, 5], clip.local_rotations()[:, 5], atol=1e-12)
+
+
+def test_single_frame_clip_round_trips():
+    clip = synthetic_humanoid(seed=2, frames=1)
+    decoded = decode(encode(clip, CodecSettings()).data, clip.skeleton)
+    assert decoded.num_frames == 1
+    assert position_errors(clip.world_positions(), decoded.world_positions()).max <= 0.01
+
+
+def test_library_variants_round_trip():
+    """Rotation orders, fingers, 6-channel joints and scales all stay within the bound."""
+    for clip in synthetic_library(4, seed=5, seconds=(0.5, 1.0)):
+        settings = CodecSettings(error_bound=0.01, representation="auto")
+        decoded = decode(encode(clip, settings).data, clip.skeleton)
+        assert _max_error(clip, decoded, settings) <= 0.01, clip.source
+
+
+def test_damaged_bytes_raise(walk):
+    data = bytearray(encode(walk, CodecSettings()).data)
+    for pos in (0, 10, len(data) // 2, len(data) - 1):
+        bad = bytearray(data)
+        bad[pos] ^= 0x40
+        with pytest.raises(CorruptClipError):
+            decode(bytes(bad), walk.skeleton)
+    with pytest.raises(CorruptClipError):
+        decode(bytes(data[:-3]), walk.skeleton)
+    with pytest.raises(CorruptClipError):
+        decode(bytes(data) + b"\0", walk.skeleton)
+
+
+def test_format_constants_are_pinned():
+    assert MAGIC == b"MCAC"
+    assert FORMAT_VERSION == 1
+    assert REPRESENTATION_IDS == {"local": 0, "two-angle": 1}
+    assert PREDICTOR_IDS == {"last": 0, "linear": 1, "damped": 2, "ik": 3, "ik-velocity": 4}
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [dict(error_bound=0), dict(error_bound=-1), dict(error_bound=float("nan")), dict(metric="x"),
+     dict(representation="euler"), dict(predictor="ik", representation="local")],
+)
+def test_bad_settings_are_refused(bad):
+    with pytest.raises(SettingsError):
+        CodecSettings(**bad)
+
+
+@pytest.mark.realdata
+def test_bound_holds_on_every_dev_clip(dev_files):
+    """Every dev clip that loads, at a bound relative to its size, in shell and position mode."""
+    checked = 0
+    for k, path in enumerate(dev_files):
+        try:
+            clip = read_bvh(path)
+        except Exception:  # refused files are covered by the corpus test
+            continue
+        extent = np.ptp(clip.world_positions().reshape(-1, 3), axis=0).max()
+        eps = max(extent, 1e-3) * 1e-4
+        metric = "shell" if k % 2 else "position"
+        settings = CodecSettings(error_bound=eps, metric=metric, shell_distance=eps * 300)
+        decoded = decode(encode(clip, settings).data, clip.skeleton)
+        assert _max_error(clip, decoded, settings) <= eps, str(path)
+        checked += 1
+    assert checked >= 200
