@@ -9,11 +9,19 @@ constants (see ``codec.format.PREDICTOR_IDS``):
 - 2 ``damped``: ``q[n-1] + floor((q[n-1] - q[n-2]) / 2)``
 
 The first frame is sent as is; frame 1 is predicted by ``q[0]`` for every predictor.
+
+The numpy functions work on one clip's ``(F, S)`` array. The Warp kernels run one thread per
+stream over a flat batch: stream ``i`` has ``stream_length[i]`` values at
+``stream_start[i] + n * stream_stride[i]`` (stride 1 for streams laid end to end; ``S_c`` for
+a clip's frame-major ``(F, S)`` block, as ``kernels.quantize`` writes ``q``). Residuals use the
+same layout: position ``n = 0`` holds the first value ``q[0]`` itself and position ``n >= 1``
+the residual of frame ``n`` (row ``n - 1`` of :func:`residuals_numpy`).
 """
 
 from __future__ import annotations
 
 import numpy as np
+import warp as wp
 
 __all__ = [
     "LAST",
@@ -23,6 +31,11 @@ __all__ = [
     "integrate_numpy",
     "residual_cost",
     "choose_predictors_numpy",
+    "choose_predictors_kernel",
+    "integrate_kernel",
+    "StreamLayout",
+    "choose_predictors",
+    "integrate",
 ]
 
 LAST, LINEAR, DAMPED = 0, 1, 2
@@ -82,3 +95,193 @@ def choose_predictors_numpy(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     best = np.argmin(costs, axis=0).astype(np.uint8)
     r = np.choose(best[None, :], cands) if len(cands[0]) else cands[0]
     return best, r
+
+
+# ---- Warp kernels: one thread per stream ------------------------------------------------
+
+
+@wp.func
+def floor_half(x: wp.int64) -> wp.int64:
+    """``floor(x / 2)`` for signed integers (``np.floor_divide(x, 2)``)."""
+    h = x / wp.int64(2)  # truncates towards zero
+    if h * wp.int64(2) != x and x < wp.int64(0):
+        h = h - wp.int64(1)
+    return h
+
+
+@wp.func
+def bit_cost(r: wp.int64) -> wp.float64:
+    """One term of :func:`residual_cost`."""
+    return wp.log2(wp.float64(1.0) + wp.float64(2.0) * wp.float64(wp.abs(r)))
+
+
+@wp.func
+def predictor_residual(predictor: int, n: int, d: wp.int64, prev_d: wp.int64) -> wp.int64:
+    """Residual of frame ``n >= 1`` given the frame's delta ``d`` and the previous delta."""
+    if n == 1 or predictor == LAST:
+        return d
+    if predictor == LINEAR:
+        return d - prev_d
+    return d - floor_half(prev_d)
+
+
+@wp.kernel
+def choose_predictors_kernel(
+    q: wp.array(dtype=wp.int64),
+    stream_start: wp.array(dtype=wp.int32),
+    stream_length: wp.array(dtype=wp.int32),
+    stream_stride: wp.array(dtype=wp.int32),
+    forced: int,
+    # outputs
+    residuals: wp.array(dtype=wp.int64),
+    predictor: wp.array(dtype=wp.int32),
+    cost: wp.array2d(dtype=wp.float64),
+):
+    """Costs of the three predictors, the cheapest (lowest id on ties, as ``np.argmin``) or
+    ``forced`` (when >= 0), and its residuals; one thread per stream."""
+    i = wp.tid()
+    start = stream_start[i]
+    length = stream_length[i]
+    stride = stream_stride[i]
+    c0 = wp.float64(0.0)
+    c1 = wp.float64(0.0)
+    c2 = wp.float64(0.0)
+    prev_d = wp.int64(0)
+    for n in range(1, length):
+        d = q[start + n * stride] - q[start + (n - 1) * stride]
+        c0 += bit_cost(predictor_residual(LAST, n, d, prev_d))
+        c1 += bit_cost(predictor_residual(LINEAR, n, d, prev_d))
+        c2 += bit_cost(predictor_residual(DAMPED, n, d, prev_d))
+        prev_d = d
+    best = LAST
+    best_cost = c0
+    if c1 < best_cost:
+        best = LINEAR
+        best_cost = c1
+    if c2 < best_cost:
+        best = DAMPED
+    if forced >= 0:
+        best = forced
+    cost[i, 0] = c0
+    cost[i, 1] = c1
+    cost[i, 2] = c2
+    predictor[i] = best
+    if length > 0:
+        residuals[start] = q[start]
+    prev_d = wp.int64(0)
+    for n in range(1, length):
+        d = q[start + n * stride] - q[start + (n - 1) * stride]
+        residuals[start + n * stride] = predictor_residual(best, n, d, prev_d)
+        prev_d = d
+
+
+@wp.kernel
+def integrate_kernel(
+    residuals: wp.array(dtype=wp.int64),
+    predictor: wp.array(dtype=wp.int32),
+    stream_start: wp.array(dtype=wp.int32),
+    stream_length: wp.array(dtype=wp.int32),
+    stream_stride: wp.array(dtype=wp.int32),
+    # outputs
+    q: wp.array(dtype=wp.int64),
+):
+    """Inverse of :func:`choose_predictors_kernel` (the decoder's sequential recursion)."""
+    i = wp.tid()
+    start = stream_start[i]
+    length = stream_length[i]
+    stride = stream_stride[i]
+    pid = predictor[i]
+    if length == 0:
+        return
+    value = residuals[start]
+    q[start] = value
+    d = wp.int64(0)
+    for n in range(1, length):
+        r = residuals[start + n * stride]
+        if n == 1 or pid == LAST:
+            d = r
+        elif pid == LINEAR:
+            d = d + r
+        else:
+            d = floor_half(d) + r
+        value = value + d
+        q[start + n * stride] = value
+
+
+class StreamLayout:
+    """Per-stream ``start``, ``length`` and ``stride`` (int32 ``(N,)`` Warp arrays on one device)."""
+
+    def __init__(self, start, length, stride, device: wp.DeviceLike = None) -> None:
+        arrays = [np.asarray(a, dtype=np.int64).reshape(-1) for a in (start, length, stride)]
+        if not arrays[0].shape == arrays[1].shape == arrays[2].shape:
+            raise ValueError(f"start, length, stride shapes disagree: {[a.shape for a in arrays]}")
+        if np.any(arrays[1] < 0) or np.any(arrays[2] < 1) or np.any(arrays[0] < 0):
+            raise ValueError("stream starts and lengths must be >= 0 and strides >= 1")
+        last = arrays[0] + np.maximum(arrays[1] - 1, 0) * arrays[2]
+        if last.size and last.max() > np.iinfo(np.int32).max:
+            raise ValueError("stream layout exceeds int32 indexing; split the batch")
+        self.start, self.length, self.stride = (wp.array(a, dtype=wp.int32, device=device) for a in arrays)
+        self.extent = int((last + 1)[arrays[1] > 0].max(initial=0))
+
+    @property
+    def num_streams(self) -> int:
+        return self.start.shape[0]
+
+    @property
+    def device(self) -> wp.Device:
+        return self.start.device
+
+
+def _check(name: str, arr: wp.array, dtype, device, min_len: int) -> None:
+    if arr.dtype != dtype or arr.device != device or arr.ndim != 1 or arr.shape[0] < min_len:
+        raise ValueError(
+            f"{name}: expected a 1-d {dtype.__name__} array of at least {min_len} on {device}; "
+            f"got shape {arr.shape}, dtype {arr.dtype.__name__}, device {arr.device}"
+        )
+
+
+def choose_predictors(
+    q: wp.array, layout: StreamLayout, predictor: int | None = None, residuals: wp.array | None = None
+) -> tuple[wp.array, wp.array, wp.array]:
+    """Per stream the cheapest predictor (or ``predictor`` for all), on ``q``'s device.
+
+    Returns ``residuals`` (int64, ``q``'s shape and layout; entry ``n = 0`` of a stream is its
+    first value), ``predictor`` ids (int32 ``(N,)``) and ``cost`` (float64 ``(N, 3)``, bits as
+    :func:`residual_cost`).
+    """
+    dev = q.device
+    _check("q", q, wp.int64, layout.device, layout.extent)
+    if residuals is None:
+        residuals = wp.zeros(q.shape[0], dtype=wp.int64, device=dev)
+    _check("residuals", residuals, wp.int64, dev, q.shape[0])
+    forced = -1 if predictor is None else int(predictor)
+    if forced not in (-1,) + TEMPORAL_PREDICTORS:
+        raise ValueError(f"unknown temporal predictor {predictor}")
+    ids = wp.empty(layout.num_streams, dtype=wp.int32, device=dev)
+    cost = wp.empty((layout.num_streams, 3), dtype=wp.float64, device=dev)
+    wp.launch(
+        choose_predictors_kernel,
+        dim=layout.num_streams,
+        inputs=[q, layout.start, layout.length, layout.stride, forced],
+        outputs=[residuals, ids, cost],
+        device=dev,
+    )
+    return residuals, ids, cost
+
+
+def integrate(residuals: wp.array, predictor: wp.array, layout: StreamLayout, q: wp.array | None = None) -> wp.array:
+    """Inverse of :func:`choose_predictors`: int64 streams in ``residuals``' layout."""
+    dev = residuals.device
+    _check("residuals", residuals, wp.int64, layout.device, layout.extent)
+    _check("predictor", predictor, wp.int32, dev, layout.num_streams)
+    if q is None:
+        q = wp.zeros(residuals.shape[0], dtype=wp.int64, device=dev)
+    _check("q", q, wp.int64, dev, residuals.shape[0])
+    wp.launch(
+        integrate_kernel,
+        dim=layout.num_streams,
+        inputs=[residuals, predictor, layout.start, layout.length, layout.stride],
+        outputs=[q],
+        device=dev,
+    )
+    return q
