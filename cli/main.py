@@ -92,21 +92,21 @@ def _cell(value: Any) -> str:
     return str(value)
 
 
-def _print_table(rows: Sequence[dict[str, Any]], columns: Sequence[str], out: TextIO = sys.stdout) -> None:
-    """Aligned text columns; numbers right-aligned."""
+def _print_table(rows: Sequence[dict[str, Any]], columns: Sequence[str]) -> None:
+    """Aligned text columns on stdout; numbers right-aligned."""
     cells = [[_cell(r[c]) for c in columns] for r in rows]
     widths = [max([len(c)] + [len(row[i]) for row in cells]) for i, c in enumerate(columns)]
     numeric = [bool(rows) and all(isinstance(r[c], (int, float)) for r in rows) for c in columns]
     for line in [list(columns)] + cells:
-        out.write("  ".join(v.rjust(w) if num else v.ljust(w) for v, w, num in zip(line, widths, numeric)).rstrip() + "\n")
+        sys.stdout.write("  ".join(v.rjust(w) if num else v.ljust(w) for v, w, num in zip(line, widths, numeric)).rstrip() + "\n")
 
 
 class _ProgressBar:
     """A ``\\r`` bar on a terminal; otherwise a plain line every few seconds (logs stay readable)."""
 
-    def __init__(self, stream: TextIO = sys.stderr, *, every_s: float = 5.0) -> None:
-        self.stream = stream
-        self.tty = stream.isatty()
+    def __init__(self, *, every_s: float = 5.0) -> None:
+        self.stream: TextIO = sys.stderr
+        self.tty = self.stream.isatty()
         self.every_s = every_s
         self.start = self.last = time.monotonic()
 
