@@ -18,10 +18,12 @@ from mocap_archive.codec.format import (
     decode_step,
     unpack_container,
 )
-from mocap_archive.codec.layout import Layout, RotMode, TransMode
+from mocap_archive.codec.chains import Chain, chain_table, motion_chains
+from mocap_archive.codec.layout import Layout, RotMode, StreamKind, TransMode
 from mocap_archive.codec.reconstruct import reconstruct
 from mocap_archive.errors import CorruptClipError
 from mocap_archive.kernels.fk import fk_numpy
+from mocap_archive.kernels.ik import ik_integrate_numpy
 from mocap_archive.kernels.predict import integrate_numpy
 from mocap_archive.skeleton import Skeleton
 
@@ -92,16 +94,62 @@ class Decoder:
         if len(direction):
             p = r.array(len(direction) * 3, "<f4").astype(np.float64).reshape(-1, 3)
             poles[direction] = p / np.linalg.norm(p, axis=1, keepdims=True)
+        ik_chains, modes = _ik_chains(layout, pred_ids)
+        if len(modes):
+            s_ee = float(r.array(1, "<f8")[0])
+            ee_first = r.ints(3 * len(modes)).reshape(-1, 3)
         r.done()
         n = max(c.frames - 1, 0)
-        streams = coder.decode(c.payload, [n] * layout.num_streams)
+        streams = coder.decode(c.payload, [n] * (layout.num_streams + 3 * len(modes)))
         resid = np.stack(streams, axis=1) if streams else np.zeros((n, 0), np.int64)
-        q = integrate_numpy(first, resid, pred_ids) if c.frames else np.zeros((0, layout.num_streams), np.int64)
+        if c.frames == 0:
+            q = np.zeros((0, layout.num_streams), np.int64)
+        elif len(modes):
+            q = _integrate_ik(layout, ik_chains, modes, pred_ids, first, resid, s_ee, ee_first, steps, poles)
+        else:
+            q = integrate_numpy(first, resid, pred_ids)
         if frames is not None:
             q = q[frames]
         values = q * steps[layout.stream_groups()][None, :]
         lrot, ltrans = reconstruct(layout, values, fixed, poles)
         return DecodedClip(skeleton, lrot, ltrans, frame_time, frame_time_text)
+
+
+def _ik_chains(layout: Layout, pred_ids: np.ndarray) -> tuple[list[Chain], np.ndarray]:
+    """The chains whose THETA/PHI streams are IK-predicted, and their modes (one id each)."""
+    ik_ids = (PREDICTOR_IDS["ik"], PREDICTOR_IDS["ik-velocity"])
+    flagged = np.isin(pred_ids, ik_ids)
+    if not flagged.any():
+        return [], np.zeros(0, np.int64)
+    used, modes = [], []
+    covered = np.zeros(len(pred_ids), bool)
+    for chain in motion_chains(layout):
+        cols = [layout.columns[(j, int(kind), 0)] for j in chain.joints for kind in (StreamKind.THETA, StreamKind.PHI)]
+        ids = np.unique(pred_ids[cols])
+        if ids[0] in ik_ids:
+            if len(ids) != 1:
+                raise CorruptClipError("a motion chain mixes IK and other predictors")
+            used.append(chain)
+            modes.append(int(ids[0]))
+            covered[cols] = True
+    if np.any(flagged & ~covered):
+        raise CorruptClipError("IK predictor on a stream outside the chains it predicts")
+    return used, np.array(modes, np.int64)
+
+
+def _integrate_ik(layout, chains, modes, pred_ids, first, resid, s_ee, ee_first, steps, poles) -> np.ndarray:
+    """Integer streams (F, S) when some chains are IK-predicted: the end-effector streams
+    (linear predictor, after the regular ones in the payload) give the targets; the other
+    streams integrate as usual; the chains' angles follow frame by frame."""
+    streams = layout.num_streams
+    if not s_ee > 0:
+        raise CorruptClipError(f"bad end-effector step {s_ee!r}")
+    ee_res = resid[:, streams:]
+    ee = integrate_numpy(ee_first.ravel(), ee_res, np.full(ee_res.shape[1], PREDICTOR_IDS["linear"], np.uint8))
+    temporal = np.where(np.isin(pred_ids, (PREDICTOR_IDS["ik"], PREDICTOR_IDS["ik-velocity"])), 0, pred_ids)
+    q = integrate_numpy(first, resid[:, :streams], temporal)
+    table = chain_table(layout, chains, poles, steps)
+    return ik_integrate_numpy(q, resid[:, :streams], table, ee.reshape(len(q), -1, 3), s_ee, modes)
 
 
 def decode(data: bytes, skeleton: Skeleton, frames: slice | None = None) -> DecodedClip:

@@ -35,7 +35,9 @@ from mocap_archive.codec.twoangle import (
 )
 from mocap_archive.errors import MocapArchiveError
 from mocap_archive.kernels.fk import fk_numpy
-from mocap_archive.kernels.predict import choose_predictors_numpy, residuals_numpy
+from mocap_archive.codec.chains import chain_table, decoded_poles, motion_chains
+from mocap_archive.kernels.ik import IK, IK_VELOCITY, ik_residuals_numpy
+from mocap_archive.kernels.predict import choose_predictors_numpy, residual_cost, residuals_numpy
 from mocap_archive.metrics import acl_raw_bytes, position_errors, shell_vertices
 from mocap_archive.rotations import quat_rotate
 
@@ -124,8 +126,8 @@ class Encoder:
         lrot, ltrans = reconstruct(a.layout, values, a.fixed, a.poles)
         gpos, _ = fk_numpy(clip.skeleton.parents, lrot, ltrans)
         pos_err = position_errors(a.true_pos, gpos)
-        pred_ids, residuals = self._predict(q)
-        return self._pack(a, steps, pred_ids, q, residuals, gain, err, pos_err)
+        pred_ids, residuals, chain_header = self._predict(a, steps, q)
+        return self._pack(a, steps, pred_ids, q, residuals, gain, err, pos_err, chain_header)
 
     # ---- analysis ---------------------------------------------------------------------
 
@@ -250,14 +252,56 @@ class Encoder:
 
     # ---- prediction and packing --------------------------------------------------------
 
-    def _predict(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _predict(self, a: _Analysis, steps: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, bytes]:
+        """Predictor ids (S,), residuals (F-1, S + 3 K) and the header bytes of the K chains
+        predicted by IK (empty when none: a clip without IK is coded as before).
+
+        "ik" / "ik-velocity" put every chain's THETA/PHI streams on that predictor; "auto" on
+        the two-angle form keeps, per chain, the cheapest of the temporal choice, ik and
+        ik-velocity by :func:`residual_cost`, counting the end-effector streams of the IK options.
+        The end-effector streams (linear predictor) follow the regular streams in the payload.
+        """
         name = self.settings.predictor
         if name == "auto" or name.startswith("ik"):
-            return choose_predictors_numpy(q)
-        pid = PREDICTOR_IDS[name]
-        return np.full(q.shape[1], pid, np.uint8), residuals_numpy(q, pid)
+            pred_ids, residuals = choose_predictors_numpy(q)
+        else:
+            pid = PREDICTOR_IDS[name]
+            return np.full(q.shape[1], pid, np.uint8), residuals_numpy(q, pid), b""
+        chains = motion_chains(a.layout) if len(q) >= 2 else []
+        if not chains:
+            return pred_ids, residuals, b""
+        table = chain_table(a.layout, chains, decoded_poles(a.poles), steps)
+        s_ee = self.settings.ik_ee_step * self.settings.error_bound
+        base = [c.base for c in chains]
+        tip = [c.end_effector for c in chains]
+        ee = np.rint((a.true_pos[:, tip] - a.true_pos[:, base]) / s_ee).astype(np.int64)
+        ee_res = residuals_numpy(ee.reshape(len(q), -1), PREDICTOR_IDS["linear"]).reshape(len(q) - 1, -1, 3)
+        options = [IK, IK_VELOCITY] if name == "auto" else [PREDICTOR_IDS[name]]
+        cols = [table.columns(c) for c in range(len(chains))]
+        best = np.zeros(len(chains), np.int64)  # 0: keep the temporal choice
+        cost = np.array([residual_cost(residuals[:, cc]).sum() for cc in cols]) if name == "auto" else np.full(len(chains), np.inf)
+        ee_cost = residual_cost(ee_res.reshape(len(q) - 1, -1)).reshape(-1, 3).sum(axis=1)
+        ik_res = {}
+        for mode in options:
+            ik_res[mode] = ik_residuals_numpy(q, table, ee, s_ee, np.full(len(chains), mode))
+            for c, cc in enumerate(cols):
+                total = residual_cost(ik_res[mode][:, cc]).sum() + ee_cost[c]
+                if total < cost[c]:
+                    cost[c], best[c] = total, mode
+        used = np.flatnonzero(best)
+        if len(used) == 0:
+            return pred_ids, residuals, b""
+        residuals = residuals.copy()
+        for c in used:
+            residuals[:, cols[c]] = ik_res[int(best[c])][:, cols[c]]
+            pred_ids[cols[c]] = best[c]
+        residuals = np.concatenate([residuals, ee_res[:, used].reshape(len(q) - 1, -1)], axis=1)
+        w = ByteWriter()
+        w.array([s_ee], "<f8")
+        w.ints(ee[0, used].ravel())
+        return pred_ids, residuals, w.getvalue()
 
-    def _pack(self, a, steps, pred_ids, q, residuals, gain, err, pos_err) -> EncodedClip:
+    def _pack(self, a, steps, pred_ids, q, residuals, gain, err, pos_err, chain_header=b"") -> EncodedClip:
         layout = a.layout
         sk = a.clip.skeleton
         w = ByteWriter()
@@ -269,7 +313,7 @@ class Encoder:
         w.ints(q[0] if len(q) else np.zeros(layout.num_streams, np.int64))
         direction = np.flatnonzero(layout.rot_mode == RotMode.DIRECTION)
         w.array(a.poles[direction], "<f4")
-        header = w.getvalue()
+        header = w.getvalue() + chain_header  # IK chains: s_ee, first end-effector integers
         payload = self.coder.encode([residuals[:, i] for i in range(residuals.shape[1])])
         data = pack_container(
             Container(CODER_IDS[self.coder.name], REPRESENTATION_IDS[self.settings.representation], a.clip.num_frames, header, payload)

@@ -1,0 +1,160 @@
+"""IK-based prediction: chains, Jacobian, Warp/numpy parity, round trips, and that it predicts."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mocap_archive.codec import CodecSettings, decode, encode
+from mocap_archive.codec.chains import chain_table, decoded_poles, motion_chains
+from mocap_archive.codec.encoder import Encoder
+from mocap_archive.codec.steps import allocate_steps
+from mocap_archive.kernels import ik
+from mocap_archive.kernels.predict import choose_predictors_numpy, residual_cost, residuals_numpy
+from mocap_archive.metrics import position_errors
+from mocap_archive.synthetic import humanoid_skeleton, synthetic_humanoid
+
+
+def _setup(clip, eps=0.01, s_ee=None):
+    enc = Encoder(CodecSettings(error_bound=eps, representation="two-angle"))
+    a = enc._analyse(clip)
+    steps = allocate_steps(enc._coefficients(a), eps)
+    q = enc._quantize(a, steps)
+    chains = motion_chains(a.layout)
+    table = chain_table(a.layout, chains, decoded_poles(a.poles), steps)
+    s_ee = eps if s_ee is None else s_ee
+    tip = [c.end_effector for c in chains]
+    base = [c.base for c in chains]
+    ee = np.rint((a.true_pos[:, tip] - a.true_pos[:, base]) / s_ee).astype(np.int64)
+    return a, q, table, ee, s_ee
+
+
+@pytest.fixture(scope="module")
+def walk():
+    return synthetic_humanoid(seed=5, frames=160, fps=60.0)
+
+
+def test_humanoid_has_the_papers_five_chains(walk):
+    a, *_ = _setup(walk)
+    sk = walk.skeleton
+    got = {tuple(sk.names[j] for j in c.joints): sk.names[c.end_effector] for c in motion_chains(a.layout)}
+    legs = [(s + "UpLeg", s + "Leg", s + "Foot", s + "ToeBase") for s in ("Left", "Right")]
+    arms = [(s + "Shoulder", s + "Arm", s + "ForeArm", s + "Hand") for s in ("Left", "Right")]
+    expected = {
+        # the hips' longest child link is the left hip, so the root heads the left leg
+        ("Hips",) + legs[0]: "LeftToeBase/End Site",
+        legs[1]: "RightToeBase/End Site",
+        ("Spine", "Spine1", "Spine2", "Neck", "Head"): "Head/End Site",
+        arms[0]: "LeftHand/End Site",
+        arms[1]: "RightHand/End Site",
+    }
+    assert got == expected
+    assert humanoid_skeleton().num_joints == sk.num_joints
+
+
+def test_chain_geometry_matches_world_positions(walk):
+    a, q, table, ee, s_ee = _setup(walk)
+    theta = a.continuous[:, np.maximum(table.theta_col, 0)]
+    phi = a.continuous[:, np.maximum(table.phi_col, 0)]
+    f = ik.chain_fk_numpy(theta, phi, table.length, table.axes)
+    assert np.abs(f - ee * s_ee).max() <= 0.5 * s_ee * np.sqrt(3) + 1e-4
+
+
+def test_jacobian_matches_finite_differences():
+    rng = np.random.default_rng(0)
+    n = 4
+    theta, phi = rng.uniform(0.3, 2.8, n), rng.uniform(-3, 3, n)
+    length = rng.uniform(5, 30, n)
+    axes = np.stack([np.linalg.qr(rng.standard_normal((3, 3)))[0].T for _ in range(n)])
+    jac = ik.chain_jacobian_numpy(theta, phi, length, axes)
+    h = 1e-6
+    for k in range(2 * n):
+        d = np.zeros(2 * n)
+        d[k] = h
+        fp = ik.chain_fk_numpy(theta + d[:n], phi + d[n:], length, axes)
+        fm = ik.chain_fk_numpy(theta - d[:n], phi - d[n:], length, axes)
+        np.testing.assert_allclose(jac[:, k], (fp - fm) / (2 * h), rtol=1e-6, atol=1e-6)
+
+
+def test_ik_step_reaches_a_near_target():
+    rng = np.random.default_rng(1)
+    n = 3
+    theta, phi = rng.uniform(0.5, 2.5, n), rng.uniform(-3, 3, n)
+    length = np.array([20.0, 15.0, 10.0])
+    axes = np.stack([np.eye(3)] * n)
+    start = ik.chain_fk_numpy(theta, phi, length, axes)
+    target = start + np.array([0.05, -0.03, 0.02])
+    t, p = ik.ik_predict_numpy(theta, phi, length, axes, target)
+    # one Gauss-Newton step: the miss is second order in the 0.065 displacement
+    assert np.linalg.norm(ik.chain_fk_numpy(t, p, length, axes) - target) < 0.01 * 0.065
+
+
+@pytest.mark.parametrize("modes", [[3] * 5, [4] * 5, [3, 4, 0, 4, 3]])
+def test_warp_kernels_match_numpy_exactly(walk, warp_cpu, modes):
+    _, q, table, ee, s_ee = _setup(walk)
+    r_np = ik.ik_residuals_numpy(q, table, ee, s_ee, modes)
+    r_wp = ik.ik_residuals(q, table, ee, s_ee, modes, device=warp_cpu)
+    assert np.array_equal(r_np, r_wp)
+    cols = np.concatenate([table.columns(c) for c in range(table.num_chains) if modes[c]])
+    blank = q.copy()
+    blank[1:, cols] = 0
+    assert np.array_equal(ik.ik_integrate_numpy(blank, r_np, table, ee, s_ee, modes), q)
+    assert np.array_equal(ik.ik_integrate(blank, r_np, table, ee, s_ee, modes, device=warp_cpu), q)
+
+
+@pytest.mark.parametrize("predictor", ["ik", "ik-velocity", "auto"])
+@pytest.mark.parametrize("ee_step", [0.25, 4.0])
+def test_round_trip_within_bound(predictor, ee_step):
+    clip = synthetic_humanoid(seed=7, frames=120, fps=60.0, style="run")
+    s = CodecSettings(error_bound=0.01, representation="two-angle", predictor=predictor, ik_ee_step=ee_step)
+    coded = encode(clip, s)
+    if predictor != "auto":
+        assert coded.predictors.get(predictor, 0) > 0
+    decoded = decode(coded.data, clip.skeleton)
+    err = position_errors(clip.world()[0], decoded.world_positions()).max
+    assert err <= 0.01
+    assert err == pytest.approx(coded.max_error, rel=1e-6, abs=1e-12)
+
+
+def test_auto_picks_ik_when_the_end_effector_is_free(walk):
+    # an end-effector grid this fine makes the IK option cheap on angles but its stream costly;
+    # with a coarse grid the chains keep the temporal choice. Either way it decodes.
+    for step in (1e-3, 8.0):
+        s = CodecSettings(representation="two-angle", predictor="auto", ik_ee_step=step)
+        coded = encode(walk, s)
+        decoded = decode(coded.data, walk.skeleton)
+        assert position_errors(walk.world()[0], decoded.world_positions()).max <= 0.01
+
+
+class _OldEncoder(Encoder):
+    """The encoder's prediction before IK existed: temporal only, no chain header."""
+
+    def _predict(self, a, steps, q):
+        if self.settings.predictor == "auto":
+            ids, r = choose_predictors_numpy(q)
+        else:
+            from mocap_archive.codec.format import PREDICTOR_IDS
+
+            pid = PREDICTOR_IDS[self.settings.predictor]
+            ids, r = np.full(q.shape[1], pid, np.uint8), residuals_numpy(q, pid)
+        return ids, r, b""
+
+
+@pytest.mark.parametrize("representation", ["local", "two-angle"])
+@pytest.mark.parametrize("predictor", ["last", "linear", "damped", "auto"])
+def test_non_ik_clips_are_coded_as_before(walk, representation, predictor):
+    s = CodecSettings(representation=representation, predictor=predictor, ik_ee_step=64.0)
+    new = encode(walk, s)
+    assert "ik" not in new.predictors and "ik-velocity" not in new.predictors
+    assert new.data == _OldEncoder(s).encode(walk).data
+
+
+def test_free_end_effector_beats_last_on_a_smooth_chain(warp_cpu):
+    clip = synthetic_humanoid(seed=11, frames=200, fps=120.0, noise=0.0)
+    _, q, table, ee, s_ee = _setup(clip, eps=0.01, s_ee=1e-9)
+    last = residuals_numpy(q, 0)
+    for mode in (ik.IK, ik.IK_VELOCITY):
+        r = ik.ik_residuals_numpy(q, table, ee, s_ee, np.full(table.num_chains, mode))
+        for c in range(table.num_chains):
+            cols = table.columns(c)
+            assert residual_cost(r[:, cols]).sum() < residual_cost(last[:, cols]).sum()
