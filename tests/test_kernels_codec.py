@@ -1,0 +1,307 @@
+"""Codec kernels on the Warp CPU device against the numpy encoder path, and the batched encoder.
+
+- ``kernels.quantize``: q and per-frame errors of one trial vs ``Encoder._error`` (+ FK);
+- ``kernels.predict``: predictor choice, residuals and integration vs the numpy functions;
+- ``codec.batch.encode_batch_device``: bytes decode with the numpy decoder within the bound.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mocap_archive.clip import Clip
+from mocap_archive.codec import CodecSettings, Encoder, decode
+from mocap_archive.codec.batch import encode_batch_device, quantize_clip
+from mocap_archive.codec.format import decode_step, encode_step
+from mocap_archive.codec.layout import RotMode, TransMode
+from mocap_archive.codec.steps import allocate_steps
+from mocap_archive.errors import MocapArchiveError
+from mocap_archive.kernels.fk import fk_numpy
+from mocap_archive.kernels.predict import (
+    StreamLayout,
+    choose_predictors,
+    choose_predictors_numpy,
+    integrate,
+    integrate_numpy,
+    residuals_numpy,
+)
+from mocap_archive.kernels.quantize import QuantizeBatch, quantize
+from mocap_archive.metrics import shell_vertices
+from mocap_archive.skeleton import POSITION_CHANNELS, Skeleton
+from mocap_archive.synthetic import humanoid_skeleton, synthetic_humanoid
+
+ERR_TOL = 1e-9
+
+SETTINGS = [
+    ("local", "position"),
+    ("local", "shell"),
+    ("two-angle", "position"),
+    ("two-angle", "shell"),
+]
+
+
+def multi_root_skeleton() -> Skeleton:
+    """The 6-channel-spine humanoid plus a second root (a 6-channel prop with one link)."""
+    base = humanoid_skeleton(rotation_order="ZYX", six_channel=("Spine", "LeftShoulder"))
+    rot = ("Zrotation", "Yrotation", "Xrotation")
+    j = base.num_joints
+    return Skeleton(
+        names=base.names + ("Prop", "Prop/End Site"),
+        parents=np.concatenate([base.parents, [-1, j]]),
+        offsets=np.concatenate([base.offsets, [[30.0, 90.0, 5.0], [0.0, 0.0, 20.0]]]),
+        channels=base.channels + (POSITION_CHANNELS + rot, ()),
+        end_site=np.concatenate([base.end_site, [False, True]]),
+    )
+
+
+def with_fixed_joint(clip: Clip, joint: str) -> Clip:
+    """``clip`` with ``joint``'s rotation held at its first frame's value (a FIXED joint)."""
+    sk = clip.skeleton
+    j = sk.index(joint)
+    start = int(sk.channel_start[j])
+    cols = [start + k for k, c in enumerate(sk.channels[j]) if c.endswith("rotation")]
+    motion = clip.motion.copy()
+    motion[:, cols] = motion[0, cols] + np.array([10.0, -20.0, 5.0])
+    return Clip(sk, motion, clip.frame_time, source=f"{clip.source}+fixed")
+
+
+@pytest.fixture(scope="module")
+def clips() -> list[Clip]:
+    fingers = humanoid_skeleton(fingers=True, rotation_order="XYZ", scale=0.9)
+    out = [
+        synthetic_humanoid(seed=1, frames=40, fps=60.0, style="walk"),
+        synthetic_humanoid(seed=2, frames=25, fps=30.0, style="run", skeleton=fingers),
+        synthetic_humanoid(seed=3, frames=33, fps=120.0, style="idle", skeleton=multi_root_skeleton()),
+        synthetic_humanoid(seed=4, frames=1, fps=60.0, style="walk"),  # a single frame
+    ]
+    out.append(with_fixed_joint(synthetic_humanoid(seed=5, frames=30, style="run"), "LeftForeArm"))
+    return out
+
+
+def test_fixture_covers_the_modes(clips):
+    layouts = [
+        Encoder(CodecSettings(representation=rep))._choose_layout(c)
+        for rep in ("local", "two-angle")
+        for c in clips
+    ]
+    rot = np.concatenate([lay.rot_mode for lay in layouts])
+    trans = np.concatenate([lay.trans_mode for lay in layouts])
+    assert set(rot.tolist()) == {RotMode.NONE, RotMode.FIXED, RotMode.LOCAL, RotMode.DIRECTION}
+    assert set(trans.tolist()) == {TransMode.NONE, TransMode.FIXED, TransMode.CODED}
+    assert len(clips[2].skeleton.roots) == 2
+
+
+# ---- kernels.quantize ---------------------------------------------------------------------
+
+
+def numpy_trial(enc: Encoder, a, steps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The numpy reference: q and per-frame max error of the bounded points."""
+    q, _ = enc._error(a, steps)
+    lrot, ltrans = enc._last_lrot
+    gpos, grot = fk_numpy(a.clip.skeleton.parents, lrot, ltrans)
+    pts = shell_vertices(gpos, grot, enc.settings.shell_distance) if enc.settings.metric == "shell" else gpos
+    d = np.linalg.norm((pts - a.truth).reshape(len(q), -1, 3), axis=-1)
+    return q, d.max(axis=1)
+
+
+@pytest.mark.parametrize("representation,metric", SETTINGS)
+def test_quantize_kernel_matches_numpy(warp_cpu, clips, representation, metric):
+    import warp as wp
+
+    enc = Encoder(CodecSettings(representation=representation, metric=metric))
+    analyses = [enc._analyse(c) for c in clips]
+    gains = [1.0, 2.5, 7.0, 3.3, 12.0]
+    steps = [
+        decode_step(encode_step(allocate_steps(enc._coefficients(a), enc.settings.error_bound) * g))
+        for a, g in zip(analyses, gains)
+    ]
+    host = QuantizeBatch.from_clips([quantize_clip(a) for a in analyses])
+    batch = host.to_device(warp_cpu)
+    stream_steps = np.concatenate([s[a.layout.stream_groups()] for s, a in zip(steps, analyses)])
+    shell = enc.settings.shell_distance if metric == "shell" else 0.0
+    out = quantize(batch, wp.array(stream_steps, dtype=wp.float64, device=warp_cpu), shell_distance=shell)
+    q_dev = host.split_values(out.q.numpy())
+    frame_err = out.frame_err.numpy()
+    clip_err = out.clip_err.numpy()
+    for c, (a, s) in enumerate(zip(analyses, steps)):
+        q_ref, err_ref = numpy_trial(enc, a, s)
+        np.testing.assert_array_equal(q_dev[c], q_ref)
+        f0, f1 = host.frame_start[c], host.frame_start[c + 1]
+        np.testing.assert_allclose(frame_err[f0:f1], err_ref, rtol=0, atol=ERR_TOL)
+        assert abs(clip_err[c] - err_ref.max()) <= ERR_TOL
+
+
+def test_quantize_skips_inactive_clips(warp_cpu, clips):
+    import warp as wp
+
+    enc = Encoder(CodecSettings(representation="two-angle"))
+    analyses = [enc._analyse(c) for c in clips[:2]]
+    host = QuantizeBatch.from_clips([quantize_clip(a) for a in analyses])
+    batch = host.to_device(warp_cpu)
+    steps = wp.array(np.full(host.num_streams, 0.01), dtype=wp.float64, device=warp_cpu)
+    active = wp.array(np.array([0, 1], np.int32), dtype=wp.int32, device=warp_cpu)
+    out = quantize(batch, steps, active)
+    assert out.clip_err.numpy()[0] == 0.0 and out.clip_err.numpy()[1] > 0.0
+    assert not np.any(host.split_values(out.q.numpy())[0])
+    with pytest.raises(ValueError, match="step"):
+        quantize(batch, wp.zeros(host.num_streams + 1, dtype=wp.float64, device=warp_cpu))
+
+
+# ---- kernels.predict ----------------------------------------------------------------------
+
+
+def random_streams(seed: int) -> list[np.ndarray]:
+    """Seeded int64 (F, S) blocks: random walks, constants, ramps, short and empty clips."""
+    rng = np.random.default_rng(seed)
+    blocks = []
+    for c in range(24):
+        frames = [0, 1, 2][c] if c < 3 else int(rng.integers(3, 60))
+        streams = int(rng.integers(1, 7))
+        kind = c % 4
+        if kind == 0:
+            q = np.cumsum(rng.integers(-9, 10, size=(frames, streams)), axis=0)
+        elif kind == 1:
+            q = np.cumsum(np.cumsum(rng.integers(-2, 3, size=(frames, streams)), axis=0), axis=0)
+        elif kind == 2:
+            q = np.broadcast_to(rng.integers(-1000, 1000, size=streams), (frames, streams)).copy()
+        else:
+            q = (np.arange(frames)[:, None] * rng.integers(-5, 6, size=streams)) + rng.integers(-(2**40), 2**40)
+        blocks.append(q.astype(np.int64))
+    return blocks
+
+
+def frame_major_layout(blocks: list[np.ndarray], device) -> tuple[np.ndarray, StreamLayout]:
+    flat = np.concatenate([b.ravel() for b in blocks])
+    starts, lengths, strides, base = [], [], [], 0
+    for b in blocks:
+        f, s = b.shape
+        starts += [base + k for k in range(s)]
+        lengths += [f] * s
+        strides += [s] * s
+        base += f * s
+    return flat, StreamLayout(starts, lengths, strides, device=device)
+
+
+@pytest.mark.parametrize("forced", [None, 0, 1, 2])
+def test_predictor_kernels_match_numpy(warp_cpu, forced):
+    import warp as wp
+
+    blocks = random_streams(seed=5)
+    flat, layout = frame_major_layout(blocks, warp_cpu)
+    r, ids, cost = choose_predictors(wp.array(flat, dtype=wp.int64, device=warp_cpu), layout, forced)
+    r, ids, cost = r.numpy(), ids.numpy(), cost.numpy()
+    k = off = 0
+    for q in blocks:
+        f, s = q.shape
+        if forced is None:
+            ref_ids, ref_r = choose_predictors_numpy(q)
+        else:
+            ref_ids, ref_r = np.full(s, forced, np.uint8), residuals_numpy(q, forced)
+        got = r[off : off + f * s].reshape(f, s)
+        np.testing.assert_array_equal(ids[k : k + s], ref_ids)
+        np.testing.assert_array_equal(got[1:], ref_r)
+        np.testing.assert_array_equal(got[:1], q[:1])
+        back = integrate_numpy(q[0], ref_r, ref_ids) if f else q
+        np.testing.assert_array_equal(back, q)
+        k += s
+        off += f * s
+    q_back = integrate(
+        wp.array(r, dtype=wp.int64, device=warp_cpu), wp.array(ids, dtype=wp.int32, device=warp_cpu), layout
+    )
+    np.testing.assert_array_equal(q_back.numpy(), flat)
+
+
+def test_predictor_costs_match_numpy(warp_cpu):
+    import warp as wp
+    from mocap_archive.kernels.predict import residual_cost
+
+    blocks = random_streams(seed=9)
+    flat, layout = frame_major_layout(blocks, warp_cpu)
+    _, _, cost = choose_predictors(wp.array(flat, dtype=wp.int64, device=warp_cpu), layout)
+    ref = np.concatenate(
+        [np.stack([residual_cost(residuals_numpy(q, p)) for p in range(3)], axis=1) for q in blocks]
+    )
+    np.testing.assert_allclose(cost.numpy(), ref, rtol=1e-12, atol=1e-12)
+
+
+def test_stride_one_layout(warp_cpu):
+    import warp as wp
+
+    rng = np.random.default_rng(2)
+    lengths = [5, 0, 17, 1, 30]
+    flat = np.cumsum(rng.integers(-4, 5, size=sum(lengths))).astype(np.int64)
+    starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+    layout = StreamLayout(starts, lengths, np.ones(len(lengths)), device=warp_cpu)
+    r, ids, _ = choose_predictors(wp.array(flat, dtype=wp.int64, device=warp_cpu), layout)
+    for s, n, pid in zip(starts, lengths, ids.numpy()):
+        q = flat[s : s + n, None]
+        ref_ids, ref_r = choose_predictors_numpy(q)
+        assert pid == ref_ids[0]
+        np.testing.assert_array_equal(r.numpy()[s + 1 : s + n], ref_r[:, 0])
+    np.testing.assert_array_equal(integrate(r, ids, layout).numpy(), flat)
+
+
+# ---- codec.batch ----------------------------------------------------------------------------
+
+
+def decoded_error(enc: Encoder, clip: Clip, data: bytes) -> float:
+    dec = decode(data, clip.skeleton)
+    gpos, grot = fk_numpy(clip.skeleton.parents, dec.rotations, dec.translations)
+    tpos, trot = clip.world()
+    if enc.settings.metric == "shell":
+        d = enc.settings.shell_distance
+        gpos, tpos = shell_vertices(gpos, grot, d), shell_vertices(tpos, trot, d)
+    return float(np.linalg.norm((gpos - tpos).reshape(clip.num_frames, -1, 3), axis=-1).max())
+
+
+@pytest.mark.parametrize("representation,metric", SETTINGS)
+def test_encode_batch_device_decodes_within_bound(warp_cpu, clips, representation, metric):
+    enc = Encoder(CodecSettings(representation=representation, metric=metric))
+    eps = enc.settings.error_bound
+    got = encode_batch_device(enc, clips, warp_cpu)
+    assert len(got) == len(clips)
+    for clip, res in zip(clips, got):
+        assert not isinstance(res, Exception), res
+        assert res.frames == clip.num_frames and res.joints == clip.skeleton.num_joints
+        assert res.max_error <= eps
+        assert decoded_error(enc, clip, res.data) <= eps
+    # the numpy path on one clip: same gain, same bytes (both run the same float64 math)
+    ref = enc.encode(clips[0])
+    assert got[0].gain == ref.gain
+    assert abs(got[0].max_error - ref.max_error) <= ERR_TOL
+    assert abs(got[0].max_position_error - ref.max_position_error) <= ERR_TOL
+    assert abs(got[0].mean_position_error - ref.mean_position_error) <= ERR_TOL
+    assert got[0].data == ref.data
+
+
+def test_bad_clip_yields_error_entry(warp_cpu, clips):
+    enc = Encoder(CodecSettings(representation="two-angle"))
+    empty = Clip(clips[0].skeleton, np.zeros((0, clips[0].skeleton.num_channels)), 1 / 60, source="empty")
+    batch = [clips[0], empty, clips[2]]
+    got = encode_batch_device(enc, batch, warp_cpu, max_frames=50)  # also splits into launch groups
+    assert isinstance(got[1], MocapArchiveError) and "empty" in str(got[1])
+    for clip, res in zip((clips[0], clips[2]), (got[0], got[2])):
+        assert not isinstance(res, Exception), res
+        assert decoded_error(enc, clip, res.data) <= enc.settings.error_bound
+
+
+def test_launch_groups_and_options_do_not_change_results(warp_cpu, clips):
+    enc = Encoder(CodecSettings(predictor="damped", gain_search=False))
+    whole = encode_batch_device(enc, clips, warp_cpu)
+    split = encode_batch_device(enc, clips, warp_cpu, max_frames=1, max_bytes=1)
+    assert [r.data for r in whole] == [r.data for r in split]
+    assert all(r.gain == 1.0 and set(r.predictors) <= {"damped"} for r in whole)
+    assert whole[1].data == enc.encode(clips[1]).data
+
+
+def test_auto_representation_keeps_the_smaller(warp_cpu, clips):
+    enc = Encoder(CodecSettings(representation="auto"))
+    got = encode_batch_device(enc, clips[:2], warp_cpu)
+    for clip, res in zip(clips[:2], got):
+        sizes = [
+            len(encode_batch_device(Encoder(enc.settings.with_(representation=rep)), [clip], warp_cpu)[0].data)
+            for rep in ("local", "two-angle")
+        ]
+        assert res.size == min(sizes)
+        assert decoded_error(enc, clip, res.data) <= enc.settings.error_bound
