@@ -30,6 +30,7 @@ from mocap_archive.archive.index import (
 )
 from mocap_archive.archive.layout import (
     INDEX_DIR,
+    MANIFEST_NAME,
     Manifest,
     collect_garbage,
     commit_manifest,
@@ -169,15 +170,20 @@ def pack(
         foreign = [p.name for p in root.iterdir() if not is_layout_entry(p.name)]
         if foreign:
             raise ArchiveExistsError(f"{root} holds other files ({', '.join(sorted(foreign)[:3])}); use a new folder")
-        if (root / "manifest.json").exists() and not overwrite:
+        if (root / MANIFEST_NAME).exists() and not overwrite:
             raise ArchiveExistsError(f"{root} is an archive already; pass overwrite=True to replace it")
     root.mkdir(parents=True, exist_ok=True)
     with writer_lock(root):
-        previous = read_manifest(root) if (root / "manifest.json").exists() else None
+        generation = 1
+        if (root / MANIFEST_NAME).exists():
+            try:  # only to keep generations increasing; a damaged archive is replaced all the same
+                generation = read_manifest(root).generation + 1
+            except MocapArchiveError:
+                pass
         return _Packer(
             root,
             settings or CodecSettings(),
-            generation=(previous.generation + 1) if previous else 1,
+            generation=generation,
             created_at=now_utc().isoformat(),
             index=CLIP_SCHEMA.empty_table(),
             skeletons=SKELETON_SCHEMA.empty_table(),
@@ -315,7 +321,7 @@ class _Packer:
             self.report.duplicates.append(DuplicateFile(path, src.clip_id, self.by_sha[sha]))
             return None
         if src.clip_id in self.ids:
-            self._fail(src, "ClipIdCollision", f"clip id {src.clip_id!r} is already in the archive (different bytes)")
+            self._fail(src, "ClipIdCollision", f"clip id {src.clip_id!r} is taken by another clip (different bytes)")
             return None
         try:
             clip = read_bvh(data, name=path)
