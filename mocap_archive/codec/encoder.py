@@ -291,15 +291,21 @@ class Encoder:
         used = np.flatnonzero(best)
         if len(used) == 0:
             return pred_ids, residuals, b""
-        residuals = residuals.copy()
+        ik_ids, ik_residuals = pred_ids.copy(), residuals.copy()
         for c in used:
-            residuals[:, cols[c]] = ik_res[int(best[c])][:, cols[c]]
-            pred_ids[cols[c]] = best[c]
-        residuals = np.concatenate([residuals, ee_res[:, used].reshape(len(q) - 1, -1)], axis=1)
+            ik_residuals[:, cols[c]] = ik_res[int(best[c])][:, cols[c]]
+            ik_ids[cols[c]] = best[c]
+        ik_residuals = np.concatenate([ik_residuals, ee_res[:, used].reshape(len(q) - 1, -1)], axis=1)
         w = ByteWriter()
         w.array([s_ee], "<f8")
         w.ints(ee[0, used].ravel())
-        return pred_ids, residuals, w.getvalue()
+        if name == "auto":
+            # the cost estimate can misjudge the coder on big end-effector residuals: keep IK
+            # only where the coded payload really is smaller
+            coded = lambda r: len(self.coder.encode([r[:, i] for i in range(r.shape[1])]))  # noqa: E731
+            if coded(ik_residuals) + len(w.getvalue()) + 3 * len(used) >= coded(residuals):
+                return pred_ids, residuals, b""
+        return ik_ids, ik_residuals, w.getvalue()
 
     def _pack(self, a, steps, pred_ids, q, residuals, gain, err, pos_err, chain_header=b"") -> EncodedClip:
         layout = a.layout
