@@ -279,3 +279,18 @@ def test_writer_refuses_what_bvh_cannot_hold():
     clip.motion[0, 0] = np.nan
     with pytest.raises(ValueError):
         write_bvh(clip, None)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.data())
+def test_damaged_input_raises_only_parse_errors(data):
+    raw = bytearray((TWO_JOINTS if data.draw(st.booleans()) else ODD).encode())
+    for _ in range(data.draw(st.integers(1, 4))):
+        at = data.draw(st.integers(0, len(raw)))
+        junk = data.draw(st.binary(max_size=3) | st.sampled_from([b"{", b"}", b"\r", b" ", b"\n", b"-", b"e"]))
+        cut = data.draw(st.integers(0, 3))
+        raw[at:at + cut] = junk
+    try:
+        parse_bvh_text(bytes(raw), "fuzz.bvh")
+    except BVHParseError:
+        pass
