@@ -69,11 +69,6 @@ def quantize_clip(a: _Analysis) -> kq.QuantizeClip:
         elif mode == RotMode.DIRECTION:
             rot_col[j] = col[(j, StreamKind.THETA, 0)]
             pole_frame[j] = np.stack(pole_frame_axes(a.poles[j]))
-            p = sk.parents[j]
-            parent = a.world_rot[:, p] if p >= 0 else quat_identity((frames,))
-            rest = np.broadcast_to(layout.rest_axis[j], (frames, 3))
-            u = quat_rotate(a.world_rot[:, j], rest)
-            cont[:, col[(j, StreamKind.TWIST, 0)]] = twist_angle(parent, layout.rest_axis[j], u, a.world_rot[:, j])
         if layout.trans_mode[j] != TransMode.NONE:
             pos_cols = [start + k for k, c in enumerate(sk.channels[j]) if c.endswith("position")]
             for axis, cidx in zip(sk.position_axes(j), pos_cols):
@@ -81,6 +76,15 @@ def quantize_clip(a: _Analysis) -> kq.QuantizeClip:
                     base_trans[j, axis] = fixed_of[cidx]
                 else:
                     trans_col[j, axis] = col[(j, StreamKind.TRANS, axis)]
+    direction = np.flatnonzero(layout.rot_mode == RotMode.DIRECTION)
+    if len(direction):  # all DIRECTION joints at once: (F, K) twists, unwrapped over time
+        parents = sk.parents[direction]
+        world = np.concatenate([a.world_rot, quat_identity((frames, 1))], axis=1)  # -1 -> identity
+        rest = layout.rest_axis[direction]
+        true_rot = a.world_rot[:, direction]
+        u = quat_rotate(true_rot, np.broadcast_to(rest, true_rot.shape[:-1] + (3,)))
+        twist = twist_angle(world[:, parents], rest, u, true_rot)
+        cont[:, [col[(int(j), StreamKind.TWIST, 0)] for j in direction]] = twist
     return kq.QuantizeClip(
         parents=np.asarray(sk.parents, np.int32),
         rot_mode=layout.rot_mode.astype(np.int32),
