@@ -5,3 +5,10 @@ Installed as ``mocap_archive.kernels``. Each module holds one pipeline stage: pr
 device, and a numpy twin ``<op>_numpy()`` with the same meaning. Only ``cli/`` and
 ``benchmarks/`` choose a device.
 """
+
+import warp as _wp
+
+# Library code must not print: stdout carries the CLI's --json results.
+_wp.config.quiet = True
+if hasattr(_wp, "LOG_WARNING"):  # Warp >= 1.20 logs its greeting by level
+    _wp.config.log_level = _wp.LOG_WARNING

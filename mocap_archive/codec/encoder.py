@@ -101,6 +101,10 @@ class Encoder:
         """Encode many clips; a clip that fails yields its error in place of a result, so one
         bad clip never stops a batch. ``device`` None runs the numpy reference path; a Warp
         device ("cpu", "cuda", "cuda:1") runs the batched kernels."""
+        if device is not None:
+            from mocap_archive.codec.batch import encode_batch_device  # imports Warp
+
+            return encode_batch_device(self, list(clips), device)
         out: list[EncodedClip | MocapArchiveError] = []
         for clip in clips:
             try:
