@@ -411,3 +411,60 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
+
+
+# ---- bench ----------------------------------------------------------------------------------
+
+
+def _codec_args(p: argparse.ArgumentParser) -> None:
+    """Codec options shared by the commands that encode."""
+    defaults = CodecSettings()
+    p.add_argument("--error-bound", type=float, default=defaults.error_bound, metavar="EPS",
+                   help=f"largest world-space error, in the files' length unit (default {defaults.error_bound})")
+    p.add_argument("--metric", choices=METRICS, default=defaults.metric)
+    p.add_argument("--representation", choices=REPRESENTATIONS, default=defaults.representation)
+    p.add_argument("--predictor", choices=PREDICTORS, default=defaults.predictor, metavar="NAME",
+                   help=f"one of {', '.join(PREDICTORS)} (default {defaults.predictor})")
+    p.add_argument("--device", choices=("numpy", "cpu", "cuda"), default="numpy",
+                   help="numpy reference path, or Warp kernels on cpu / cuda (default numpy)")
+
+
+def _codec_settings(args: argparse.Namespace) -> CodecSettings:
+    return CodecSettings(
+        error_bound=args.error_bound, metric=args.metric, representation=args.representation, predictor=args.predictor
+    )
+
+
+def _bench_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("sources", nargs="*", metavar="SOURCE",
+                   help="BVH files, folders or globs (default: a synthetic library)")
+    p.add_argument("--clips", type=int, default=8, metavar="N", help="synthetic clips when no SOURCE (default 8)")
+    _codec_args(p)
+    p.add_argument("--json", action="store_true")
+
+
+@command("bench", "size, error and speed beside simpler codecs (BVH, BVH+zstd, SPBLF)", _bench_args)
+def _bench(args: argparse.Namespace) -> int:
+    from mocap_archive.archive.sources import discover
+    from mocap_archive.bench import error_summary, load_clips, run_bench
+    from mocap_archive.synthetic import synthetic_library
+
+    if args.sources:
+        clips, texts, skipped = load_clips([s.path for s in discover(args.sources)])
+    else:
+        clips, texts, skipped = synthetic_library(args.clips, seed=0), None, []
+    for line in skipped:
+        _message(f"skipped {line}")
+    if not clips:
+        _message("bench: no clip could be read")
+        return EXIT_FAILURES
+    report = run_bench(clips, texts, settings=_codec_settings(args), device=_device(args.device))
+    report.skipped = skipped
+    if args.json:
+        _print_json({"clips": report.clips, "frames": report.frames, "bvh_bytes": report.bvh_bytes,
+                     "acl_raw_bytes": report.acl_raw_bytes, "results": report.rows(), "skipped": skipped})
+    else:
+        rows = report.rows()
+        _print_table(rows, list(rows[0]))
+        _message(error_summary(report))
+    return EXIT_FAILURES if skipped else EXIT_OK

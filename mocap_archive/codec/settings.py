@@ -40,7 +40,7 @@ class CodecSettings:
     error_bound: float = 0.01
     metric: str = "position"
     shell_distance: float = 3.0
-    representation: str = "local"
+    representation: str = "auto"
     predictor: str = "auto"
     coder: str = "zstd"
     zstd_level: int = 19
