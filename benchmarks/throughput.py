@@ -1,0 +1,437 @@
+"""Stage-by-stage throughput: BVH parse, FK, encode, entropy coding, shard write, end-to-end
+pack, decode by id and batch decode, for the numpy reference, Warp on the CPU and (with
+``--device cuda``) Warp on CUDA, all in one run.
+
+Batches replicate the cmu-cgspeed-120hz dev clips (synthetic 120 Hz clips when the dev data is
+absent) to each of ``--counts``; packing needs distinct files, so each replica drops a few
+frames at its ends. Warp is warmed up (first launches compile) on a one-clip batch before each
+timed run. Runs that would pass ``--stage-budget`` seconds (estimated from the previous count)
+or the ``--deadline`` are skipped and their rate extrapolated per clip; the numpy reference
+encoder runs at most ``--numpy-max`` clips. Targets are reported, never asserted.
+
+Needs only numpy, warp, pyarrow and zstandard, with PYTHONPATH at the repository:
+
+    PYTHONPATH=. python benchmarks/throughput.py --device cpu --counts 10,100 [--out DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import io
+import pstats
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+from _common import RESULTS, cuda_available, device_name, md_table, peak_rss_mb, relative_path, write_results
+
+import numpy as np  # noqa: E402
+import warp as wp  # noqa: E402
+
+from mocap_archive.archive import Archive, pack  # noqa: E402
+from mocap_archive.archive.shards import ShardWriter  # noqa: E402
+from mocap_archive.bvh import parse_bvh_text, write_bvh  # noqa: E402
+from mocap_archive.codec import CodecSettings, Encoder  # noqa: E402
+from mocap_archive.codec.entropy import get_coder  # noqa: E402
+from mocap_archive.devdata import dev_bvh_files  # noqa: E402
+from mocap_archive.kernels.batch import ClipBatch  # noqa: E402
+from mocap_archive.kernels.fk import fk, fk_numpy  # noqa: E402
+from mocap_archive.synthetic import synthetic_humanoid  # noqa: E402
+
+TARGET_GPU_ENCODE_X = 50.0
+TARGET_DECODE_P50_MS = 2.0
+
+
+class Clock:
+    """Global deadline plus per-stage budget: decides whether a run of ``n`` clips may start."""
+
+    def __init__(self, deadline_s: float, stage_budget_s: float) -> None:
+        self.end = time.perf_counter() + deadline_s
+        self.budget = stage_budget_s
+
+    def allows(self, per_clip_s: float | None, n: int) -> tuple[bool, str]:
+        if per_clip_s is None:
+            return True, ""
+        est = per_clip_s * n
+        left = self.end - time.perf_counter()
+        if est > self.budget:
+            return False, f"skipped: estimated {est:.0f} s > stage budget {self.budget:.0f} s"
+        if est > left:
+            return False, f"skipped: estimated {est:.0f} s > {left:.0f} s left before the deadline"
+        return True, ""
+
+
+def base_inputs() -> tuple[list[tuple[str, bytes]], str]:
+    files = dev_bvh_files("cmu-cgspeed-120hz")
+    if files:
+        return [(relative_path(p), p.read_bytes()) for p in files], "dev cmu-cgspeed-120hz (replicated)"
+    clips = [synthetic_humanoid(seed=s, frames=2000, fps=120.0) for s in range(4)]
+    return [(c.source, write_bvh(c, None).encode()) for c in clips], "synthetic 120 Hz, 2000 frames (dev data absent)"
+
+
+def variant(data: bytes, k: int) -> bytes:
+    """The BVH with ``k % 50`` frames dropped at the start and ``k // 50 % 50`` at the end:
+    distinct bytes, so packing does not see duplicates."""
+    head, sep, body = data.replace(b"\r\n", b"\n").partition(b"Frame Time:")
+    time_line, _, rows = body.partition(b"\n")
+    lines = rows.rstrip(b"\n").split(b"\n")
+    a, b = k % 50, (k // 50) % 50
+    lines = lines[a : len(lines) - b] if len(lines) > a + b + 1 else lines
+    pre, _, _ = head.rpartition(b"Frames:")
+    return pre + b"Frames: %d\n" % len(lines) + sep + time_line + b"\n" + b"\n".join(lines) + b"\n"
+
+
+def replicate(items: list, n: int) -> list:
+    return [items[i % len(items)] for i in range(n)]
+
+
+def sync(device: str) -> None:
+    if device != "numpy":
+        wp.synchronize_device(device)
+
+
+def top_profile(fn, entries: int = 12) -> list[str]:
+    prof = cProfile.Profile()
+    prof.enable()
+    fn()
+    prof.disable()
+    s = io.StringIO()
+    pstats.Stats(prof, stream=s).sort_stats("cumulative").print_stats(entries)
+    return [ln.rstrip() for ln in s.getvalue().splitlines() if ln.strip() and "{" not in ln[:8]][-entries - 1:]
+
+
+def stage_parse(inputs) -> dict:
+    total = sum(len(d) for _, d in inputs)
+    t = min(_timed(lambda: [parse_bvh_text(d, n) for n, d in inputs]) for _ in range(3))
+    frames = sum(parse_bvh_text(d, n).num_frames for n, d in inputs[:1])
+    return {"mb": total / 1e6, "seconds": t, "mb_per_s": total / 1e6 / t, "files": len(inputs),
+            "note": f"whole BVH files, best of 3 (first file {frames} frames)"}
+
+
+def _timed(fn) -> float:
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
+
+
+def stage_fk(clips, counts, backends, clock) -> list[dict]:
+    rows = []
+    for backend in backends:
+        per_clip = None
+        if backend != "numpy":
+            b1 = ClipBatch.from_clips(clips[:1]).to_device(backend, np.float32)
+            fk(b1)
+            sync(backend)
+        for n in counts:
+            batch_clips = replicate(clips, n)
+            frames = sum(c.num_frames for c in batch_clips)
+            ok, why = clock.allows(per_clip, n)
+            row = {"backend": backend, "clips": n, "frames": frames}
+            if not ok:
+                rows.append({**row, "note": why, "frames_per_s": frames / (per_clip * n), "extrapolated": True})
+                continue
+            if backend == "numpy":
+                local = [(c.skeleton.parents, c.local_rotations(), c.local_translations()) for c in batch_clips]
+                t = _timed(lambda: [fk_numpy(*x) for x in local])
+                rows.append({**row, "seconds": t, "frames_per_s": frames / t, "note": "fk_numpy per clip, float64"})
+            else:
+                host = ClipBatch.from_clips(batch_clips)
+                t0 = time.perf_counter()
+                dev = host.to_device(backend, np.float32)
+                sync(backend)
+                t_up = time.perf_counter() - t0
+                fk(dev)  # second run is the timed one
+                sync(backend)
+                t = _timed(lambda: (fk(dev), sync(backend)))
+                rows.append({**row, "seconds": t, "frames_per_s": frames / t, "upload_s": t_up,
+                             "frames_per_s_with_upload": frames / (t + t_up), "note": "one launch, float32, second run"})
+                del dev, host
+            per_clip = rows[-1]["seconds"] / n
+    return rows
+
+
+def stage_encode(clips, counts, backends, settings, numpy_max, clock) -> list[dict]:
+    rows = []
+    enc = Encoder(settings)
+    for backend in backends:
+        per_clip = None
+        if backend != "numpy":
+            enc.encode_batch(clips[:1], device=backend)  # warm-up: compiles / loads the kernels
+        for n in counts:
+            batch_clips = replicate(clips, n)
+            frames = sum(c.num_frames for c in batch_clips)
+            row = {"backend": backend, "clips": n, "frames": frames}
+            if backend == "numpy" and n > numpy_max:
+                if per_clip is None:
+                    sub = clips[:numpy_max]
+                    t = _timed(lambda: enc.encode_batch(sub, device=None))
+                    per_frame = t / sum(c.num_frames for c in sub)
+                    per_clip = t / len(sub)
+                    rows.append({"backend": backend, "clips": len(sub), "frames": sum(c.num_frames for c in sub),
+                                 "seconds": t, "frames_per_s": 1 / per_frame, "note": "measured (numpy cap)"})
+                rows.append({**row, "frames_per_s": rows[-1]["frames_per_s"], "extrapolated": True,
+                             "note": f"numpy reference capped at {numpy_max} clips: per-clip rate extrapolated"})
+                continue
+            ok, why = clock.allows(per_clip, n)
+            if not ok:
+                rows.append({**row, "note": why, "frames_per_s": frames / (per_clip * n), "extrapolated": True})
+                continue
+            t = _timed(lambda: enc.encode_batch(batch_clips, device=None if backend == "numpy" else backend))
+            rows.append({**row, "seconds": t, "frames_per_s": frames / t, "clips_per_s": n / t})
+            per_clip = t / n
+    return rows
+
+
+def stage_entropy(clips, settings) -> dict:
+    """zstd coder on the residual streams the encoder produced (MB counted as int16 values)."""
+    enc = Encoder(settings.with_(representation="local"))
+    coder = get_coder(settings.coder, **({"level": settings.zstd_level} if settings.coder == "zstd" else {}))
+    streams_all = []
+    for c in clips:
+        a = enc._analyse(c)
+        from mocap_archive.codec.steps import allocate_steps
+
+        steps = allocate_steps(enc._coefficients(a), settings.error_bound)
+        q = enc._quantize(a, steps)
+        _, residuals, _ = enc._predict(a, steps, q)
+        streams_all.append([residuals[:, i] for i in range(residuals.shape[1])])
+    values = sum(s.size for st in streams_all for s in st)
+    coded = [coder.encode(st) for st in streams_all]
+    t_enc = min(_timed(lambda: [coder.encode(st) for st in streams_all]) for _ in range(2))
+    lengths = [[len(s) for s in st] for st in streams_all]
+    t_dec = min(_timed(lambda: [coder.decode(b, ln) for b, ln in zip(coded, lengths)]) for _ in range(2))
+    mb = values * 2 / 1e6
+    return {"coder": f"{settings.coder}-{settings.zstd_level}" if settings.coder == "zstd" else settings.coder,
+            "values": values, "mb_int16": mb, "encode_mb_per_s": mb / t_enc, "decode_mb_per_s": mb / t_dec,
+            "bits_per_value": 8 * sum(map(len, coded)) / values,
+            "note": "residuals of the local form at eps (gain 1), one clip per call; MB = values x 2 bytes"}
+
+
+def stage_shards(coded: list[bytes], counts, tmp: Path) -> list[dict]:
+    rows = []
+    for n in counts:
+        data = replicate(coded, n)
+        root = tmp / f"shards-{n}"
+        root.mkdir()
+
+        def write():
+            with ShardWriter(root, 1) as w:
+                for d in data:
+                    w.write(d)
+
+        t = _timed(write)
+        mb = sum(map(len, data)) / 1e6
+        rows.append({"clips": n, "mb": mb, "seconds": t, "mb_per_s": mb / t, "note": "incl. fsync"})
+        shutil.rmtree(root)
+    return rows
+
+
+def stage_pack(inputs, counts, backends, settings, clock, tmp: Path, pack_max: int) -> tuple[list[dict], Path | None]:
+    rows, keep = [], None
+    src_root = tmp / "bvh"
+    src_root.mkdir()
+    need = min(max(counts), pack_max)
+    files = []
+    for i in range(need):
+        name, data = inputs[i % len(inputs)]
+        p = src_root / f"{i:05d}_{Path(name).stem}.bvh"
+        p.write_bytes(variant(data, i // len(inputs)))
+        files.append(p)
+    for backend in backends:
+        per_clip = None
+        for n in counts:
+            n_eff = min(n, pack_max)
+            sub = files[:n_eff]
+            mb = sum(p.stat().st_size for p in sub) / 1e6
+            row = {"backend": backend, "clips": n_eff, "bvh_mb": mb}
+            if n_eff < n:
+                row["note"] = f"capped at --pack-max {pack_max}"
+            ok, why = clock.allows(per_clip, n_eff)
+            if not ok or (rows and rows[-1]["backend"] == backend and rows[-1]["clips"] == n_eff):
+                if not ok:
+                    rows.append({**row, "note": why, "clips_per_s": 1 / per_clip, "extrapolated": True})
+                continue
+            out = tmp / f"arch-{backend}-{n_eff}"
+            t_parse = _timed(lambda: [parse_bvh_text(p.read_bytes(), p) for p in sub])
+            t0 = time.perf_counter()
+            report = pack(sub, out, settings=settings, device=None if backend == "numpy" else backend)
+            t = time.perf_counter() - t0
+            rows.append({**row, "packed": len(report.packed), "failed": len(report.failed), "seconds": t, "clips_per_s": n_eff / t, "bvh_mb_per_s": mb / t,
+                         "parse_seconds": t_parse, "parse_share": t_parse / t})
+            per_clip = t / n_eff
+            if keep is None or backend != "numpy":
+                if keep is not None and keep != out:
+                    shutil.rmtree(keep, ignore_errors=True)
+                keep = out
+            elif out != keep:
+                shutil.rmtree(out, ignore_errors=True)
+    return rows, keep
+
+
+def stage_decode(archive_dir: Path, decodes: int) -> dict:
+    arc = Archive.open(archive_dir)
+    ids = arc.clip_ids
+    frames = {cid: arc.row(cid)["frames"] for cid in ids}
+    target = min(ids, key=lambda c: abs(frames[c] - 2000))
+    arc.decode(target)  # warm (skeleton, coder)
+    lat = []
+    for _ in range(decodes):
+        t0 = time.perf_counter()
+        arc.decode(target)
+        lat.append(time.perf_counter() - t0)
+    lat_ms = np.array(lat) * 1e3
+    t = _timed(lambda: list(arc.decode_many(ids)))
+    total_frames = sum(frames.values())
+    sk = arc.skeleton(arc.row(target)["skeleton_id"])
+    return {"clip": target, "frames": frames[target], "joints": sk.num_joints, "decodes": decodes,
+            "p50_ms": float(np.percentile(lat_ms, 50)), "p99_ms": float(np.percentile(lat_ms, 99)),
+            "batch_clips": len(ids), "batch_seconds": t, "batch_frames_per_s": total_frames / t,
+            "batch_clips_per_s": len(ids) / t, "profile": top_profile(lambda: arc.decode(target))}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
+    parser.add_argument("--counts", default="10,100,1000,10000")
+    parser.add_argument("--out", type=Path, default=RESULTS)
+    parser.add_argument("--numpy-max", type=int, default=3, help="clips the numpy reference encoder runs")
+    parser.add_argument("--pack-max", type=int, default=20, help="most BVH files packed end to end")
+    parser.add_argument("--stage-budget", type=float, default=90.0, help="seconds one timed run may take")
+    parser.add_argument("--deadline", type=float, default=270.0, help="seconds for the whole run")
+    parser.add_argument("--decodes", type=int, default=200)
+    args = parser.parse_args()
+    counts = sorted(int(x) for x in args.counts.split(","))
+    clock = Clock(args.deadline, args.stage_budget)
+    t_start = time.perf_counter()
+    wp.config.quiet = True
+    wp.init()
+    backends = ["numpy", "cpu"]
+    cuda_note = ""
+    if args.device == "cuda":
+        if cuda_available():
+            backends.append("cuda")
+        else:
+            cuda_note = "CUDA requested but not available: numpy and warp-cpu only"
+    settings = CodecSettings()
+    inputs, source = base_inputs()
+    clips = [parse_bvh_text(d, n) for n, d in inputs]
+    print(f"inputs: {source}, {len(clips)} base clips; backends {backends}", flush=True)
+    res: dict = {"input": source, "backends": backends, "counts": counts, "settings": settings.to_dict(),
+                 "base_clips": [{"clip": n, "frames": c.num_frames, "joints": c.skeleton.num_joints}
+                                for (n, _), c in zip(inputs, clips)]}
+    res["parse"] = stage_parse(inputs)
+    print("parse", round(res["parse"]["mb_per_s"], 1), "MB/s", flush=True)
+    res["fk"] = stage_fk(clips, counts, backends, clock)
+    print("fk done", flush=True)
+    res["encode"] = stage_encode(clips, counts, backends, settings, args.numpy_max, clock)
+    print("encode done", flush=True)
+    res["entropy"] = stage_entropy(clips[:2], settings)
+    coded = [e.data for e in Encoder(settings).encode_batch(clips, device=backends[-1])]
+    tmp = Path(tempfile.mkdtemp(prefix="mocap-throughput-"))
+    try:
+        res["shards"] = stage_shards(coded, counts, tmp)
+        res["pack"], arch = stage_pack(inputs, counts, backends, settings, clock, tmp, args.pack_max)
+        print("pack done", flush=True)
+        res["decode"] = stage_decode(arch, args.decodes) if arch else None
+        pack_dev = backends[-1]
+        n_prof = min(len(inputs), 3)
+        res["pack_profile"] = {"backend": pack_dev, "clips": n_prof, "top": top_profile(
+            lambda: pack(sorted((tmp / "bvh").iterdir())[:n_prof], tmp / "prof", settings=settings,
+                         device=None if pack_dev == "numpy" else pack_dev))}
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    res["peak_rss_mb"] = peak_rss_mb()
+    res["run_seconds"] = time.perf_counter() - t_start
+    res["targets"] = targets(res, backends)
+    devices = {b: ("numpy reference on " + device_name("cpu") if b == "numpy" else f"warp-{b}: {device_name(b)}")
+               for b in backends}
+    res["devices"] = devices
+    name = f"throughput-{args.device}"
+    write_results(name, {"device": "; ".join(devices.values()), **res}, render(res, cuda_note),
+                  f"Throughput ({', '.join(backends)})", args.out)
+    print((args.out / f"{name}.md").read_text())
+
+
+def _best(rows, backend, key="frames_per_s"):
+    got = [r for r in rows if r["backend"] == backend and not r.get("extrapolated")]
+    return max(got, key=lambda r: r[key]) if got else None
+
+
+def targets(res: dict, backends: list[str]) -> list[dict]:
+    out = []
+    ref = _best(res["encode"], "numpy")
+    dev = backends[-1]
+    best = _best(res["encode"], dev)
+    if ref and best and dev != "numpy":
+        x = best["frames_per_s"] / ref["frames_per_s"]
+        out.append({"target": f"warp-{dev} encode >= {TARGET_GPU_ENCODE_X:.0f}x numpy reference (same run)",
+                    "measured": f"{x:.2f}x ({best['frames_per_s']:.0f} vs {ref['frames_per_s']:.0f} frames/s, {best['clips']} clips)",
+                    "met": x >= TARGET_GPU_ENCODE_X,
+                    "gap": None if x >= TARGET_GPU_ENCODE_X else f"{TARGET_GPU_ENCODE_X / x:.1f}x short"})
+    packs = [r for r in res["pack"] if r["backend"] == dev and not r.get("extrapolated")]
+    if packs:
+        r = max(packs, key=lambda r: r["clips"])
+        out.append({"target": f"end-to-end pack ({dev}) limited by BVH parsing",
+                    "measured": f"parse is {100 * r['parse_share']:.0f} % of pack time ({r['bvh_mb_per_s']:.2f} MB/s "
+                                f"of BVH vs parse alone {res['parse']['mb_per_s']:.0f} MB/s)",
+                    "met": r["parse_share"] >= 0.5,
+                    "gap": None if r["parse_share"] >= 0.5 else
+                    f"pack runs {res['parse']['mb_per_s'] / r['bvh_mb_per_s']:.0f}x slower than parsing: the codec limits it"})
+    if res.get("decode"):
+        d = res["decode"]
+        out.append({"target": f"decode by id < {TARGET_DECODE_P50_MS} ms p50 on the CPU",
+                    "measured": f"p50 {d['p50_ms']:.2f} ms, p99 {d['p99_ms']:.2f} ms ({d['frames']} frames, {d['joints']} joints)",
+                    "met": d["p50_ms"] < TARGET_DECODE_P50_MS,
+                    "gap": None if d["p50_ms"] < TARGET_DECODE_P50_MS else f"{d['p50_ms'] / TARGET_DECODE_P50_MS:.1f}x over"})
+    return out
+
+
+def render(res: dict, cuda_note: str) -> str:
+    f = lambda v: "-" if v is None else v  # noqa: E731
+    md = [f"Input: {res['input']}; codec settings: representation {res['settings']['representation']}, predictor "
+          f"{res['settings']['predictor']}, eps {res['settings']['error_bound']}, {res['settings']['coder']}; run "
+          f"{res['run_seconds']:.0f} s; peak RSS {res['peak_rss_mb']:.0f} MB. Rows marked *extrapolated* were not run "
+          "(numpy cap, stage budget or deadline): their rate is the per-clip rate of the last measured count. Warp rows "
+          "are timed after a warm-up launch.", ""]
+    if cuda_note:
+        md += [f"**{cuda_note}**", ""]
+    for k, v in res["devices"].items():
+        md.append(f"- {k}: {v}")
+    md += ["", "## Targets (reported, not asserted)", "",
+           md_table(["target", "measured", "met", "gap"], [[t["target"], t["measured"], t["met"], f(t["gap"])] for t in res["targets"]]),
+           "", f"## BVH parse: {res['parse']['mb_per_s']:.1f} MB/s ({res['parse']['note']}, {res['parse']['mb']:.1f} MB)", "",
+           "## FK (frames/s)", "",
+           md_table(["backend", "clips", "frames", "frames/s", "frames/s incl. upload", "note"],
+                    [[r["backend"], r["clips"], r["frames"], r["frames_per_s"], f(r.get("frames_per_s_with_upload")),
+                      ("extrapolated; " if r.get("extrapolated") else "") + r.get("note", "")] for r in res["fk"]]),
+           "", "## Encode (frames/s, whole encoder: analysis, gain search, predictors, entropy coding)", "",
+           md_table(["backend", "clips", "frames", "seconds", "frames/s", "note"],
+                    [[r["backend"], r["clips"], r["frames"], f(r.get("seconds")), r["frames_per_s"],
+                      ("extrapolated; " if r.get("extrapolated") else "") + r.get("note", "")] for r in res["encode"]]),
+           "", f"## Entropy coding ({res['entropy']['coder']}): encode {res['entropy']['encode_mb_per_s']:.2f} MB/s, "
+           f"decode {res['entropy']['decode_mb_per_s']:.1f} MB/s, {res['entropy']['bits_per_value']:.2f} bits/value "
+           f"({res['entropy']['note']})", "",
+           "## Shard write", "", md_table(["clips", "MB", "MB/s", "note"],
+                                          [[r["clips"], r["mb"], r["mb_per_s"], r["note"]] for r in res["shards"]]),
+           "", "## End-to-end pack (BVH files -> archive)", "",
+           md_table(["backend", "clips", "packed", "BVH MB", "seconds", "clips/s", "BVH MB/s", "parse share", "note"],
+                    [[r["backend"], r["clips"], f(r.get("packed")), r["bvh_mb"], f(r.get("seconds")), r["clips_per_s"], f(r.get("bvh_mb_per_s")),
+                      f(r.get("parse_share")), ("extrapolated; " if r.get("extrapolated") else "") + r.get("note", "")]
+                     for r in res["pack"]])]
+    d = res.get("decode")
+    if d:
+        md += ["", f"## Decode by id (CPU, numpy decoder): p50 {d['p50_ms']:.2f} ms, p99 {d['p99_ms']:.2f} ms over "
+               f"{d['decodes']} decodes of `{d['clip']}` ({d['frames']} frames, {d['joints']} joints incl. End Sites)", "",
+               f"Batch decode (decode_many over {d['batch_clips']} clips): {d['batch_frames_per_s']:.0f} frames/s, "
+               f"{d['batch_clips_per_s']:.1f} clips/s.", "", "Decode profile (cProfile, cumulative):", "", "```",
+               *d["profile"], "```"]
+    p = res.get("pack_profile")
+    if p:
+        md += ["", f"## Pack profile ({p['backend']}, {p['clips']} clips; cProfile, cumulative)", "", "```", *p["top"], "```"]
+    return "\n".join(md)
+
+
+if __name__ == "__main__":
+    main()
