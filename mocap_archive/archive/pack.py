@@ -61,6 +61,9 @@ __all__ = [
 
 #: frames x joints per encode_batch call: ~4M samples keep a batch's float64 arrays near 1 GB
 DEFAULT_BATCH_SAMPLES = 1 << 22
+#: clips per encode_batch call at most: a batch of tiny clips is bounded by its clip count, since
+#: each parsed clip and its coded result cost far more than its samples suggest
+DEFAULT_BATCH_CLIPS = 512
 
 
 @dataclass(frozen=True)
@@ -164,6 +167,21 @@ def pack(
     """
     root = Path(out_dir)
     files = discover(sources, clip_ids=clip_ids)
+    _prepare_new_archive(root, overwrite)
+    with writer_lock(root):
+        return _Packer(
+            root,
+            settings or CodecSettings(),
+            generation=_new_generation(root),
+            created_at=now_utc().isoformat(),
+            index=CLIP_SCHEMA.empty_table(),
+            skeletons=SKELETON_SCHEMA.empty_table(),
+        ).run(files, device=device, shard_bytes=shard_bytes, batch_samples=batch_samples, on_progress=on_progress)
+
+
+def _prepare_new_archive(root: Path, overwrite: bool) -> None:
+    """Refuse a target :func:`pack` must not write into, else create the folder (shared with
+    :func:`mocap_archive.archive.distributed.pack_distributed`)."""
     if root.exists():
         if not root.is_dir():
             raise ArchiveExistsError(f"{root} exists and is not a folder")
@@ -173,21 +191,16 @@ def pack(
         if (root / MANIFEST_NAME).exists() and not overwrite:
             raise ArchiveExistsError(f"{root} is an archive already; pass overwrite=True to replace it")
     root.mkdir(parents=True, exist_ok=True)
-    with writer_lock(root):
-        generation = 1
-        if (root / MANIFEST_NAME).exists():
-            try:  # only to keep generations increasing; a damaged archive is replaced all the same
-                generation = read_manifest(root).generation + 1
-            except MocapArchiveError:
-                pass
-        return _Packer(
-            root,
-            settings or CodecSettings(),
-            generation=generation,
-            created_at=now_utc().isoformat(),
-            index=CLIP_SCHEMA.empty_table(),
-            skeletons=SKELETON_SCHEMA.empty_table(),
-        ).run(files, device=device, shard_bytes=shard_bytes, batch_samples=batch_samples, on_progress=on_progress)
+
+
+def _new_generation(root: Path) -> int:
+    """Generation of a new archive at ``root`` (call under the writer lock)."""
+    if (root / MANIFEST_NAME).exists():
+        try:  # only to keep generations increasing; a damaged archive is replaced all the same
+            return read_manifest(root).generation + 1
+        except MocapArchiveError:
+            pass
+    return 1
 
 
 def append(
@@ -302,7 +315,7 @@ class _Packer:
                 continue
             batch.append(pending)
             samples += pending.clip.num_frames * pending.clip.skeleton.num_joints
-            if samples >= batch_samples:
+            if samples >= batch_samples or len(batch) >= DEFAULT_BATCH_CLIPS:
                 yield batch, consumed
                 batch, samples, consumed = [], 0, 0
         if batch or consumed:

@@ -26,18 +26,22 @@ def checksum(data: bytes) -> str:
 
 class ShardWriter:
     """Appends coded clips to new shard files, starting another when one would pass
-    ``shard_bytes`` (a clip larger than that gets a shard of its own).
+    ``shard_bytes`` (a clip larger than that gets a shard of its own). ``stem`` starts the
+    file names (distributed packing gives each worker its own, e.g. ``"shard-w03"``).
 
     Use as a context manager; :meth:`close` fsyncs the last shard and the shard folder, after
     which :attr:`entries` lists every shard written, ready for a manifest.
     """
 
-    def __init__(self, root: Path, generation: int, *, shard_bytes: int = DEFAULT_SHARD_BYTES) -> None:
+    def __init__(
+        self, root: Path, generation: int, *, shard_bytes: int = DEFAULT_SHARD_BYTES, stem: str = "shard"
+    ) -> None:
         if shard_bytes < 1:
             raise ValueError(f"shard_bytes must be positive, got {shard_bytes}")
         self.root = root
         self.generation = generation
         self.shard_bytes = shard_bytes
+        self.stem = stem
         self.entries: list[ShardEntry] = []
         self._file = None
         self._name = ""
@@ -49,7 +53,7 @@ class ShardWriter:
         """Append one clip's bytes; returns (shard file, offset)."""
         if self._file is None or (self._size and self._size + len(data) > self.shard_bytes):
             self._finish()
-            self._name = new_file_name(SHARD_DIR, "shard", self.generation, ".bin", part=len(self.entries))
+            self._name = new_file_name(SHARD_DIR, self.stem, self.generation, ".bin", part=len(self.entries))
             self._file = open(self.root / self._name, "xb")
             self._size = self._clips = 0
         offset = self._size
