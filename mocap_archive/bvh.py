@@ -31,7 +31,7 @@ __all__ = ["read_bvh", "parse_bvh_text", "write_bvh", "hierarchy_text", "read_hi
 
 END_SITE = "End Site"
 _CHANNEL_BY_LOWER = {c.lower(): c for c in VALID_CHANNELS}
-_NUMBER = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?")
+_NUMBER = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?", re.ASCII)  # float() takes other digits too
 _TOKEN = re.compile(r"[{}]|[^\s{}]+")
 _MOTION_LINE = re.compile(rb"(?im)(?:^|(?<=\r))[ \t]*motion[ \t]*(?=\r|$)")  # any line ending
 _FRAME_TIME_END = re.compile(rb"(?i)frame[ \t]*time[^\r\n]*(?:\r\n?|\n|\Z)")

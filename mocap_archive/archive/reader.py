@@ -27,6 +27,8 @@ from mocap_archive.skeleton import Skeleton
 
 __all__ = ["Archive", "VerifyReport"]
 
+_OPEN_ATTEMPTS = 5  # re-reads of the manifest when a concurrent commit replaced it mid-open
+
 
 @dataclass
 class VerifyReport:
@@ -62,9 +64,17 @@ class Archive:
     @classmethod
     def open(cls, path: str | Path) -> "Archive":
         root = Path(path)
-        m = read_manifest(root)
-        index = read_table(root / m.index, CLIP_SCHEMA)
-        skeletons = read_table(root / m.skeletons, SKELETON_SCHEMA)
+        for attempt in range(_OPEN_ATTEMPTS):
+            m = read_manifest(root)
+            try:
+                index = read_table(root / m.index, CLIP_SCHEMA)
+                skeletons = read_table(root / m.skeletons, SKELETON_SCHEMA)
+                break
+            except CorruptArchiveError:
+                # a writer may have committed a newer state and collected this one's tables
+                # between our reads of the manifest and of the tables: open the newer state
+                if attempt + 1 == _OPEN_ATTEMPTS or read_manifest(root).index == m.index:
+                    raise
         if index.num_rows != m.counts.get("clips", index.num_rows):
             raise CorruptArchiveError(f"{root}: index has {index.num_rows} rows, manifest says {m.counts['clips']}")
         return cls(root, m, index, skeletons)
