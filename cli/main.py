@@ -163,6 +163,12 @@ def _pack_args(p: argparse.ArgumentParser) -> None:
                    help="numpy reference path, or Warp kernels on cpu / cuda (default numpy)")
     p.add_argument("--shard-size", type=float, default=256, metavar="MB", help="shard file size (default 256)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing archive")
+    p.add_argument("--ray", metavar="ADDRESS",
+                   help="pack on a Ray cluster: 'auto' (the one this node is in), 'local' (start one here) or "
+                        "ray://HOST:10001; GPU actors encode with Warp on cuda, CPU actors with numpy, unless "
+                        "--device cpu/cuda (needs pip install 'mocap-archive[ray]')")
+    p.add_argument("--workers", type=int, metavar="N",
+                   help="with --ray: encode workers (default one per GPU, else one per CPU)")
     p.add_argument("--json", action="store_true", help="print the pack report as JSON on stdout")
 
 
@@ -177,6 +183,23 @@ def _pack(args: argparse.Namespace) -> int:
     )
     if not args.shard_size > 0:
         raise SettingsError("--shard-size must be positive")
+    if args.workers is not None and not args.ray:
+        raise SettingsError("--workers needs --ray ADDRESS (a local pack runs in this process)")
+    if args.ray:
+        from mocap_archive.archive.distributed import pack_distributed
+
+        report = pack_distributed(
+            args.sources,
+            args.output,
+            address=args.ray,
+            settings=settings,
+            workers=args.workers,
+            device="auto" if args.device == "numpy" else args.device,
+            shard_bytes=int(args.shard_size * (1 << 20)),
+            overwrite=args.overwrite,
+            on_progress=_ProgressBar(),
+        )
+        return _report_pack(report, args.json)
     report = pack(
         args.sources,
         args.output,
