@@ -7,6 +7,7 @@ clip), so each commit writes it whole under a new name rather than editing it in
 
 from __future__ import annotations
 
+import hashlib
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -32,6 +33,7 @@ __all__ = [
     "append_rows",
     "write_table",
     "read_table",
+    "file_checksum",
 ]
 
 CLIP_SCHEMA = pa.schema(
@@ -143,18 +145,35 @@ def append_rows(table: pa.Table, rows: Sequence[dict], schema: pa.Schema) -> pa.
     return pa.concat_tables([table, pa.Table.from_pylist(list(rows), schema=schema)])
 
 
-def write_table(table: pa.Table, path: Path) -> None:
-    """Write a Parquet file and fsync it (it must be durable before a manifest names it)."""
+def write_table(table: pa.Table, path: Path) -> str:
+    """Write a Parquet file and fsync it (it must be durable before a manifest names it);
+    returns the file's :func:`file_checksum`, which the manifest records."""
     pq.write_table(table, path, compression="zstd")
     with open(path, "rb+") as f:
         os.fsync(f.fileno())
+        f.seek(0)
+        return file_checksum(f.read())
 
 
-def read_table(path: Path, schema: pa.Schema) -> pa.Table:
+def file_checksum(data: bytes) -> str:
+    """blake2b-16 hex of a whole index file: Parquet does not check its pages, so a flipped
+    byte could otherwise read back as a wrong offset, id or frame count."""
+    return hashlib.blake2b(data, digest_size=16).hexdigest()
+
+
+def read_table(path: Path, schema: pa.Schema, checksum: str | None = None) -> pa.Table:
+    """Read an index table, checked against the manifest's ``checksum`` of it when given
+    (archives written before checksums were recorded have none)."""
     try:
-        table = pq.read_table(path)
-    except (OSError, pa.ArrowException) as exc:
+        data = path.read_bytes()
+    except OSError as exc:
         raise CorruptArchiveError(f"{path}: unreadable index table: {exc}") from None
+    if checksum is not None and file_checksum(data) != checksum:
+        raise CorruptArchiveError(f"{path}: index table is damaged (checksum mismatch)")
+    try:
+        table = pq.read_table(pa.BufferReader(data))
+    except Exception as exc:  # noqa: BLE001 - whatever pyarrow raises on damaged bytes
+        raise CorruptArchiveError(f"{path}: unreadable index table: {type(exc).__name__}: {exc}") from None
     missing = [n for n in schema.names if n not in table.column_names]
     if missing:
         raise CorruptArchiveError(f"{path}: index table lacks columns {missing}")

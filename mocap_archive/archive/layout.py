@@ -43,6 +43,7 @@ __all__ = [
     "ShardEntry",
     "Manifest",
     "read_manifest",
+    "table_checksum",
     "commit_manifest",
     "new_file_name",
     "fsync_dir",
@@ -117,7 +118,7 @@ class Manifest:
                 )
             d["shards"] = tuple(ShardEntry(**s) for s in d["shards"])
             return cls(**d)
-        except (ValueError, KeyError, TypeError) as exc:
+        except (ValueError, KeyError, TypeError, AttributeError) as exc:  # AttributeError: not an object
             raise CorruptArchiveError(f"{where}: unreadable manifest: {exc}") from None
 
 
@@ -125,12 +126,23 @@ def now_utc() -> datetime:
     return datetime.now(timezone.utc)
 
 
+def table_checksum(manifest: Manifest, name: str) -> str | None:
+    """The checksum the manifest records for index file ``name`` (None in older archives)."""
+    checksums = manifest.extra.get("checksums") if isinstance(manifest.extra, dict) else None
+    value = checksums.get(name) if isinstance(checksums, dict) else None
+    return value if isinstance(value, str) else None
+
+
 def read_manifest(root: Path) -> Manifest:
     path = root / MANIFEST_NAME
     try:
-        text = path.read_text(encoding="utf-8")
+        data = path.read_bytes()
     except FileNotFoundError:
         raise ArchiveNotFoundError(f"no archive at {root} (no {MANIFEST_NAME})") from None
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:  # a damaged byte; not a ValueError to leak to callers
+        raise CorruptArchiveError(f"{path}: unreadable manifest: {exc}") from None
     return Manifest.from_json(text, path)
 
 

@@ -39,6 +39,7 @@ from mocap_archive.archive.layout import (
     new_file_name,
     now_utc,
     read_manifest,
+    table_checksum,
     writer_lock,
 )
 from mocap_archive.archive.shards import DEFAULT_SHARD_BYTES, ShardWriter, checksum
@@ -228,8 +229,8 @@ def append(
             settings or CodecSettings.from_dict(m.codec),
             generation=m.generation + 1,
             created_at=m.created_at,
-            index=read_table(root / m.index, CLIP_SCHEMA),
-            skeletons=read_table(root / m.skeletons, SKELETON_SCHEMA),
+            index=read_table(root / m.index, CLIP_SCHEMA, table_checksum(m, m.index)),
+            skeletons=read_table(root / m.skeletons, SKELETON_SCHEMA, table_checksum(m, m.skeletons)),
             base=m,
         ).run(files, device=device, shard_bytes=shard_bytes, batch_samples=batch_samples, on_progress=on_progress)
 
@@ -389,8 +390,10 @@ class _Packer:
         (self.root / INDEX_DIR).mkdir(exist_ok=True)
         index_name = new_file_name(INDEX_DIR, "clips", self.generation, ".parquet")
         skeleton_name = new_file_name(INDEX_DIR, "skeletons", self.generation, ".parquet")
-        write_table(index, self.root / index_name)
-        write_table(skeletons, self.root / skeleton_name)
+        checksums = {
+            index_name: write_table(index, self.root / index_name),
+            skeleton_name: write_table(skeletons, self.root / skeleton_name),
+        }
         fsync_dir(self.root / INDEX_DIR)
         all_shards = (self.base.shards if self.base else ()) + tuple(shards.entries)
         manifest = Manifest(
@@ -410,6 +413,7 @@ class _Packer:
             created_at=self.created_at,
             updated_at=now_utc().isoformat(),
             library_version=__version__,
+            extra={"checksums": checksums},
         )
         commit_manifest(self.root, manifest)
         collect_garbage(self.root, manifest)

@@ -16,7 +16,7 @@ from typing import Any
 import pyarrow as pa
 
 from mocap_archive.archive.index import CLIP_SCHEMA, SKELETON_SCHEMA, read_table
-from mocap_archive.archive.layout import Manifest, read_manifest
+from mocap_archive.archive.layout import Manifest, read_manifest, table_checksum
 from mocap_archive.archive.query import QuerySyntaxError, filter_table
 from mocap_archive.archive.shards import read_range
 from mocap_archive.bvh import read_hierarchy
@@ -67,8 +67,8 @@ class Archive:
         for attempt in range(_OPEN_ATTEMPTS):
             m = read_manifest(root)
             try:
-                index = read_table(root / m.index, CLIP_SCHEMA)
-                skeletons = read_table(root / m.skeletons, SKELETON_SCHEMA)
+                index = read_table(root / m.index, CLIP_SCHEMA, table_checksum(m, m.index))
+                skeletons = read_table(root / m.skeletons, SKELETON_SCHEMA, table_checksum(m, m.skeletons))
                 break
             except CorruptArchiveError:
                 # a writer may have committed a newer state and collected this one's tables
