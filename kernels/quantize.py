@@ -3,8 +3,8 @@
 One thread per global frame of a batch of clips (different skeletons, lengths and layouts).
 Given per-stream steps it quantizes the frame's continuous stream values onto their absolute
 grids (``q = rint(x / step)``), rebuilds the local transforms the way
-``codec.reconstruct.reconstruct`` does (DIRECTION twists quantized against the *decoded* parent,
-as the encoder's ``fill`` hook does), runs FK in the same thread and writes the frame's largest
+``codec.reconstruct.reconstruct`` does (LOCAL rotations and DIRECTION twists quantized against
+the *decoded* parent, as the encoder's ``fill`` hook does), runs FK in the same thread and writes the frame's largest
 error of the bounded points (joint positions, or shell vertices when ``shell_distance > 0``),
 plus a per-clip ``atomic_max``. Everything is float64 so that a CUDA and a CPU run agree with
 each other and with the numpy reference (``Encoder._quantize`` + ``fk_numpy`` + error).
@@ -377,6 +377,17 @@ def rotvec_to_quat(r: wp.vec3d) -> wp.quatd:
 
 
 @wp.func
+def continuous_rotvec(q: wp.quatd) -> wp.vec3d:
+    """Rotation vector with angle 2 atan2(|v|, w) in [0, 2 pi): no flip at half a turn."""
+    v = wp.vec3d(q[0], q[1], q[2])
+    s = wp.length(v)
+    scale = wp.float64(2.0)
+    if s >= wp.float64(1e-12):
+        scale = wp.float64(2.0) * wp.atan2(s, q[3]) / s
+    return v * scale
+
+
+@wp.func
 def grid_value(q: wp.array(dtype=wp.int64), step: wp.array(dtype=wp.float64), value: int, stream: int) -> wp.float64:
     return wp.float64(q[value]) * step[stream]
 
@@ -434,11 +445,19 @@ def quantize_kernel(
         if mode == FIXED:
             lrot = b.fixed_rot[jj]
         elif mode == LOCAL:
-            r = wp.vec3d(
-                grid_value(q, step, value_base + col, stream_base + col),
-                grid_value(q, step, value_base + col + 1, stream_base + col + 1),
-                grid_value(q, step, value_base + col + 2, stream_base + col + 2),
-            )
+            # closed loop: code the rotation relative to the decoded parent world rotation,
+            # in the hemisphere of the true local rotation (whose rotation vector is in cont)
+            v0 = value_base + col
+            true_local = rotvec_to_quat(wp.vec3d(b.cont[v0], b.cont[v0 + 1], b.cont[v0 + 2]))
+            target = wp.quat_inverse(parent_rot) * b.true_rot[i]
+            if wp.dot(target, true_local) < zero:
+                target = -target
+            rv = continuous_rotvec(target)
+            r = wp.vec3d(zero, zero, zero)
+            for k in range(3):
+                qk = wp.int64(wp.rint(rv[k] / step[stream_base + col + k]))
+                q[v0 + k] = qk
+                r[k] = wp.float64(qk) * step[stream_base + col + k]
             lrot = rotvec_to_quat(r)
         world = lrot
         if p >= 0:

@@ -39,7 +39,7 @@ from mocap_archive.codec.chains import chain_table, decoded_poles, motion_chains
 from mocap_archive.kernels.ik import IK, IK_VELOCITY, ik_residuals_numpy
 from mocap_archive.kernels.predict import choose_predictors_numpy, residual_cost, residuals_numpy
 from mocap_archive.metrics import acl_raw_bytes, position_errors, shell_vertices
-from mocap_archive.rotations import quat_rotate
+from mocap_archive.rotations import quat_conj, quat_mul, quat_rotate, rotvec_to_quat
 
 __all__ = ["Encoder", "EncodedClip", "encode"]
 
@@ -198,7 +198,12 @@ class Encoder:
     # ---- quantization and verification --------------------------------------------------
 
     def _quantize(self, a: _Analysis, steps: np.ndarray) -> np.ndarray:
-        """Integer streams (F, S) for the given per-group steps (closed loop for twists)."""
+        """Integer streams (F, S) for the given per-group steps.
+
+        Closed loop down the tree: a LOCAL joint codes its rotation relative to the *decoded*
+        parent world rotation (so its world error is its own quantization error only), a
+        DIRECTION joint its twist against the decoded parent.
+        """
         layout = a.layout
         s = steps[layout.stream_groups()][None, :]
         q = np.rint(a.continuous / s)
@@ -206,6 +211,12 @@ class Encoder:
         col = layout.columns
 
         def fill(j: int, parent_rot: np.ndarray, vals: np.ndarray) -> None:
+            if layout.rot_mode[j] == RotMode.LOCAL:
+                cols = [col[(j, StreamKind.ROTVEC, c)] for c in range(3)]
+                rv = _closed_loop_rotvec(parent_rot, a.world_rot[:, j], a.continuous[:, cols])
+                q[:, cols] = np.rint(rv / s[0, cols])
+                vals[:, cols] = q[:, cols] * s[0, cols]
+                return
             x, y, z = pole_frame_axes(a.poles[j])
             u = spherical_to_unit(vals[:, col[(j, StreamKind.THETA, 0)]], vals[:, col[(j, StreamKind.PHI, 0)]], x, y, z)
             tw = twist_angle(parent_rot, layout.rest_axis[j], u, a.world_rot[:, j])
@@ -352,6 +363,15 @@ def _continuous_rotvec(lrot: np.ndarray) -> np.ndarray:
     angle = 2.0 * np.arctan2(s, lrot[..., 3])
     scale = np.where(s < 1e-12, 2.0, angle / np.where(s < 1e-12, 1.0, s))
     return v * scale[..., None]
+
+
+def _closed_loop_rotvec(parent_rot: np.ndarray, world_rot: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    """Rotation vectors of ``parent_rot^-1 * world_rot`` in the hemisphere of the true local
+    rotation ``reference`` (its rotation vectors), so the stream stays as continuous as it."""
+    target = quat_mul(quat_conj(parent_rot), world_rot)
+    flip = np.sum(target * rotvec_to_quat(reference), axis=-1) < 0
+    target[flip] *= -1.0
+    return _continuous_rotvec(target)
 
 
 def encode(clip: Clip, settings: CodecSettings | None = None) -> EncodedClip:

@@ -1,8 +1,10 @@
 """Decoded stream values to local rotations and translations (the decoder's geometry).
 
 The encoder runs the same walk inside its verification loop, passing a ``fill`` hook that
-quantizes each DIRECTION joint's twist against the decoded parent just before it is used, so
-what the encoder measures is exactly what a decoder will produce.
+quantizes each coded joint against the decoded parent just before it is used (a LOCAL joint's
+rotation relative to the decoded parent world rotation, a DIRECTION joint's twist), so world
+rotation errors do not accumulate down the tree, and what the encoder measures is exactly what
+a decoder will produce.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ from mocap_archive.rotations import euler_to_quat, quat_conj, quat_identity, qua
 __all__ = ["reconstruct", "Fill"]
 
 #: encoder hook: (joint, decoded parent world rotation (F, 4), values (F, S)) -> None, fills
-#: the joint's DIRECTION streams in ``values`` in place
+#: the joint's LOCAL or DIRECTION streams in ``values`` in place
 Fill = Callable[[int, np.ndarray, np.ndarray], None]
 
 
@@ -55,6 +57,8 @@ def reconstruct(
             angles = np.array([fixed_of[c] for c in cols])
             lrot[:, j] = euler_to_quat(angles, sk.rotation_order(j))[None, :]
         elif mode == RotMode.LOCAL:
+            if fill is not None:
+                fill(j, parent_rot, values)
             lrot[:, j] = rotvec_to_quat(values[:, [col[(j, StreamKind.ROTVEC, c)] for c in range(3)]])
         if mode == RotMode.DIRECTION:
             if fill is not None:

@@ -10,8 +10,8 @@ component, which gives the per-group factors:
 - two-angle direction: ``sqrt(2) / 2 * s`` of direction; twist: ``s / 2``;
 - translation with k coded components: ``sqrt(k) / 2 * s``.
 
-LOCAL joints add their error to their parent's world rotation error; DIRECTION joints are coded
-against the decoded parent, so their world error does not accumulate. Each point then gives
+LOCAL and DIRECTION joints are coded against the decoded parent, so their world rotation error
+is their own quantization error and does not accumulate; FIXED joints inherit their parent's. Each point then gives
 each group touching it an equal share of eps (optimal for a single chain); a group takes the
 smallest share it is offered.
 """
@@ -54,10 +54,11 @@ def bound_coefficients(
             world_axis[j, group_of[(j, "dir")]] = _DIRECTION
             world[j] = world_axis[j]
             world[j, group_of[(j, "twist")]] = _TWIST
-        else:
+        elif mode == RotMode.LOCAL:  # coded against the decoded parent: no accumulation
+            world[j, group_of[(j, "rot")]] = _ROTVEC
+            world_axis[j] = world[j]
+        else:  # FIXED / NONE: exact local rotation, the parent's world error carries over
             world[j] = base
-            if mode == RotMode.LOCAL:
-                world[j, group_of[(j, "rot")]] += _ROTVEC
             world_axis[j] = world[j]
         if p >= 0:
             lever = world_axis[p] if layout.axis_child[p] == j else world[p]
