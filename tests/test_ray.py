@@ -72,8 +72,13 @@ def test_same_archive_as_local_pack_even_when_a_worker_crashes(ray_cluster, sour
     local = pack(sources, tmp_path / "local")
     marker = tmp_path / "crashed"
     fault = {"kind": "crash", "batch": 1, "marker": str(marker)}
-    remote = pack_distributed(sources, tmp_path / "ray", workers=2, batch_files=3, read_files=4, _fault=fault)
+    seen = []
+    remote = pack_distributed(
+        sources, tmp_path / "ray", workers=2, batch_files=3, read_files=4, on_progress=seen.append, _fault=fault
+    )
     assert marker.exists()  # the worker did die once
+    assert seen[-1].files_done == seen[-1].files_total == 14 and seen[-1].bytes_done == seen[-1].bytes_total
+    assert (seen[-1].clips_packed, seen[-1].failed) == (10, 2)
     assert remote.packed == local.packed and len(local.packed) == 10
     assert remote.duplicates == local.duplicates and len(local.duplicates) == 2
     assert remote.failed == local.failed

@@ -379,6 +379,7 @@ class _Run:
         self.batch_files: dict[int, list[int]] = {}
         self.done_files = 0
         self.done_bytes = 0
+        self.reported = -1  # files_done of the last progress report
         self.shard_entries: list[ShardEntry] = []
         opts: dict[str, Any] = {"max_restarts": retries, "max_task_retries": retries, "num_cpus": 1}
         if plan.gpus:
@@ -431,7 +432,7 @@ class _Run:
         local.close(len(self.files) - 1)
         while self.in_flight:
             self._poll(None)
-        if self.on_progress is not None and (not self.files or self.done_files < len(self.files)):
+        if self.reported != len(self.files):  # files decided after the last batch, or none at all
             self._progress()
 
     def _decide(self, meta: dict) -> bool:
@@ -492,6 +493,7 @@ class _Run:
     def _progress(self) -> None:
         if self.on_progress is None:
             return
+        self.reported = self.done_files
         packed = sum(len(r.packed) for r in self.results.values())
         failed = len(self.read_failed) + sum(len(r.failed) for r in self.results.values())
         self.on_progress(
