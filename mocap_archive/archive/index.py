@@ -172,9 +172,10 @@ def read_table(path: Path, schema: pa.Schema, checksum: str | None = None) -> pa
         raise CorruptArchiveError(f"{path}: index table is damaged (checksum mismatch)")
     try:
         table = pq.read_table(pa.BufferReader(data))
+        table.validate(full=True)  # e.g. invalid UTF-8 in a string column, found now, not later
+        missing = [n for n in schema.names if n not in table.column_names]
     except Exception as exc:  # noqa: BLE001 - whatever pyarrow raises on damaged bytes
         raise CorruptArchiveError(f"{path}: unreadable index table: {type(exc).__name__}: {exc}") from None
-    missing = [n for n in schema.names if n not in table.column_names]
     if missing:
         raise CorruptArchiveError(f"{path}: index table lacks columns {missing}")
     return table
