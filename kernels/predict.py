@@ -285,3 +285,17 @@ def integrate(residuals: wp.array, predictor: wp.array, layout: StreamLayout, q:
         device=dev,
     )
     return q
+
+
+def integrate_frames(first: np.ndarray, r: np.ndarray, predictors: np.ndarray, device: wp.DeviceLike = "cpu") -> np.ndarray:
+    """:func:`integrate_numpy`'s signature on :func:`integrate_kernel` (one thread per stream):
+    the decoder's fast path when the damped recursion would loop over frames in Python."""
+    frames, streams = r.shape[0] + 1, len(first)
+    flat = np.concatenate([np.asarray(first, np.int64)[None, :], np.asarray(r, np.int64)]).reshape(-1)
+    layout = StreamLayout(np.arange(streams), np.full(streams, frames), np.full(streams, max(streams, 1)), device)
+    q = integrate(
+        wp.array(flat, dtype=wp.int64, device=device),
+        wp.array(np.asarray(predictors, np.int32), dtype=wp.int32, device=device),
+        layout,
+    )
+    return q.numpy().reshape(frames, streams)

@@ -24,7 +24,7 @@ from mocap_archive.codec.reconstruct import reconstruct
 from mocap_archive.errors import CorruptClipError
 from mocap_archive.kernels.fk import fk_numpy
 from mocap_archive.kernels.ik import ik_integrate_numpy
-from mocap_archive.kernels.predict import integrate_numpy
+from mocap_archive.kernels.predict import DAMPED, integrate_frames, integrate_numpy
 from mocap_archive.skeleton import Skeleton
 
 __all__ = ["DecodedClip", "Decoder", "decode"]
@@ -107,7 +107,7 @@ class Decoder:
         elif len(modes):
             q = _integrate_ik(layout, ik_chains, modes, pred_ids, first, resid, s_ee, ee_first, steps, poles)
         else:
-            q = integrate_numpy(first, resid, pred_ids)
+            q = _integrate(first, resid, pred_ids)
         if frames is not None:
             q = q[frames]
         values = q * steps[layout.stream_groups()][None, :]
@@ -150,6 +150,14 @@ def _integrate_ik(layout, chains, modes, pred_ids, first, resid, s_ee, ee_first,
     q = integrate_numpy(first, resid[:, :streams], temporal)
     table = chain_table(layout, chains, poles, steps)
     return ik_integrate_numpy(q, resid[:, :streams], table, ee.reshape(len(q), -1, 3), s_ee, modes)
+
+
+def _integrate(first: np.ndarray, resid: np.ndarray, pred_ids: np.ndarray) -> np.ndarray:
+    """Integer streams from residuals; the damped recursion runs as a compiled Warp CPU kernel
+    (a frame loop in numpy costs milliseconds), everything else as numpy cumulative sums."""
+    if len(resid) > 32 and np.any(pred_ids == DAMPED):
+        return integrate_frames(first, resid, pred_ids)
+    return integrate_numpy(first, resid, pred_ids)
 
 
 def decode(data: bytes, skeleton: Skeleton, frames: slice | None = None) -> DecodedClip:

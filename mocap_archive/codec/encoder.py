@@ -210,19 +210,21 @@ class Encoder:
         values = q * s
         col = layout.columns
 
-        def fill(j: int, parent_rot: np.ndarray, vals: np.ndarray) -> None:
-            if layout.rot_mode[j] == RotMode.LOCAL:
-                cols = [col[(j, StreamKind.ROTVEC, c)] for c in range(3)]
-                rv = _closed_loop_rotvec(parent_rot, a.world_rot[:, j], a.continuous[:, cols])
+        def fill(joints: np.ndarray, parent_rot: np.ndarray, vals: np.ndarray) -> None:
+            if layout.rot_mode[joints[0]] == RotMode.LOCAL:
+                cols = np.array([[col[(int(j), StreamKind.ROTVEC, c)] for c in range(3)] for j in joints])
+                rv = _closed_loop_rotvec(parent_rot, a.world_rot[:, joints], a.continuous[:, cols])
                 q[:, cols] = np.rint(rv / s[0, cols])
                 vals[:, cols] = q[:, cols] * s[0, cols]
                 return
-            x, y, z = pole_frame_axes(a.poles[j])
-            u = spherical_to_unit(vals[:, col[(j, StreamKind.THETA, 0)]], vals[:, col[(j, StreamKind.PHI, 0)]], x, y, z)
-            tw = twist_angle(parent_rot, layout.rest_axis[j], u, a.world_rot[:, j])
-            c = col[(j, StreamKind.TWIST, 0)]
-            q[:, c] = np.rint(tw / s[0, c])
-            vals[:, c] = q[:, c] * s[0, c]
+            x, y, z = pole_frame_axes(a.poles[joints])
+            theta = vals[:, [col[(int(j), StreamKind.THETA, 0)] for j in joints]]
+            phi = vals[:, [col[(int(j), StreamKind.PHI, 0)] for j in joints]]
+            u = spherical_to_unit(theta, phi, x, y, z)
+            tw = twist_angle(parent_rot, layout.rest_axis[joints], u, a.world_rot[:, joints])
+            cols = [col[(int(j), StreamKind.TWIST, 0)] for j in joints]
+            q[:, cols] = np.rint(tw / s[0, cols])
+            vals[:, cols] = q[:, cols] * s[0, cols]
 
         self._last_lrot = reconstruct(layout, values, a.fixed, a.poles, fill)
         return q.astype(np.int64)

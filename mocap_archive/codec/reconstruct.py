@@ -5,6 +5,9 @@ quantizes each coded joint against the decoded parent just before it is used (a 
 rotation relative to the decoded parent world rotation, a DIRECTION joint's twist), so world
 rotation errors do not accumulate down the tree, and what the encoder measures is exactly what
 a decoder will produce.
+
+The walk goes level by level (all joints of one depth at once, their parents being done), so
+its numpy cost grows with the skeleton's depth, not its joint count.
 """
 
 from __future__ import annotations
@@ -19,9 +22,9 @@ from mocap_archive.rotations import euler_to_quat, quat_conj, quat_identity, qua
 
 __all__ = ["reconstruct", "Fill"]
 
-#: encoder hook: (joint, decoded parent world rotation (F, 4), values (F, S)) -> None, fills
-#: the joint's LOCAL or DIRECTION streams in ``values`` in place
-Fill = Callable[[int, np.ndarray, np.ndarray], None]
+#: encoder hook: (joints (K,) of one mode and level, their decoded parent world rotations
+#: (F, K, 4), values (F, S)) -> None; fills those joints' streams in ``values`` in place
+Fill = Callable[[np.ndarray, np.ndarray, np.ndarray], None]
 
 
 def reconstruct(
@@ -43,40 +46,59 @@ def reconstruct(
     sk = layout.skeleton
     frames = values.shape[0]
     lrot = quat_identity((frames, sk.num_joints))
-    ltrans = np.broadcast_to(sk.offsets, (frames, sk.num_joints, 3)).copy()
     fixed_of = dict(zip(layout.fixed_columns().tolist(), np.asarray(fixed, dtype=np.float64)))
     col = layout.columns
-    grot = np.empty((frames, sk.num_joints, 4))
-    for j in range(sk.num_joints):
+    mode = layout.rot_mode
+    for j in np.flatnonzero(mode == RotMode.FIXED):
         start = int(sk.channel_start[j])
-        mode = layout.rot_mode[j]
-        p = sk.parents[j]
-        parent_rot = grot[:, p] if p >= 0 else quat_identity((frames,))
-        if mode == RotMode.FIXED:
-            cols = [start + k for k, c in enumerate(sk.channels[j]) if c.endswith("rotation")]
-            angles = np.array([fixed_of[c] for c in cols])
-            lrot[:, j] = euler_to_quat(angles, sk.rotation_order(j))[None, :]
-        elif mode == RotMode.LOCAL:
+        cols = [start + k for k, c in enumerate(sk.channels[j]) if c.endswith("rotation")]
+        lrot[:, j] = euler_to_quat(np.array([fixed_of[c] for c in cols]), sk.rotation_order(j))[None, :]
+    needs_world = fill is not None or np.any(mode == RotMode.DIRECTION)
+    if not needs_world:  # the decoder's common case: every rotation is local already
+        local = np.flatnonzero(mode == RotMode.LOCAL)
+        lrot[:, local] = rotvec_to_quat(values[:, _rotvec_columns(col, local)])
+        return lrot, _translations(layout, values, fixed_of)
+    # world rotations, one extra slot holding the identity for roots' parents
+    grot = quat_identity((frames, sk.num_joints + 1))
+    parents = np.where(sk.parents < 0, sk.num_joints, sk.parents)
+    for level in range(int(sk.depth.max()) + 1):
+        at = sk.depth == level
+        local = np.flatnonzero(at & (mode == RotMode.LOCAL))
+        if len(local):
             if fill is not None:
-                fill(j, parent_rot, values)
-            lrot[:, j] = rotvec_to_quat(values[:, [col[(j, StreamKind.ROTVEC, c)] for c in range(3)]])
-        if mode == RotMode.DIRECTION:
+                fill(local, grot[:, parents[local]], values)
+            lrot[:, local] = rotvec_to_quat(values[:, _rotvec_columns(col, local)])
+        direction = np.flatnonzero(at & (mode == RotMode.DIRECTION))
+        if len(direction):
+            parent_rot = grot[:, parents[direction]]
             if fill is not None:
-                fill(j, parent_rot, values)
-            x, y, z = pole_frame_axes(poles[j])
-            u = spherical_to_unit(
-                values[:, col[(j, StreamKind.THETA, 0)]], values[:, col[(j, StreamKind.PHI, 0)]], x, y, z
-            )
-            twist = values[:, col[(j, StreamKind.TWIST, 0)]]
-            grot[:, j] = direction_rotation(parent_rot, layout.rest_axis[j], u, twist)
-            lrot[:, j] = quat_mul(quat_conj(parent_rot), grot[:, j])
-        else:
-            grot[:, j] = quat_mul(parent_rot, lrot[:, j])
-        if layout.trans_mode[j] != TransMode.NONE:
-            pos_cols = [start + k for k, c in enumerate(sk.channels[j]) if c.endswith("position")]
-            for a, cidx in zip(sk.position_axes(j), pos_cols):
-                if layout.trans_mode[j] == TransMode.FIXED:
-                    ltrans[:, j, a] = fixed_of[cidx]
-                else:
-                    ltrans[:, j, a] = values[:, col[(j, StreamKind.TRANS, a)]]
-    return lrot, ltrans
+                fill(direction, parent_rot, values)
+            x, y, z = pole_frame_axes(poles[direction])
+            theta = values[:, [col[(j, StreamKind.THETA, 0)] for j in direction]]
+            phi = values[:, [col[(j, StreamKind.PHI, 0)] for j in direction]]
+            twist = values[:, [col[(j, StreamKind.TWIST, 0)] for j in direction]]
+            world = direction_rotation(parent_rot, layout.rest_axis[direction], spherical_to_unit(theta, phi, x, y, z), twist)
+            lrot[:, direction] = quat_mul(quat_conj(parent_rot), world)
+        joints = np.flatnonzero(at)
+        grot[:, joints] = quat_mul(grot[:, parents[joints]], lrot[:, joints])
+    return lrot, _translations(layout, values, fixed_of)
+
+
+def _rotvec_columns(col: dict, joints: np.ndarray) -> np.ndarray:
+    """(K, 3) stream columns of the rotation vectors of LOCAL ``joints``."""
+    return np.array([[col[(int(j), StreamKind.ROTVEC, c)] for c in range(3)] for j in joints], dtype=np.int64).reshape(-1, 3)
+
+
+def _translations(layout: Layout, values: np.ndarray, fixed_of: dict[int, float]) -> np.ndarray:
+    """Offsets, with FIXED and CODED position channels in place."""
+    sk = layout.skeleton
+    ltrans = np.broadcast_to(sk.offsets, (values.shape[0], sk.num_joints, 3)).copy()
+    for j in np.flatnonzero(layout.trans_mode != TransMode.NONE):
+        start = int(sk.channel_start[j])
+        pos_cols = [start + k for k, c in enumerate(sk.channels[j]) if c.endswith("position")]
+        for a, cidx in zip(sk.position_axes(j), pos_cols):
+            if layout.trans_mode[j] == TransMode.FIXED:
+                ltrans[:, j, a] = fixed_of[cidx]
+            else:
+                ltrans[:, j, a] = values[:, layout.columns[(int(j), StreamKind.TRANS, a)]]
+    return ltrans

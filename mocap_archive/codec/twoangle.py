@@ -36,10 +36,10 @@ def _least_aligned_axis(v: np.ndarray) -> np.ndarray:
 
 
 def pole_frame_axes(pole: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Orthonormal (x, y, z) with z along ``pole``, derived deterministically from it."""
-    z = pole / np.linalg.norm(pole)
+    """Orthonormal (x, y, z) with z along ``pole`` ``[..., 3]``, derived deterministically."""
+    z = pole / np.linalg.norm(pole, axis=-1, keepdims=True)
     x = np.cross(z, _least_aligned_axis(z))
-    x /= np.linalg.norm(x)
+    x /= np.linalg.norm(x, axis=-1, keepdims=True)
     return x, np.cross(z, x), z
 
 
