@@ -56,6 +56,7 @@ from typing import Any
 from mocap_archive.archive.index import CLIP_SCHEMA, SKELETON_SCHEMA, ClipRecord, clip_row, skeleton_row
 from mocap_archive.archive.layout import ShardEntry, now_utc, writer_lock
 from mocap_archive.archive.pack import (
+    DEFAULT_BATCH_CLIPS,
     DEFAULT_BATCH_SAMPLES,
     DuplicateFile,
     FailedFile,
@@ -548,7 +549,7 @@ class _LocalBatches:
     def add(self, index: int, samples: int) -> None:
         self.open.append(index)
         self.samples += samples
-        if self.samples >= DEFAULT_BATCH_SAMPLES:
+        if self.samples >= DEFAULT_BATCH_SAMPLES or len(self.open) >= DEFAULT_BATCH_CLIPS:
             self.close(index)
 
     def close(self, last: int) -> None:
