@@ -34,6 +34,7 @@ from mocap_archive.errors import ArchiveExistsError, ClipNotFoundError, MocapArc
 __all__ = ["main", "build_parser", "command"]
 
 EXIT_OK, EXIT_FAILURES, EXIT_USAGE = 0, 1, 2
+DEVICES = ("auto", "cuda", "cpu", "numpy")
 #: misuse, reported with exit code 2 (fix the command); other library errors give 1
 _USAGE_ERRORS = (SettingsError, ArchiveExistsError, ClipNotFoundError, FileNotFoundError)
 _SUMMARY_COLUMNS = ["clip_id", "frames", "fps", "joints", "duration", "coded_bytes", "bvh_bytes", "max_error"]
@@ -149,18 +150,45 @@ def _report_pack(report: PackReport, as_json: bool) -> int:
 # ---- pack / append --------------------------------------------------------------------------
 
 
-def _pack_args(p: argparse.ArgumentParser) -> None:
+def _device_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--device", choices=DEVICES, default="auto",
+                   help="Warp kernels on cuda or cpu, 'auto' (cuda when Warp sees a GPU, else cpu; "
+                        "the default), or the numpy reference path")
+
+
+def _device(name: str) -> str | None:
+    """The encoder's device argument: None for the numpy reference path."""
+    if name == "numpy":
+        return None
+    if name == "auto":
+        import warp as wp
+
+        return "cuda" if wp.get_cuda_device_count() > 0 else "cpu"
+    return name
+
+
+def _codec_args(p: argparse.ArgumentParser) -> None:
+    """Codec options shared by the commands that encode."""
     defaults = CodecSettings()
-    p.add_argument("sources", nargs="+", metavar="SOURCE", help="BVH files, folders (recursive) or globs")
-    p.add_argument("-o", "--output", required=True, metavar="ARCHIVE", help="archive folder to create")
     p.add_argument("--error-bound", type=float, default=defaults.error_bound, metavar="EPS",
                    help=f"largest world-space error, in the files' length unit (default {defaults.error_bound})")
     p.add_argument("--metric", choices=METRICS, default=defaults.metric)
     p.add_argument("--representation", choices=REPRESENTATIONS, default=defaults.representation)
     p.add_argument("--predictor", choices=PREDICTORS, default=defaults.predictor, metavar="NAME",
                    help=f"one of {', '.join(PREDICTORS)} (default {defaults.predictor})")
-    p.add_argument("--device", choices=("numpy", "cpu", "cuda"), default="numpy",
-                   help="numpy reference path, or Warp kernels on cpu / cuda (default numpy)")
+    _device_arg(p)
+
+
+def _codec_settings(args: argparse.Namespace) -> CodecSettings:
+    return CodecSettings(
+        error_bound=args.error_bound, metric=args.metric, representation=args.representation, predictor=args.predictor
+    )
+
+
+def _pack_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("sources", nargs="+", metavar="SOURCE", help="BVH files, folders (recursive) or globs")
+    p.add_argument("-o", "--output", required=True, metavar="ARCHIVE", help="archive folder to create")
+    _codec_args(p)
     p.add_argument("--shard-size", type=float, default=256, metavar="MB", help="shard file size (default 256)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing archive")
     p.add_argument("--ray", metavar="ADDRESS",
@@ -172,15 +200,9 @@ def _pack_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print the pack report as JSON on stdout")
 
 
-def _device(name: str) -> str | None:
-    return None if name == "numpy" else name
-
-
 @command("pack", "pack BVH files into a new archive", _pack_args)
 def _pack(args: argparse.Namespace) -> int:
-    settings = CodecSettings(
-        error_bound=args.error_bound, metric=args.metric, representation=args.representation, predictor=args.predictor
-    )
+    settings = _codec_settings(args)
     if not args.shard_size > 0:
         raise SettingsError("--shard-size must be positive")
     if args.workers is not None and not args.ray:
@@ -194,7 +216,7 @@ def _pack(args: argparse.Namespace) -> int:
             address=args.ray,
             settings=settings,
             workers=args.workers,
-            device="auto" if args.device == "numpy" else args.device,
+            device="auto" if args.device in ("auto", "numpy") else args.device,
             shard_bytes=int(args.shard_size * (1 << 20)),
             overwrite=args.overwrite,
             on_progress=_ProgressBar(),
@@ -215,7 +237,7 @@ def _pack(args: argparse.Namespace) -> int:
 def _append_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("archive", metavar="ARCHIVE")
     p.add_argument("sources", nargs="+", metavar="SOURCE", help="BVH files, folders (recursive) or globs")
-    p.add_argument("--device", choices=("numpy", "cpu", "cuda"), default="numpy")
+    _device_arg(p)
     p.add_argument("--json", action="store_true")
 
 
@@ -437,25 +459,6 @@ if __name__ == "__main__":
 
 
 # ---- bench ----------------------------------------------------------------------------------
-
-
-def _codec_args(p: argparse.ArgumentParser) -> None:
-    """Codec options shared by the commands that encode."""
-    defaults = CodecSettings()
-    p.add_argument("--error-bound", type=float, default=defaults.error_bound, metavar="EPS",
-                   help=f"largest world-space error, in the files' length unit (default {defaults.error_bound})")
-    p.add_argument("--metric", choices=METRICS, default=defaults.metric)
-    p.add_argument("--representation", choices=REPRESENTATIONS, default=defaults.representation)
-    p.add_argument("--predictor", choices=PREDICTORS, default=defaults.predictor, metavar="NAME",
-                   help=f"one of {', '.join(PREDICTORS)} (default {defaults.predictor})")
-    p.add_argument("--device", choices=("numpy", "cpu", "cuda"), default="numpy",
-                   help="numpy reference path, or Warp kernels on cpu / cuda (default numpy)")
-
-
-def _codec_settings(args: argparse.Namespace) -> CodecSettings:
-    return CodecSettings(
-        error_bound=args.error_bound, metric=args.metric, representation=args.representation, predictor=args.predictor
-    )
 
 
 def _bench_args(p: argparse.ArgumentParser) -> None:
