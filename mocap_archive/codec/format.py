@@ -41,6 +41,7 @@ MAGIC = b"MCAC"
 FORMAT_VERSION = 1
 _FIXED = struct.Struct("<4sBBBBIII")
 _CHECK = 8
+_MAX_HEADER_BYTES = 1 << 28  # far above any real header (a few bytes per stream)
 
 #: format constants: never renumber, only append
 REPRESENTATION_IDS = {"local": 0, "two-angle": 1}
@@ -85,9 +86,13 @@ def unpack_container(data: bytes) -> Container:
     view = memoryview(data)
     if _checksum(view[:end]) != bytes(view[end:]):
         raise CorruptClipError("coded clip checksum mismatch")
+    raw = bytes(view[_FIXED.size : _FIXED.size + hlen])
     try:
-        header = _zd.decompress(bytes(view[_FIXED.size : _FIXED.size + hlen]))
-    except zstandard.ZstdError as exc:
+        # the frame declares its size: refuse an absurd one instead of trying to allocate it
+        if zstandard.frame_content_size(raw) > _MAX_HEADER_BYTES:
+            raise CorruptClipError("coded clip header declares an impossible size")
+        header = _zd.decompress(raw, max_output_size=_MAX_HEADER_BYTES)
+    except (zstandard.ZstdError, MemoryError) as exc:
         raise CorruptClipError(f"coded clip header does not decompress: {exc}") from None
     return Container(coder_id, rep_id, frames, header, bytes(view[_FIXED.size + hlen : end]))
 
