@@ -274,6 +274,7 @@ class _Packer:
         self.skeleton_ids = set(skeletons.column("skeleton_id").to_pylist())
         self.report = PackReport(str(root), generation)
         self.rows: list[dict] = []
+        self.row_tables: list[pa.Table] = []  # earlier batches' rows, columnar (~10x smaller than dicts)
         self.skeleton_rows: list[dict] = []
 
     def run(
@@ -299,7 +300,7 @@ class _Packer:
                             done, len(files), done_bytes, sum(sizes), len(self.report.packed), len(self.report.failed)
                         )
                     )
-        if self.rows or self.base is None:
+        if self.rows or self.row_tables or self.base is None:
             self._commit(shards)
         self.report.seconds = time.perf_counter() - start
         return self.report
@@ -362,6 +363,7 @@ class _Packer:
             return
         results = self.encoder.encode_batch([p.clip for p in batch], device=device)
         packed_at = now_utc()
+        start = len(self.rows)
         for p, enc in zip(batch, results):
             if isinstance(enc, MocapArchiveError):
                 self._fail(p.src, type(enc).__name__, str(enc))
@@ -377,13 +379,16 @@ class _Packer:
                     enc.acl_raw_bytes, enc.max_error, self.settings.error_bound,
                 )
             )
+        if len(self.rows) > start:  # memory per clip stays a few hundred bytes, however many clips
+            self.row_tables.append(pa.Table.from_pylist(self.rows[start:], schema=CLIP_SCHEMA))
+            del self.rows[start:]
 
     def _fail(self, src: SourceFile, error: str, reason: str, line: int | None = None) -> None:
         self.report.failed.append(FailedFile(str(src.path), src.clip_id, error, reason, line))
 
     def _commit(self, shards: ShardWriter) -> None:
         """Write the new index tables, then switch the manifest, then drop unreferenced files."""
-        index = append_rows(self.index, self.rows, CLIP_SCHEMA)
+        index = append_rows(pa.concat_tables([self.index, *self.row_tables]), self.rows, CLIP_SCHEMA)
         skeletons = append_rows(self.skeletons, self.skeleton_rows, SKELETON_SCHEMA)
         used = set(index.column("skeleton_id").to_pylist())  # skeletons of failed files drop out
         skeletons = skeletons.filter(pa.array([s in used for s in skeletons.column("skeleton_id").to_pylist()], pa.bool_()))
