@@ -20,8 +20,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 from mocap_archive.archive import Archive, pack
 from mocap_archive.bvh import read_bvh
 from mocap_archive.codec import CodecSettings

@@ -116,12 +116,14 @@ def test_round_trip_within_bound(predictor, ee_step):
     assert err == pytest.approx(coded.max_error, rel=1e-6, abs=1e-12)
 
 
-def test_auto_picks_ik_when_the_end_effector_is_free(walk):
-    # an end-effector grid this fine makes the IK option cheap on angles but its stream costly;
-    # with a coarse grid the chains keep the temporal choice. Either way it decodes.
+def test_auto_stays_temporal_and_ik_is_opt_in(walk):
+    """IK never paid for its end-effector streams on the dev clips, so "auto" does not try it;
+    asking for it codes every chain with it, at any end-effector grid, within the bound."""
+    auto = encode(walk, CodecSettings(representation="two-angle", predictor="auto"))
+    assert not {"ik", "ik-velocity"} & set(auto.predictors)
     for step in (1e-3, 8.0):
-        s = CodecSettings(representation="two-angle", predictor="auto", ik_ee_step=step)
-        coded = encode(walk, s)
+        coded = encode(walk, CodecSettings(representation="two-angle", predictor="ik", ik_ee_step=step))
+        assert "ik" in coded.predictors
         decoded = decode(coded.data, walk.skeleton)
         assert position_errors(walk.world()[0], decoded.world_positions()).max <= 0.01
 

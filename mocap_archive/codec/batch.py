@@ -13,7 +13,9 @@ decode with the ordinary numpy :class:`~mocap_archive.codec.Decoder`.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -179,20 +181,36 @@ def encode_batch_device(
     dev = wp.get_device(device)
     results: list[EncodedClip | MocapArchiveError | None] = [None] * len(clips)
     jobs: list[_Job] = []
-    eps = settings.error_bound
-    for i, clip in enumerate(clips):
-        try:
-            if clip.num_frames < 1:
-                raise MocapArchiveError(f"{clip.source or 'clip'}: no frames to encode")
-            a = encoder._analyse(clip)
-            base = allocate_steps(encoder._coefficients(a), eps)
-            jobs.append(_Job(i, a, quantize_clip(a), base, a.layout.stream_groups()))
-        except MocapArchiveError as exc:
-            results[i] = exc
+    for i, job in enumerate(_host_map(lambda ic: _prepare(encoder, *ic), list(enumerate(clips)))):
+        if isinstance(job, MocapArchiveError):
+            results[i] = job
+        else:
+            jobs.append(job)
     for group in _launch_groups(jobs, max(1, int(max_frames)), _budget(dev, max_bytes)):
         for job, res in zip(group, _encode_group(encoder, group, dev)):
             results[job.index] = res
     return results  # type: ignore[return-value]
+
+
+def _host_map(fn, items: list) -> list:
+    """Per-clip host stages on a thread pool: zstd and the larger numpy operations release the
+    GIL, so a many-core GPU host is not left waiting on one core."""
+    workers = min(32, os.cpu_count() or 1, len(items))
+    if workers <= 1:
+        return [fn(x) for x in items]
+    with ThreadPoolExecutor(workers) as pool:
+        return list(pool.map(fn, items))
+
+
+def _prepare(encoder: Encoder, index: int, clip: Clip) -> "_Job | MocapArchiveError":
+    try:
+        if clip.num_frames < 1:
+            raise MocapArchiveError(f"{clip.source or 'clip'}: no frames to encode")
+        a = encoder._analyse(clip)
+        base = allocate_steps(encoder._coefficients(a), encoder.settings.error_bound)
+        return _Job(index, a, quantize_clip(a), base, a.layout.stream_groups())
+    except MocapArchiveError as exc:
+        return exc
 
 
 def _encode_group(encoder: Encoder, jobs: list[_Job], device: wp.Device) -> list[EncodedClip | MocapArchiveError]:
@@ -277,14 +295,12 @@ def _encode_group(encoder: Encoder, jobs: list[_Job], device: wp.Device) -> list
     ids = ids.numpy().astype(np.uint8)
     pos_max, pos_sum = out.frame_pos_max.numpy(), out.frame_pos_sum.numpy()
 
-    results: list[EncodedClip | MocapArchiveError] = []
-    for c, job in enumerate(jobs):
-        a = job.analysis
+    def finish(c: int) -> EncodedClip | MocapArchiveError:
+        a = jobs[c].analysis
         if failed[c]:
-            results.append(MocapArchiveError(f"{a.clip.source}: cannot meet error bound {eps}"))
-            continue
+            return MocapArchiveError(f"{a.clip.source}: cannot meet error bound {eps}")
         f0, f1 = host.frame_start[c], host.frame_start[c + 1]
-        joints = job.kclip.num_joints
+        joints = jobs[c].kclip.num_joints
         pos_err = PositionErrors(
             per_joint_mean=np.zeros(0),  # not measured per joint on the device
             mean=float(pos_sum[f0:f1].sum() / max((f1 - f0) * joints, 1)),
@@ -292,12 +308,14 @@ def _encode_group(encoder: Encoder, jobs: list[_Job], device: wp.Device) -> list
             per_joint_max=np.zeros(0),
         )
         s0, s1 = host.stream_start[c], host.stream_start[c + 1]
+        clip_ids, clip_res, chain_header = ids[s0:s1], r_all[c][1:], b""
+        if name.startswith("ik"):  # IK chains: the encoder's own (numpy) predictor, per clip
+            clip_ids, clip_res, chain_header = encoder._predict(a, best_steps[c], q_all[c])
         try:
-            results.append(
-                encoder._pack(
-                    a, best_steps[c], ids[s0:s1], q_all[c], r_all[c][1:], best_gain[c], clip_err[c], pos_err
-                )
+            return encoder._pack(
+                a, best_steps[c], clip_ids, q_all[c], clip_res, best_gain[c], clip_err[c], pos_err, chain_header
             )
         except MocapArchiveError as exc:
-            results.append(exc)
-    return results
+            return exc
+
+    return _host_map(finish, list(range(n)))

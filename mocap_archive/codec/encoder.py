@@ -33,11 +33,11 @@ from mocap_archive.codec.twoangle import (
     twist_angle,
     unit_to_spherical,
 )
+from mocap_archive.codec.chains import chain_table, decoded_poles, motion_chains
 from mocap_archive.errors import MocapArchiveError
 from mocap_archive.kernels.fk import fk_numpy
-from mocap_archive.codec.chains import chain_table, decoded_poles, motion_chains
-from mocap_archive.kernels.ik import IK, IK_VELOCITY, ik_residuals_numpy
-from mocap_archive.kernels.predict import choose_predictors_numpy, residual_cost, residuals_numpy
+from mocap_archive.kernels.ik import ik_residuals_numpy
+from mocap_archive.kernels.predict import choose_predictors_numpy, residuals_numpy
 from mocap_archive.metrics import acl_raw_bytes, position_errors, shell_vertices
 from mocap_archive.rotations import quat_conj, quat_mul, quat_rotate, rotvec_to_quat
 
@@ -273,15 +273,16 @@ class Encoder:
         """Predictor ids (S,), residuals (F-1, S + 3 K) and the header bytes of the K chains
         predicted by IK (empty when none: a clip without IK is coded as before).
 
-        "ik" / "ik-velocity" put every chain's THETA/PHI streams on that predictor; "auto" on
-        the two-angle form keeps, per chain, the cheapest of the temporal choice, ik and
-        ik-velocity by :func:`residual_cost`, counting the end-effector streams of the IK options.
-        The end-effector streams (linear predictor) follow the regular streams in the payload.
+        "auto" picks the cheapest temporal predictor per stream; "ik" / "ik-velocity" put every
+        chain's THETA/PHI streams on that predictor (IK is not tried under "auto": on the dev
+        clips it never paid for its end-effector streams, see benchmarks/results/rd.md). The
+        end-effector streams (linear predictor) follow the regular streams in the payload.
         """
         name = self.settings.predictor
-        if name == "auto" or name.startswith("ik"):
-            pred_ids, residuals = choose_predictors_numpy(q)
-        else:
+        pred_ids, residuals = choose_predictors_numpy(q)
+        if name == "auto":
+            return pred_ids, residuals, b""
+        if not name.startswith("ik"):
             pid = PREDICTOR_IDS[name]
             return np.full(q.shape[1], pid, np.uint8), residuals_numpy(q, pid), b""
         chains = motion_chains(a.layout) if len(q) >= 2 else []
@@ -293,35 +294,17 @@ class Encoder:
         tip = [c.end_effector for c in chains]
         ee = np.rint((a.true_pos[:, tip] - a.true_pos[:, base]) / s_ee).astype(np.int64)
         ee_res = residuals_numpy(ee.reshape(len(q), -1), PREDICTOR_IDS["linear"]).reshape(len(q) - 1, -1, 3)
-        options = [IK, IK_VELOCITY] if name == "auto" else [PREDICTOR_IDS[name]]
+        mode = PREDICTOR_IDS[name]
         cols = [table.columns(c) for c in range(len(chains))]
-        best = np.zeros(len(chains), np.int64)  # 0: keep the temporal choice
-        cost = np.array([residual_cost(residuals[:, cc]).sum() for cc in cols]) if name == "auto" else np.full(len(chains), np.inf)
-        ee_cost = residual_cost(ee_res.reshape(len(q) - 1, -1)).reshape(-1, 3).sum(axis=1)
-        ik_res = {}
-        for mode in options:
-            ik_res[mode] = ik_residuals_numpy(q, table, ee, s_ee, np.full(len(chains), mode))
-            for c, cc in enumerate(cols):
-                total = residual_cost(ik_res[mode][:, cc]).sum() + ee_cost[c]
-                if total < cost[c]:
-                    cost[c], best[c] = total, mode
-        used = np.flatnonzero(best)
-        if len(used) == 0:
-            return pred_ids, residuals, b""
+        ik_res = ik_residuals_numpy(q, table, ee, s_ee, np.full(len(chains), mode))
         ik_ids, ik_residuals = pred_ids.copy(), residuals.copy()
-        for c in used:
-            ik_residuals[:, cols[c]] = ik_res[int(best[c])][:, cols[c]]
-            ik_ids[cols[c]] = best[c]
-        ik_residuals = np.concatenate([ik_residuals, ee_res[:, used].reshape(len(q) - 1, -1)], axis=1)
+        for cc in cols:
+            ik_residuals[:, cc] = ik_res[:, cc]
+            ik_ids[cc] = mode
+        ik_residuals = np.concatenate([ik_residuals, ee_res.reshape(len(q) - 1, -1)], axis=1)
         w = ByteWriter()
         w.array([s_ee], "<f8")
-        w.ints(ee[0, used].ravel())
-        if name == "auto":
-            # the cost estimate can misjudge the coder on big end-effector residuals: keep IK
-            # only where the coded payload really is smaller
-            coded = lambda r: len(self.coder.encode([r[:, i] for i in range(r.shape[1])]))  # noqa: E731
-            if coded(ik_residuals) + len(w.getvalue()) + 3 * len(used) >= coded(residuals):
-                return pred_ids, residuals, b""
+        w.ints(ee[0].ravel())
         return ik_ids, ik_residuals, w.getvalue()
 
     def _pack(self, a, steps, pred_ids, q, residuals, gain, err, pos_err, chain_header=b"") -> EncodedClip:

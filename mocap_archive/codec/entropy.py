@@ -15,6 +15,7 @@ benchmarks compare coded sizes against.
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Sequence
 from typing import Any, Protocol, runtime_checkable
 
@@ -165,8 +166,19 @@ class ZstdStreamCoder:
         if not 1 <= level <= 22:
             raise SettingsError(f"zstd level must be 1..22, got {level}")
         self.level = level
-        self._cctx = zstandard.ZstdCompressor(level=level, write_content_size=True)
-        self._dctx = zstandard.ZstdDecompressor()
+        self._local = threading.local()  # zstd contexts are not thread-safe: one per thread
+
+    @property
+    def _cctx(self) -> zstandard.ZstdCompressor:
+        if not hasattr(self._local, "cctx"):
+            self._local.cctx = zstandard.ZstdCompressor(level=self.level, write_content_size=True)
+        return self._local.cctx
+
+    @property
+    def _dctx(self) -> zstandard.ZstdDecompressor:
+        if not hasattr(self._local, "dctx"):
+            self._local.dctx = zstandard.ZstdDecompressor()
+        return self._local.dctx
 
     def encode(self, streams: Sequence[np.ndarray]) -> bytes:
         zz = [_zigzag(s) for s in _as_streams(streams)]

@@ -11,7 +11,7 @@ __all__ = ["CodecSettings", "REPRESENTATIONS", "PREDICTORS", "METRICS"]
 
 #: "auto" codes both forms and keeps the smaller (twice the encode time).
 REPRESENTATIONS = ("local", "two-angle", "auto")
-#: "auto" picks per stream (last / linear / damped) and, on the two-angle form, per chain IK.
+#: "auto" picks per stream among last / linear / damped; the IK predictors are opt-in.
 PREDICTORS = ("auto", "last", "linear", "damped", "ik", "ik-velocity")
 METRICS = ("position", "shell")
 
