@@ -266,7 +266,7 @@ def _parse_hierarchy(text: str, path: str | Path | None) -> Skeleton:
 
 def _read_channels(toks: _Tokens, joint: str, line: int) -> tuple[str, ...]:
     tok, _ = toks.take()
-    if tok is None or not tok.isdigit():
+    if tok is None or not (tok.isascii() and tok.isdigit()):  # str.isdigit also takes '²', '٣'
         toks.fail(line, f"CHANNELS of {joint!r} needs a count, found {_shown(tok)}")
     count = int(tok)
     found: list[str] = []
