@@ -20,13 +20,14 @@ import sys
 import time
 from pathlib import Path
 
+from _common import RESULTS  # also makes mocap_archive.kernels importable from a bare checkout
+
 from mocap_archive.archive import Archive, pack
 from mocap_archive.bvh import read_bvh
 from mocap_archive.codec import CodecSettings
 from mocap_archive.devdata import DEV_DATA_MISSING, dev_bvh_root
 from mocap_archive.metrics import position_errors, shell_vertices
 
-RESULTS = Path(__file__).resolve().parent / "results"
 SUBSETS = ("cmu-cgspeed-120hz", "bandai-namco-1", "deep-motion-editing", "mocapnet")
 
 
