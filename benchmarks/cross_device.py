@@ -18,7 +18,6 @@ import json
 import platform
 import sys
 import time
-from pathlib import Path
 
 from _common import RESULTS  # also makes mocap_archive.kernels importable from a bare checkout
 
