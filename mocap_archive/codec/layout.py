@@ -68,8 +68,8 @@ class Layout:
         self.trans_mode = np.asarray(self.trans_mode, dtype=np.uint8)
         streams: list[Stream] = []
         groups: list[tuple[int, str]] = []
-        for j in range(self.skeleton.num_joints):
-            mode = self.rot_mode[j]
+        coded_trans = (self.trans_mode == TransMode.CODED).tolist()
+        for j, mode in enumerate(self.rot_mode.tolist()):  # plain ints: enum lookups are slow
             if mode == RotMode.LOCAL:
                 g = len(groups)
                 groups.append((j, "rot"))
@@ -82,7 +82,7 @@ class Layout:
                     Stream(j, StreamKind.PHI, 0, g),
                     Stream(j, StreamKind.TWIST, 0, g + 1),
                 ]
-            if self.trans_mode[j] == TransMode.CODED:
+            if coded_trans[j]:
                 g = len(groups)
                 groups.append((j, "trans"))
                 streams += [
@@ -117,19 +117,22 @@ class Layout:
         """int64 (S,): step group of every stream."""
         return np.array([s.group for s in self.streams], dtype=np.int64)
 
+    @cached_property
+    def _fixed_columns(self) -> np.ndarray:
+        sk = self.skeleton
+        rot_fixed = (self.rot_mode == RotMode.FIXED).tolist()
+        trans_fixed = (self.trans_mode == TransMode.FIXED).tolist()
+        cols = [
+            int(sk.channel_start[j]) + k
+            for j, names in enumerate(sk.channels)
+            for k, name in enumerate(names)
+            if (rot_fixed[j] if name.endswith("rotation") else trans_fixed[j])
+        ]
+        return np.array(cols, dtype=np.int64)
+
     def fixed_columns(self) -> np.ndarray:
         """Motion columns whose values are stored exactly (FIXED joints), in column order."""
-        sk = self.skeleton
-        cols: list[int] = []
-        for j in range(sk.num_joints):
-            start = int(sk.channel_start[j])
-            for k, name in enumerate(sk.channels[j]):
-                rot = name.endswith("rotation")
-                if (rot and self.rot_mode[j] == RotMode.FIXED) or (
-                    not rot and self.trans_mode[j] == TransMode.FIXED
-                ):
-                    cols.append(start + k)
-        return np.array(cols, dtype=np.int64)
+        return self._fixed_columns
 
 
 def axis_children(skeleton: Skeleton) -> np.ndarray:
