@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import hashlib
 import struct
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -47,8 +48,13 @@ _MAX_HEADER_BYTES = 1 << 28  # far above any real header (a few bytes per stream
 REPRESENTATION_IDS = {"local": 0, "two-angle": 1}
 PREDICTOR_IDS = {"last": 0, "linear": 1, "damped": 2, "ik": 3, "ik-velocity": 4}
 
-_zc = zstandard.ZstdCompressor(level=19, write_content_size=True)
-_zd = zstandard.ZstdDecompressor()
+_contexts = threading.local()  # zstd contexts are not thread-safe: one pair per thread
+
+
+def _zstd() -> tuple[zstandard.ZstdCompressor, zstandard.ZstdDecompressor]:
+    if not hasattr(_contexts, "pair"):
+        _contexts.pair = (zstandard.ZstdCompressor(level=19, write_content_size=True), zstandard.ZstdDecompressor())
+    return _contexts.pair
 
 
 def _checksum(data: bytes | memoryview) -> bytes:
@@ -65,7 +71,7 @@ class Container:
 
 
 def pack_container(c: Container) -> bytes:
-    header = _zc.compress(c.header)
+    header = _zstd()[0].compress(c.header)
     body = _FIXED.pack(
         MAGIC, FORMAT_VERSION, c.coder_id, c.representation_id, 0, c.frames, len(header), len(c.payload)
     ) + header + c.payload
@@ -91,7 +97,7 @@ def unpack_container(data: bytes) -> Container:
         # the frame declares its size: refuse an absurd one instead of trying to allocate it
         if zstandard.frame_content_size(raw) > _MAX_HEADER_BYTES:
             raise CorruptClipError("coded clip header declares an impossible size")
-        header = _zd.decompress(raw, max_output_size=_MAX_HEADER_BYTES)
+        header = _zstd()[1].decompress(raw, max_output_size=_MAX_HEADER_BYTES)
     except (zstandard.ZstdError, MemoryError) as exc:
         raise CorruptClipError(f"coded clip header does not decompress: {exc}") from None
     return Container(coder_id, rep_id, frames, header, bytes(view[_FIXED.size + hlen : end]))
