@@ -24,14 +24,15 @@ import warp as wp
 from mocap_archive.clip import Clip
 from mocap_archive.codec.encoder import _GAIN_MAX, _GAIN_STEPS, _MARGIN, EncodedClip, Encoder, _Analysis
 from mocap_archive.codec.format import PREDICTOR_IDS, decode_step, encode_step
-from mocap_archive.codec.layout import RotMode, StreamKind, TransMode
+from mocap_archive.codec.layout import RotMode, StreamKind
+from mocap_archive.codec.reconstruct import joint_tables
 from mocap_archive.codec.steps import allocate_steps
-from mocap_archive.codec.twoangle import pole_frame_axes, twist_angle
+from mocap_archive.codec.twoangle import twist_angle
 from mocap_archive.errors import MocapArchiveError
 from mocap_archive.kernels import quantize as kq
 from mocap_archive.kernels.predict import StreamLayout, choose_predictors
 from mocap_archive.metrics import PositionErrors
-from mocap_archive.rotations import euler_to_quat, quat_identity, quat_rotate
+from mocap_archive.rotations import quat_identity, quat_rotate
 
 __all__ = ["encode_batch_device", "quantize_clip", "DEFAULT_MAX_FRAMES"]
 
@@ -51,33 +52,10 @@ def quantize_clip(a: _Analysis) -> kq.QuantizeClip:
     and direction), the reference the kernel picks each decoded twist's turn from.
     """
     layout, sk = a.layout, a.clip.skeleton
-    joints, frames = sk.num_joints, a.clip.num_frames
+    frames = a.clip.num_frames
     col = layout.columns
-    rot_col = np.full(joints, -1, np.int32)
-    trans_col = np.full((joints, 3), -1, np.int32)
-    fixed_rot = quat_identity((joints,))
-    base_trans = np.array(sk.offsets, dtype=np.float64)
-    pole_frame = np.broadcast_to(np.eye(3), (joints, 3, 3)).copy()
-    fixed_of = dict(zip(layout.fixed_columns().tolist(), np.asarray(a.fixed, dtype=np.float64)))
+    tables = joint_tables(layout, a.fixed, a.poles)
     cont = a.continuous.copy()
-    for j in range(joints):
-        start = int(sk.channel_start[j])
-        mode = layout.rot_mode[j]
-        if mode == RotMode.FIXED:
-            cols = [start + k for k, c in enumerate(sk.channels[j]) if c.endswith("rotation")]
-            fixed_rot[j] = euler_to_quat(np.array([fixed_of[c] for c in cols]), sk.rotation_order(j))
-        elif mode == RotMode.LOCAL:
-            rot_col[j] = col[(j, StreamKind.ROTVEC, 0)]
-        elif mode == RotMode.DIRECTION:
-            rot_col[j] = col[(j, StreamKind.THETA, 0)]
-            pole_frame[j] = np.stack(pole_frame_axes(a.poles[j]))
-        if layout.trans_mode[j] != TransMode.NONE:
-            pos_cols = [start + k for k, c in enumerate(sk.channels[j]) if c.endswith("position")]
-            for axis, cidx in zip(sk.position_axes(j), pos_cols):
-                if layout.trans_mode[j] == TransMode.FIXED:
-                    base_trans[j, axis] = fixed_of[cidx]
-                else:
-                    trans_col[j, axis] = col[(j, StreamKind.TRANS, axis)]
     direction = np.flatnonzero(layout.rot_mode == RotMode.DIRECTION)
     if len(direction):  # all DIRECTION joints at once: (F, K) twists, unwrapped over time
         parents = sk.parents[direction]
@@ -88,14 +66,14 @@ def quantize_clip(a: _Analysis) -> kq.QuantizeClip:
         twist = twist_angle(world[:, parents], rest, u, true_rot)
         cont[:, [col[(int(j), StreamKind.TWIST, 0)] for j in direction]] = twist
     return kq.QuantizeClip(
-        parents=np.asarray(sk.parents, np.int32),
-        rot_mode=layout.rot_mode.astype(np.int32),
-        rot_col=rot_col,
-        trans_col=trans_col,
-        fixed_rot=fixed_rot,
-        base_trans=base_trans,
-        pole_frame=pole_frame,
-        rest_axis=layout.rest_axis,
+        parents=tables.parents,
+        rot_mode=tables.rot_mode,
+        rot_col=tables.rot_col,
+        trans_col=tables.trans_col,
+        fixed_rot=tables.fixed_rot,
+        base_trans=tables.base_trans,
+        pole_frame=tables.pole_frame,
+        rest_axis=tables.rest_axis,
         cont=cont,
         true_pos=a.true_pos,
         true_rot=a.world_rot,

@@ -20,11 +20,12 @@ from mocap_archive.codec.format import (
 )
 from mocap_archive.codec.chains import Chain, chain_table, motion_chains
 from mocap_archive.codec.layout import Layout, RotMode, StreamKind, TransMode
-from mocap_archive.codec.reconstruct import reconstruct
+from mocap_archive.codec.reconstruct import joint_tables, reconstruct
 from mocap_archive.errors import CorruptClipError
 from mocap_archive.kernels.fk import fk_numpy
 from mocap_archive.kernels.ik import ik_integrate_numpy
 from mocap_archive.kernels.predict import DAMPED, integrate_frames, integrate_numpy
+from mocap_archive.kernels.reconstruct import reconstruct as reconstruct_kernel
 from mocap_archive.skeleton import Skeleton
 
 __all__ = ["DecodedClip", "Decoder", "decode"]
@@ -62,7 +63,15 @@ class DecodedClip:
 
 
 class Decoder:
-    """Reusable decoder (stateless apart from the coders it has met)."""
+    """Reusable decoder.
+
+    ``use_kernels`` (the default) rebuilds the transforms with the compiled Warp CPU kernel
+    (``kernels.reconstruct``); False runs the numpy reference walk, which gives the same
+    transforms to round-off.
+    """
+
+    def __init__(self, *, use_kernels: bool = True) -> None:
+        self.use_kernels = use_kernels
 
     def decode(self, data: bytes, skeleton: Skeleton, frames: slice | None = None) -> DecodedClip:
         c = unpack_container(data)
@@ -110,8 +119,11 @@ class Decoder:
             q = _integrate(first, resid, pred_ids)
         if frames is not None:
             q = q[frames]
-        values = q * steps[layout.stream_groups()][None, :]
-        lrot, ltrans = reconstruct(layout, values, fixed, poles)
+        stream_steps = steps[layout.stream_groups()]
+        if self.use_kernels:
+            lrot, ltrans = reconstruct_kernel(q, stream_steps, joint_tables(layout, fixed, poles))
+        else:
+            lrot, ltrans = reconstruct(layout, q * stream_steps[None, :], fixed, poles)
         return DecodedClip(skeleton, lrot, ltrans, frame_time, frame_time_text)
 
 
