@@ -245,6 +245,8 @@ def write_results(name: str, record: dict[str, Any], body_md: str, title: str, o
         f"- 1-min load average at the end: {record['load_average_1min']} (shared machine: compare only "
         "figures from one run)\n\n"
     )
-    (out / f"{name}.json").write_text(json.dumps(_jsonable(record), indent=1) + "\n")
-    (out / f"{name}.md").write_text(head + body_md.rstrip() + "\n")
+    # profiles and paths name files relative to the repository, not this machine's folders
+    here = str(REPO) + "/"
+    (out / f"{name}.json").write_text(json.dumps(_jsonable(record), indent=1).replace(here, "") + "\n")
+    (out / f"{name}.md").write_text((head + body_md.rstrip()).replace(here, "") + "\n")
     return out

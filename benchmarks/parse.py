@@ -98,7 +98,8 @@ def main() -> None:
         ("np.loadtxt (MOTION lines only)", motion_bytes / t_loadtxt / 1e6),
         ("write_bvh, exact digits (MOTION bytes written)", written_bytes / t_write / 1e6),
     ]
-    command = "python " + " ".join([Path(sys.argv[0]).as_posix().split("/work/main/")[-1], *sys.argv[1:]])
+    script = Path(sys.argv[0]).resolve().relative_to(Path(__file__).resolve().parent.parent).as_posix()
+    command = "python " + " ".join([script, *sys.argv[1:]])
     record = {
         "device": cpu_name(),
         "command": command,
