@@ -54,6 +54,7 @@ __all__ = [
     "FIXED",
     "LOCAL",
     "DIRECTION",
+    "JointTables",
     "QuantizeClip",
     "QuantizeBatch",
     "QuantizeArrays",
@@ -74,16 +75,16 @@ TWO_PI = wp.constant(wp.float64(2.0 * math.pi))
 
 
 @dataclass(frozen=True, eq=False)
-class QuantizeClip:
-    """One clip's inputs to :func:`quantize` (numpy, float64; J joints, S streams, F frames).
+class JointTables:
+    """Per-joint tables of one clip, shared by this kernel and ``kernels.reconstruct`` (numpy).
 
     Attributes:
-        parents: int ``(J,)``, -1 for roots, topological.
-        rot_mode, rot_col: int ``(J,)``; see the module docstring.
-        trans_col: int ``(J, 3)``.
-        fixed_rot: ``(J, 4)`` xyzw; base_trans ``(J, 3)``; pole_frame ``(J, 3, 3)``; rest_axis ``(J, 3)``.
-        cont: ``(F, S)`` continuous stream values; TWIST columns hold the unwrapped true twist.
-        true_pos: ``(F, J, 3)``, true_rot ``(F, J, 4)``: the clip's true world transforms.
+        parents: int32 ``(J,)``, -1 for roots, topological; rot_mode: int32 ``(J,)``
+        (``codec.layout.RotMode`` values); rot_col: int32 ``(J,)`` first rotation stream of
+        LOCAL / DIRECTION joints (-1 else); trans_col: int32 ``(J, 3)`` stream of each coded
+        translation axis (-1 where none); fixed_rot: ``(J, 4)`` local rotation of FIXED joints;
+        base_trans: ``(J, 3)`` offsets with FIXED position channels in place; pole_frame:
+        ``(J, 3, 3)`` rows x, y, z of DIRECTION joints' pole frames; rest_axis: ``(J, 3)``.
     """
 
     parents: np.ndarray
@@ -94,6 +95,18 @@ class QuantizeClip:
     base_trans: np.ndarray
     pole_frame: np.ndarray
     rest_axis: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class QuantizeClip(JointTables):
+    """One clip's inputs to :func:`quantize` (numpy, float64; J joints, S streams, F frames):
+    its :class:`JointTables` plus
+
+    Attributes:
+        cont: ``(F, S)`` continuous stream values; TWIST columns hold the unwrapped true twist.
+        true_pos: ``(F, J, 3)``, true_rot ``(F, J, 4)``: the clip's true world transforms.
+    """
+
     cont: np.ndarray
     true_pos: np.ndarray
     true_rot: np.ndarray

@@ -10,8 +10,6 @@ clip. Float64 throughout, so it agrees with the reference to round-off.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 import warp as wp
 
@@ -19,36 +17,14 @@ from mocap_archive.kernels.quantize import (
     DIRECTION,
     FIXED,
     LOCAL,
+    JointTables,
     direction_reference,
     direction_rotation,
     spherical_to_unit,
 )
 from mocap_archive.kernels.quantize import rotvec_to_quat as _rotvec_to_quat
 
-__all__ = ["JointTables", "reconstruct_kernel", "reconstruct"]
-
-
-@dataclass(frozen=True, eq=False)
-class JointTables:
-    """Per-joint inputs of :func:`reconstruct` (numpy; J joints).
-
-    Attributes:
-        parents: int32 ``(J,)``; rot_mode: int32 ``(J,)`` (``codec.layout.RotMode`` values);
-        rot_col: int32 ``(J,)`` first rotation stream of LOCAL / DIRECTION joints (-1 else);
-        trans_col: int32 ``(J, 3)`` stream of each coded translation axis (-1 where none);
-        fixed_rot: ``(J, 4)`` local rotation of FIXED joints; base_trans: ``(J, 3)`` offsets with
-        FIXED position channels in place; pole_frame: ``(J, 3, 3)`` rows x, y, z of DIRECTION
-        joints' pole frames; rest_axis: ``(J, 3)``.
-    """
-
-    parents: np.ndarray
-    rot_mode: np.ndarray
-    rot_col: np.ndarray
-    trans_col: np.ndarray
-    fixed_rot: np.ndarray
-    base_trans: np.ndarray
-    pole_frame: np.ndarray
-    rest_axis: np.ndarray
+__all__ = ["reconstruct_kernel", "reconstruct"]
 
 
 @wp.kernel

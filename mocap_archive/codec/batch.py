@@ -16,7 +16,7 @@ from __future__ import annotations
 import os
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 import warp as wp
@@ -65,19 +65,8 @@ def quantize_clip(a: _Analysis) -> kq.QuantizeClip:
         u = quat_rotate(true_rot, np.broadcast_to(rest, true_rot.shape[:-1] + (3,)))
         twist = twist_angle(world[:, parents], rest, u, true_rot)
         cont[:, [col[(int(j), StreamKind.TWIST, 0)] for j in direction]] = twist
-    return kq.QuantizeClip(
-        parents=tables.parents,
-        rot_mode=tables.rot_mode,
-        rot_col=tables.rot_col,
-        trans_col=tables.trans_col,
-        fixed_rot=tables.fixed_rot,
-        base_trans=tables.base_trans,
-        pole_frame=tables.pole_frame,
-        rest_axis=tables.rest_axis,
-        cont=cont,
-        true_pos=a.true_pos,
-        true_rot=a.world_rot,
-    )
+    shared = {f.name: getattr(tables, f.name) for f in fields(tables)}
+    return kq.QuantizeClip(**shared, cont=cont, true_pos=a.true_pos, true_rot=a.world_rot)
 
 
 @dataclass

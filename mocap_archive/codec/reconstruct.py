@@ -18,7 +18,7 @@ import numpy as np
 
 from mocap_archive.codec.layout import Layout, RotMode, StreamKind, TransMode
 from mocap_archive.codec.twoangle import direction_rotation, pole_frame_axes, spherical_to_unit
-from mocap_archive.kernels.reconstruct import JointTables
+from mocap_archive.kernels.quantize import JointTables
 from mocap_archive.rotations import euler_to_quat, quat_conj, quat_identity, quat_mul, rotvec_to_quat
 
 __all__ = ["reconstruct", "joint_tables", "Fill"]
