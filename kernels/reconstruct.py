@@ -1,4 +1,4 @@
-"""Decoder geometry as one Warp launch: integer streams of one clip to local transforms.
+"""Decoder geometry as one Warp launch: integer streams of a batch of clips to local transforms.
 
 One thread per frame walks the joints in topological order, the way the numpy reference
 ``mocap_archive.codec.reconstruct.reconstruct`` does (LOCAL rotation vectors to quaternions,
@@ -24,12 +24,18 @@ from mocap_archive.kernels.quantize import (
 )
 from mocap_archive.kernels.quantize import rotvec_to_quat as _rotvec_to_quat
 
-__all__ = ["reconstruct_kernel", "reconstruct"]
+__all__ = ["reconstruct_kernel", "reconstruct_batch", "reconstruct"]
 
 
 @wp.kernel
 def reconstruct_kernel(
-    q: wp.array2d(dtype=wp.int64),
+    frame_clip: wp.array(dtype=wp.int32),
+    frame_start: wp.array(dtype=wp.int32),
+    joint_start: wp.array(dtype=wp.int32),
+    stream_start: wp.array(dtype=wp.int32),
+    value_start: wp.array(dtype=wp.int32),
+    sample_start: wp.array(dtype=wp.int32),
+    q: wp.array(dtype=wp.int64),
     step: wp.array(dtype=wp.float64),
     parents: wp.array(dtype=wp.int32),
     rot_mode: wp.array(dtype=wp.int32),
@@ -40,72 +46,115 @@ def reconstruct_kernel(
     pole_frame: wp.array(dtype=wp.mat33d),
     rest_axis: wp.array(dtype=wp.vec3d),
     # outputs
-    lrot: wp.array2d(dtype=wp.quatd),
-    ltrans: wp.array2d(dtype=wp.vec3d),
-    grot: wp.array2d(dtype=wp.quatd),
+    lrot: wp.array(dtype=wp.quatd),
+    ltrans: wp.array(dtype=wp.vec3d),
+    grot: wp.array(dtype=wp.quatd),
 ):
-    """One thread per frame; ``grot`` is scratch for the decoded world rotations."""
-    f = wp.tid()
+    """One thread per global frame of a batch of clips; ``grot`` is scratch (decoded world
+    rotations). Layout as ``kernels.quantize``: clip c's values are rows
+    ``value_start[c] + f * S_c + s`` of ``q``, its samples ``sample_start[c] + f * J_c + j``."""
+    t = wp.tid()
+    c = frame_clip[t]
+    f = t - frame_start[c]
+    jb = joint_start[c]
+    joints = joint_start[c + 1] - jb
+    sb = stream_start[c]
+    vb = value_start[c] + f * (stream_start[c + 1] - sb)
+    ob = sample_start[c] + f * joints
     zero = wp.float64(0.0)
     identity = wp.quatd(zero, zero, zero, wp.float64(1.0))
-    for j in range(parents.shape[0]):
-        p = parents[j]
+    for j in range(joints):
+        jj = jb + j
+        p = parents[jj]
         parent_rot = identity
         if p >= 0:
-            parent_rot = grot[f, p]
-        mode = rot_mode[j]
-        col = rot_col[j]
+            parent_rot = grot[ob + p]
+        mode = rot_mode[jj]
+        col = rot_col[jj]
         local = identity
         if mode == FIXED:
-            local = fixed_rot[j]
+            local = fixed_rot[jj]
         elif mode == LOCAL:
             r = wp.vec3d(
-                wp.float64(q[f, col]) * step[col],
-                wp.float64(q[f, col + 1]) * step[col + 1],
-                wp.float64(q[f, col + 2]) * step[col + 2],
+                wp.float64(q[vb + col]) * step[sb + col],
+                wp.float64(q[vb + col + 1]) * step[sb + col + 1],
+                wp.float64(q[vb + col + 2]) * step[sb + col + 2],
             )
             local = _rotvec_to_quat(r)
         elif mode == DIRECTION:
             u = spherical_to_unit(
-                wp.float64(q[f, col]) * step[col], wp.float64(q[f, col + 1]) * step[col + 1], pole_frame[j]
+                wp.float64(q[vb + col]) * step[sb + col],
+                wp.float64(q[vb + col + 1]) * step[sb + col + 1],
+                pole_frame[jj],
             )
-            reference = direction_reference(parent_rot, rest_axis[j], u)
-            world = direction_rotation(reference, u, wp.float64(q[f, col + 2]) * step[col + 2])
+            reference = direction_reference(parent_rot, rest_axis[jj], u)
+            world = direction_rotation(reference, u, wp.float64(q[vb + col + 2]) * step[sb + col + 2])
             local = wp.quat_inverse(parent_rot) * world
-        lrot[f, j] = local
-        grot[f, j] = parent_rot * local
-        t = base_trans[j]
+        lrot[ob + j] = local
+        grot[ob + j] = parent_rot * local
+        tr = base_trans[jj]
         for a in range(3):
-            tc = trans_col[j, a]
+            tc = trans_col[jj, a]
             if tc >= 0:
-                t[a] = wp.float64(q[f, tc]) * step[tc]
-        ltrans[f, j] = t
+                tr[a] = wp.float64(q[vb + tc]) * step[sb + tc]
+        ltrans[ob + j] = tr
 
 
-def reconstruct(q: np.ndarray, step: np.ndarray, tables: JointTables, device: wp.DeviceLike = "cpu") -> tuple[np.ndarray, np.ndarray]:
-    """Local rotations ``(F, J, 4)`` and translations ``(F, J, 3)`` from int64 ``q (F, S)``."""
-    frames, joints = q.shape[0], len(tables.parents)
-    if q.ndim != 2 or step.shape != (q.shape[1],):
-        raise ValueError(f"q must be (F, S) and step (S,); got {q.shape} and {step.shape}")
+def _starts(counts: list[int]) -> np.ndarray:
+    return np.concatenate([[0], np.cumsum(counts)]).astype(np.int32)
 
-    def arr(a, dtype):
-        return wp.array(np.ascontiguousarray(a), dtype=dtype, device=device)
 
-    lrot = wp.empty((frames, joints), dtype=wp.quatd, device=device)
-    ltrans = wp.empty((frames, joints), dtype=wp.vec3d, device=device)
-    grot = wp.empty((frames, joints), dtype=wp.quatd, device=device)
-    if frames and joints:
+def reconstruct_batch(
+    qs: list[np.ndarray], steps: list[np.ndarray], tables: list[JointTables], device: wp.DeviceLike = "cpu"
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per clip, local rotations ``(F, J, 4)`` and translations ``(F, J, 3)`` from int64
+    ``q (F, S)`` and per-stream steps ``(S,)``: every clip of the batch in one launch."""
+    for q, st in zip(qs, steps):
+        if q.ndim != 2 or st.shape != (q.shape[1],):
+            raise ValueError(f"q must be (F, S) and step (S,); got {q.shape} and {st.shape}")
+    frames = [q.shape[0] for q in qs]
+    joints = [len(t.parents) for t in tables]
+    streams = [q.shape[1] for q in qs]
+    sample_start = _starts([f * j for f, j in zip(frames, joints)])
+    total = int(sample_start[-1])
+
+    def arr(parts, dtype, np_dtype, tail=()):
+        flat = np.concatenate([np.asarray(x, np_dtype).reshape((-1,) + tail) for x in parts]) if parts else np.zeros((0,) + tail, np_dtype)
+        return wp.array(np.ascontiguousarray(flat), dtype=dtype, device=device)
+
+    lrot = wp.empty(total, dtype=wp.quatd, device=device)
+    ltrans = wp.empty(total, dtype=wp.vec3d, device=device)
+    grot = wp.empty(total, dtype=wp.quatd, device=device)
+    if sum(frames) and total:
         wp.launch(
             reconstruct_kernel,
-            dim=frames,
+            dim=sum(frames),
             inputs=[
-                arr(q.astype(np.int64, copy=False), wp.int64), arr(step.astype(np.float64, copy=False), wp.float64),
-                arr(tables.parents.astype(np.int32), wp.int32), arr(tables.rot_mode.astype(np.int32), wp.int32),
-                arr(tables.rot_col.astype(np.int32), wp.int32), arr(tables.trans_col.astype(np.int32), wp.int32),
-                arr(tables.fixed_rot, wp.quatd), arr(tables.base_trans, wp.vec3d),
-                arr(tables.pole_frame, wp.mat33d), arr(tables.rest_axis, wp.vec3d),
+                wp.array(np.repeat(np.arange(len(qs), dtype=np.int32), frames), dtype=wp.int32, device=device),
+                *(wp.array(x, dtype=wp.int32, device=device) for x in (
+                    _starts(frames), _starts(joints), _starts(streams),
+                    _starts([f * s for f, s in zip(frames, streams)]), sample_start,
+                )),
+                arr(qs, wp.int64, np.int64), arr(steps, wp.float64, np.float64),
+                arr([t.parents for t in tables], wp.int32, np.int32),
+                arr([t.rot_mode for t in tables], wp.int32, np.int32),
+                arr([t.rot_col for t in tables], wp.int32, np.int32),
+                arr([t.trans_col for t in tables], wp.int32, np.int32, (3,)),
+                arr([t.fixed_rot for t in tables], wp.quatd, np.float64, (4,)),
+                arr([t.base_trans for t in tables], wp.vec3d, np.float64, (3,)),
+                arr([t.pole_frame for t in tables], wp.mat33d, np.float64, (3, 3)),
+                arr([t.rest_axis for t in tables], wp.vec3d, np.float64, (3,)),
             ],
             outputs=[lrot, ltrans, grot],
             device=device,
         )
-    return lrot.numpy().reshape(frames, joints, 4), ltrans.numpy().reshape(frames, joints, 3)
+    rot, trans = lrot.numpy(), ltrans.numpy()
+    return [
+        (rot[a:b].reshape(f, j, 4), trans[a:b].reshape(f, j, 3))
+        for a, b, f, j in zip(sample_start[:-1], sample_start[1:], frames, joints)
+    ]
+
+
+def reconstruct(q: np.ndarray, step: np.ndarray, tables: JointTables, device: wp.DeviceLike = "cpu") -> tuple[np.ndarray, np.ndarray]:
+    """:func:`reconstruct_batch` of one clip."""
+    return reconstruct_batch([q], [step], [tables], device)[0]

@@ -41,3 +41,28 @@ def test_frame_range_and_single_frame(warp_cpu):
     part = Decoder().decode(data, longer.skeleton, frames=slice(10, 20))
     full = Decoder(use_kernels=False).decode(data, longer.skeleton)
     assert quat_angle(part.rotations, full.rotations[10:20]).max() < 1e-9
+
+
+def test_many_clips_in_one_launch_equal_one_by_one(warp_cpu, tmp_path):
+    """Different skeletons, lengths and modes decoded together match each clip decoded alone,
+    through the codec and through an archive's decode_many."""
+    from mocap_archive.archive import Archive, pack
+    from mocap_archive.bvh import write_bvh
+
+    clips = _clips()
+    settings = CodecSettings(representation="auto")
+    items = [(encode(c, settings).data, c.skeleton) for c in clips]
+    together = Decoder().decode_many(items)
+    for (data, sk), got in zip(items, together):
+        alone = Decoder(use_kernels=False).decode(data, sk)
+        assert quat_angle(alone.rotations, got.rotations).max() < 1e-9
+        np.testing.assert_allclose(got.translations, alone.translations, rtol=0, atol=1e-12)
+
+    for i, c in enumerate(clips):
+        write_bvh(c, tmp_path / f"c{i}.bvh")
+    pack([tmp_path], tmp_path / "lib.mca", settings=settings)
+    lib = Archive.open(tmp_path / "lib.mca")
+    ids = sorted(lib.clip_ids)
+    for cid, decoded in lib.decode_many(ids):
+        single = lib.decode(cid)
+        assert quat_angle(single.rotations, decoded.rotations).max() < 1e-9

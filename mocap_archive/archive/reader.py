@@ -181,10 +181,13 @@ class Archive:
         row = self.row(clip_id)
         return self._decoder.decode(self._read(row), self.skeleton(row["skeleton_id"]), frames)
 
-    def decode_many(self, clip_ids: Iterable[str]) -> Iterable[tuple[str, DecodedClip]]:
-        """(id, decoded clip) pairs, lazily, in the order given."""
-        for cid in clip_ids:
-            yield cid, self.decode(cid)
+    def decode_many(self, clip_ids: Iterable[str], *, device: str = "cpu") -> list[tuple[str, DecodedClip]]:
+        """(id, decoded clip) pairs in the order given, their geometry in one kernel launch on
+        ``device`` ("cpu" or "cuda"); each clip's bytes are checked first, as in :meth:`decode`."""
+        ids = list(clip_ids)
+        rows = [self.row(cid) for cid in ids]
+        items = [(self._read(row), self.skeleton(row["skeleton_id"])) for row in rows]
+        return list(zip(ids, self._decoder.decode_many(items, device=device)))
 
     def get_clip(self, clip_id: str, frames: slice | None = None) -> Clip:
         """A BVH-ready :class:`Clip` (write it with :func:`mocap_archive.bvh.write_bvh`)."""

@@ -5,6 +5,7 @@ It imports nothing from the encoder: everything it needs is in the container and
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -25,7 +26,7 @@ from mocap_archive.errors import CorruptClipError
 from mocap_archive.kernels.fk import fk_numpy
 from mocap_archive.kernels.ik import ik_integrate_numpy
 from mocap_archive.kernels.predict import DAMPED, integrate_frames, integrate_numpy
-from mocap_archive.kernels.reconstruct import reconstruct as reconstruct_kernel
+from mocap_archive.kernels.reconstruct import reconstruct_batch
 from mocap_archive.skeleton import Skeleton
 
 __all__ = ["DecodedClip", "Decoder", "decode"]
@@ -74,6 +75,33 @@ class Decoder:
         self.use_kernels = use_kernels
 
     def decode(self, data: bytes, skeleton: Skeleton, frames: slice | None = None) -> DecodedClip:
+        return self.decode_many([(data, skeleton)], frames)[0]
+
+    def decode_many(
+        self, items: Sequence[tuple[bytes, Skeleton]], frames: slice | None = None, *, device: str = "cpu"
+    ) -> list[DecodedClip]:
+        """Decode many clips; with kernels, their geometry is one launch on ``device``.
+
+        Raises :class:`CorruptClipError` for the first damaged clip (decode one by one to
+        tell damaged clips apart, as ``Archive.verify`` does).
+        """
+        parsed = [self._integers(data, skeleton, frames) for data, skeleton in items]
+        if self.use_kernels:
+            transforms = reconstruct_batch(
+                [p.q for p in parsed], [p.stream_steps for p in parsed],
+                [joint_tables(p.layout, p.fixed, p.poles) for p in parsed], device,
+            )
+        else:
+            transforms = [
+                reconstruct(p.layout, p.q * p.stream_steps[None, :], p.fixed, p.poles) for p in parsed
+            ]
+        return [
+            DecodedClip(p.layout.skeleton, lrot, ltrans, p.frame_time, p.frame_time_text)
+            for p, (lrot, ltrans) in zip(parsed, transforms)
+        ]
+
+    def _integers(self, data: bytes, skeleton: Skeleton, frames: slice | None) -> "_Integers":
+        """Container -> checked header and the integer streams (everything but the geometry)."""
         c = unpack_container(data)
         if c.representation_id not in REPRESENTATION_IDS.values():
             raise CorruptClipError(f"unknown representation id {c.representation_id}")
@@ -119,12 +147,20 @@ class Decoder:
             q = _integrate(first, resid, pred_ids)
         if frames is not None:
             q = q[frames]
-        stream_steps = steps[layout.stream_groups()]
-        if self.use_kernels:
-            lrot, ltrans = reconstruct_kernel(q, stream_steps, joint_tables(layout, fixed, poles))
-        else:
-            lrot, ltrans = reconstruct(layout, q * stream_steps[None, :], fixed, poles)
-        return DecodedClip(skeleton, lrot, ltrans, frame_time, frame_time_text)
+        return _Integers(layout, q, steps[layout.stream_groups()], fixed, poles, frame_time, frame_time_text)
+
+
+@dataclass
+class _Integers:
+    """One clip decoded down to its integer streams."""
+
+    layout: Layout
+    q: np.ndarray
+    stream_steps: np.ndarray
+    fixed: np.ndarray
+    poles: np.ndarray
+    frame_time: float
+    frame_time_text: str
 
 
 def _ik_chains(layout: Layout, pred_ids: np.ndarray) -> tuple[list[Chain], np.ndarray]:
