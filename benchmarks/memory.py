@@ -25,30 +25,11 @@ from pathlib import Path
 
 import numpy as np
 
+from mocap_archive.synthetic import tiny_rig_hierarchy
+
 RESULTS = Path(__file__).resolve().parent / "results"
 FRAMES = 8
-HIERARCHY = """HIERARCHY
-ROOT Hips
-{
-\tOFFSET 0 0 0
-\tCHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation
-\tJOINT Spine
-\t{
-\t\tOFFSET 0 10 0
-\t\tCHANNELS 3 Zrotation Xrotation Yrotation
-\t\tJOINT Head
-\t\t{
-\t\t\tOFFSET 0 5 0
-\t\t\tCHANNELS 3 Zrotation Xrotation Yrotation
-\t\t\tEnd Site
-\t\t\t{
-\t\t\t\tOFFSET 0 3 0
-\t\t\t}
-\t\t}
-\t}
-}
-MOTION
-"""
+HIERARCHY = tiny_rig_hierarchy(2)
 
 CHILD = r"""
 import json, resource, sys, time, tempfile

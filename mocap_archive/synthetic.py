@@ -269,3 +269,22 @@ def synthetic_library(
             )
         )
     return clips
+
+
+def tiny_rig_hierarchy(links: int, *, motion: bool = True) -> str:
+    """BVH HIERARCHY text of a tiny rig for tests: root ``Hips`` (6 channels) and a chain of
+    ``links`` (1 to 3) 3-channel joints ``Spine``, ``Head``, ``Neck`` ending in an End Site,
+    tab-indented, with the ``MOTION`` line after it unless ``motion`` is False."""
+    names, offsets = ["Spine", "Head", "Neck"], [10, 5, 3, 2]
+    if not 1 <= links <= len(names):
+        raise ValueError(f"links must be 1..{len(names)}, got {links}")
+    lines = ["HIERARCHY", "ROOT Hips", "{", "\tOFFSET 0 0 0",
+             "\tCHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation"]
+    for depth, name in enumerate(names[:links], start=1):
+        tab = "\t" * depth
+        lines += [f"{tab[:-1]}\tJOINT {name}", f"{tab}{{", f"{tab}\tOFFSET 0 {offsets[depth - 1]} 0",
+                  f"{tab}\tCHANNELS 3 Zrotation Xrotation Yrotation"]
+    tab = "\t" * (links + 1)
+    lines += [f"{tab}End Site", f"{tab}{{", f"{tab}\tOFFSET 0 {offsets[links]} 0", f"{tab}}}"]
+    lines += ["\t" * depth + "}" for depth in range(links, -1, -1)]
+    return "\n".join(lines) + "\n" + ("MOTION\n" if motion else "")

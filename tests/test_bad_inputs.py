@@ -25,6 +25,7 @@ import pytest
 from mocap_archive.archive import Archive, pack
 from mocap_archive.bvh import parse_bvh_text, read_bvh
 from mocap_archive.errors import BVHParseError, MocapArchiveError
+from mocap_archive.synthetic import tiny_rig_hierarchy
 
 EPS = 0.01
 PARSE_TIMEOUT_S = 20
@@ -92,27 +93,7 @@ def pack_and_check(name: str, data: bytes, tmp: Path) -> str:
 
 # ------------------------------------------------------------------------------ generated corpus
 
-JOINTS3 = """HIERARCHY
-ROOT Hips
-{
-\tOFFSET 0 0 0
-\tCHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation
-\tJOINT Spine
-\t{
-\t\tOFFSET 0 10 0
-\t\tCHANNELS 3 Zrotation Xrotation Yrotation
-\t\tJOINT Head
-\t\t{
-\t\t\tOFFSET 0 5 0
-\t\t\tCHANNELS 3 Zrotation Xrotation Yrotation
-\t\t\tEnd Site
-\t\t\t{
-\t\t\t\tOFFSET 0 3 0
-\t\t\t}
-\t\t}
-\t}
-}
-"""
+JOINTS3 = tiny_rig_hierarchy(2, motion=False)
 COLUMNS = 12
 
 

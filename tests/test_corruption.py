@@ -18,24 +18,9 @@ import pytest
 from mocap_archive.archive import Archive, pack
 from mocap_archive.archive.layout import MANIFEST_NAME
 from mocap_archive.errors import CorruptArchiveError, CorruptClipError, MocapArchiveError
+from mocap_archive.synthetic import tiny_rig_hierarchy
 
-HIERARCHY = """HIERARCHY
-ROOT Hips
-{
-\tOFFSET 0 0 0
-\tCHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation
-\tJOINT Spine
-\t{
-\t\tOFFSET 0 10 0
-\t\tCHANNELS 3 Zrotation Xrotation Yrotation
-\t\tEnd Site
-\t\t{
-\t\t\tOFFSET 0 5 0
-\t\t}
-\t}
-}
-MOTION
-"""
+HIERARCHY = tiny_rig_hierarchy(1)
 
 
 @pytest.fixture(scope="module")

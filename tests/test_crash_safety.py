@@ -24,27 +24,12 @@ from mocap_archive.archive import Archive, ArchiveNotFoundError
 from mocap_archive.archive.layout import MANIFEST_NAME, read_manifest
 from mocap_archive.bvh import read_bvh
 from mocap_archive.errors import MocapArchiveError
+from mocap_archive.synthetic import tiny_rig_hierarchy
 
 EPS = 0.01
 REPO = Path(__file__).resolve().parent.parent
 ENV = {**os.environ, "PYTHONPATH": str(REPO)}
-HIERARCHY = """HIERARCHY
-ROOT Hips
-{
-\tOFFSET 0 0 0
-\tCHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation
-\tJOINT Spine
-\t{
-\t\tOFFSET 0 10 0
-\t\tCHANNELS 3 Zrotation Xrotation Yrotation
-\t\tEnd Site
-\t\t{
-\t\t\tOFFSET 0 5 0
-\t\t}
-\t}
-}
-MOTION
-"""
+HIERARCHY = tiny_rig_hierarchy(1)
 
 # the driver says "ready" once imported, so the kill lands inside the pack, not the imports
 DRIVER = r"""
