@@ -1,9 +1,11 @@
 """BVH reading and writing.
 
 The HIERARCHY is small and parsed token by token; the MOTION block is most of the bytes and is
-parsed in one vectorised pass by pyarrow's CSV reader (whose float conversion is correctly
-rounded, so values equal Python's ``float(token)``). Only when that pass fails, a slower pass
-walks the rows to name the offending line, so errors stay precise without slowing clean files.
+parsed by a compiled Warp kernel, one thread per line (``kernels.parse``), with exact float
+conversion, so values equal Python's ``float(token)``. Rows it cannot take (CR-only line ends,
+many numbers past its exact conversion) go to pyarrow's CSV reader, also correctly rounded.
+Only when both fail, a slower pass walks the rows to name the offending line, so errors stay
+precise without slowing clean files.
 
 The writer emits LF line endings and tab indentation, keeps names, channel orders and the
 ``Frame Time`` text, and by default prints just enough digits for every value to read back to
@@ -25,6 +27,7 @@ import pyarrow.csv as pacsv
 
 from mocap_archive.clip import Clip
 from mocap_archive.errors import BVHParseError, SettingsError
+from mocap_archive.kernels.parse import BAD, BLANK, MAX_BYTES, SLOW, parse_lines
 from mocap_archive.skeleton import VALID_CHANNELS, Skeleton
 
 __all__ = ["read_bvh", "parse_bvh_text", "write_bvh", "hierarchy_text", "read_hierarchy"]
@@ -39,6 +42,7 @@ _FRAMES_LINE = re.compile(rb"(?i)^\s*frames\s*:?\s*(\S+)\s*$")
 _FRAME_TIME_LINE = re.compile(rb"(?i)^\s*frame\s*time\s*:?\s*(\S+)\s*$")
 _FIRST_ROW = re.compile(rb"[\r\n]*([^\r\n]*)")
 _BLOCK_SIZE = 1 << 20  # fits in L2; ~30% faster than one huge block
+_SLOW_ROWS_SHARE = 50  # more than 1 row in 50 past the kernel's exact conversion: use pyarrow
 
 
 # ----------------------------------------------------------------------------------- reading
@@ -300,6 +304,29 @@ def _csv_options(
     )
 
 
+def _kernel_table(body: bytes, frames: int, columns: int) -> tuple[np.ndarray, int] | None:
+    """The compiled per-line parser (``kernels.parse``): the first ``frames`` non-blank rows
+    and the count beyond them, or None when a row is bad or the rows need the general path
+    (CR-only line ends, many numbers outside the exact fast conversion)."""
+    if len(body) >= MAX_BYTES:
+        return None
+    values, state, starts = parse_lines(body, columns)
+    rows = np.flatnonzero(state != BLANK)
+    if len(rows) < frames:
+        return None
+    first = rows[:frames]
+    kinds = np.bincount(state[first], minlength=SLOW + 1)
+    if kinds[BAD] or kinds[SLOW] > frames // _SLOW_ROWS_SHARE:
+        return None
+    table = values[:frames] if first[-1] == frames - 1 else values[first]  # a view, unless blank lines
+    for r in np.flatnonzero(state[first] == SLOW):  # rare: numbers like 1e-30 or 17 digits
+        line = body[starts[first[r]] : starts[first[r] + 1]]
+        table[r] = [float(tok) for tok in line.split()]
+    if kinds[SLOW] and not np.isfinite(table).all():
+        return None
+    return table, len(rows) - frames
+
+
 def _fast_table(body: bytes, columns: int) -> np.ndarray | None:
     """Rows of single-space separated numbers to float64 ``(rows, columns)``; None if any row
     does not fit (wrong count, stray spaces, a non-number). Blank lines are skipped."""
@@ -331,6 +358,9 @@ def _parse_motion(
     body: bytes, frames: int, columns: int, path: str | Path | None, first_line: int
 ) -> tuple[np.ndarray, int]:
     """The first ``frames`` non-blank rows as float64 and the count of rows beyond them."""
+    fast = _kernel_table(body, frames, columns)
+    if fast is not None:
+        return fast
     table = _fast_table(body, columns)
     if table is not None and table.shape[0] >= frames and np.isfinite(table[:frames]).all():
         return table[:frames], table.shape[0] - frames
