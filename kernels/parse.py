@@ -4,10 +4,16 @@ numpy finds the line breaks (a few GB/s); the kernel then converts each line's n
 compiled code, which on one CPU core outruns the best library CSV readers (about 230 MB/s on
 these rows, ``../shared/reference/measured-facts.md``), and each thread is independent, so the
 same launch runs on CUDA. Lines hold numbers ``[+-]digits[.digits][e[+-]digits]`` separated by
-spaces, tabs or a CR (so CRLF works). A number converts exactly (the same bits as Python's
-``float``) by Clinger's fast path: a mantissa of at most 2**53 and a power of ten within
-1e+-22 are both exact doubles, so one IEEE multiply or divide rounds correctly. A line with a
-number outside it (17-digit mantissas, 1e-25 noise) is marked SLOW and left to the caller.
+spaces, tabs or a CR (so CRLF works). The digits are scanned by a native snippet
+(``wp.func_native``): Warp's own array indexing (negative-index wrap, strides) costs several
+instructions a byte, and the pure-Warp scanner ran at about half the speed.
+
+Every number converts exactly, to the bits of Python's ``float``:
+- Clinger's fast path: a mantissa of at most 2**53 and a power of ten within 1e+-22 are both
+  exact doubles, so one IEEE multiply or divide rounds correctly;
+- mantissas past 2**53 (17-digit output) or powers down to 1e-27 (float noise such as
+  3.88e-19, two in every CMU row): a long division by 5**k in uint64, rounded half to even;
+- anything else (1e-30, 20 significant digits) marks its line SLOW, for the caller's float().
 
 ``parse_lines_numpy`` is the reference: Python's ``float`` on the split tokens.
 """
@@ -15,6 +21,7 @@ number outside it (17-digit mantissas, 1e-25 noise) is marked SLOW and left to t
 from __future__ import annotations
 
 import re
+import string
 
 import numpy as np
 import warp as wp
@@ -26,7 +33,6 @@ OK, BLANK, BAD, SLOW = 0, 1, 2, 3
 MAX_BYTES = 2**31 - 1  # offsets are int32
 
 _EXACT_MANTISSA = wp.constant(wp.int64(2**53))  # every integer up to it is a double
-_MAX_DIGITS = wp.constant(18)  # an int64 holds any 18-digit mantissa
 _NUMBER = re.compile(rb"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")  # what the kernel takes
 _POW10 = np.array([10.0**k for k in range(23)], dtype=np.float64)  # all exact doubles
 _MAX_FIVE = wp.constant(27)  # 5**27 < 2**63: the long division's divisor fits a uint64
@@ -41,19 +47,53 @@ def _is_separator(c: int) -> bool:
     return c == 32 or c == 9 or c == 13 or c == 10
 
 
-@wp.func
-def _significant_digits(text: wp.array(dtype=wp.uint8), start: int, digits: int) -> int:
-    """Digits of the number at ``start`` less its leading zeros (a rescan, for long numbers)."""
-    i = start
-    zeros = int(0)
-    while True:
-        c = int(text[i])
-        if c == 48:
-            zeros += 1
-        elif c != 43 and c != 45 and c != 46:
-            break
-        i += 1
-    return digits - zeros
+_scan = wp.types.vector(length=4, dtype=wp.int64)  # (end, mantissa, power of ten, flags)
+_NEGATIVE, _MALFORMED, _LONG = 1, 2, 4  # flags
+
+# one number, scanned with raw pointers (see the module docstring)
+_SCAN_NUMBER = string.Template("""
+    const unsigned char* s = text.data;
+    int k = i;
+    long long flags = 0;
+    if (s[k] == '-' || s[k] == '+') { flags |= (s[k] == '-') * $NEGATIVE; ++k; }
+    const int first = k;
+    unsigned long long m = 0;
+    while ((unsigned)(s[k] - '0') < 10u) { m = m * 10u + (unsigned)(s[k] - '0'); ++k; }
+    int digits = k - first;
+    long long scale = 0;
+    if (s[k] == '.') {
+        const int point = ++k;
+        while ((unsigned)(s[k] - '0') < 10u) { m = m * 10u + (unsigned)(s[k] - '0'); ++k; }
+        scale = point - k;
+        digits += k - point;
+    }
+    if (digits == 0) flags |= $MALFORMED;
+    if ((s[k] | 0x20) == 'e' && digits) {
+        ++k;
+        long long sign = 1;
+        if (s[k] == '-' || s[k] == '+') { sign = (s[k] == '-') ? -1 : 1; ++k; }
+        const int e0 = k;
+        long long e = 0;
+        while ((unsigned)(s[k] - '0') < 10u) { if (e < 100000) e = e * 10 + (s[k] - '0'); ++k; }
+        if (k == e0) flags |= $MALFORMED;
+        scale += sign * e;
+    }
+    const unsigned c = s[k];
+    if (!(c == ' ' || c == '\\t' || c == '\\r' || c == '\\n' || k == end)) flags |= $MALFORMED;
+    if (digits > 18) {  /* leading zeros leave m at 0: only significant digits overflow it */
+        int zeros = 0;
+        for (int p = first; s[p] == '0' || s[p] == '.'; ++p) zeros += (s[p] == '0');
+        if (digits - zeros > 18) flags |= $LONG;
+    }
+    return wp::vec_t<4, wp::int64>(k, (long long)m, scale, flags);
+""").substitute(NEGATIVE=_NEGATIVE, MALFORMED=_MALFORMED, LONG=_LONG)
+
+
+@wp.func_native(_SCAN_NUMBER)
+def _scan_number(text: wp.array(dtype=wp.uint8), i: int, end: int) -> _scan:
+    """The number at ``i`` (``[+-]digits[.digits][e[+-]digits]``, then a separator or ``end``):
+    (offset after it, decimal mantissa, its power of ten, flags)."""
+    ...
 
 
 @wp.func
@@ -114,53 +154,15 @@ def parse_lines_kernel(
         if col >= columns:
             s = BAD
             break
-        start = i
-        sign = wp.where(c == 45, wp.float64(-1.0), wp.float64(1.0))  # selects, not branches:
-        i += wp.where(c == 43 or c == 45, 1, 0)  # signs fall at random, a branch mispredicts
-        c = int(text[i])
-        # integer part, then fraction: two tight loops
-        mantissa = wp.int64(0)
-        at = i
-        while c >= 48 and c <= 57:
-            mantissa = mantissa * wp.int64(10) + wp.int64(c - 48)
-            i += 1
-            c = int(text[i])
-        digits = i - at
-        scale = int(0)  # power of ten the mantissa is off by
-        if c == 46:
-            i += 1
-            c = int(text[i])
-            at = i
-            while c >= 48 and c <= 57:
-                mantissa = mantissa * wp.int64(10) + wp.int64(c - 48)
-                i += 1
-                c = int(text[i])
-            scale = at - i
-            digits -= scale
-        if digits == 0:
+        number = _scan_number(text, i, end)
+        i = int(number[0])
+        mantissa = number[1]
+        scale = int(number[2])
+        flags = number[3]
+        if flags & wp.int64(_MALFORMED):
             s = BAD
             break
-        if c == 101 or c == 69:
-            i += 1
-            c = int(text[i])
-            exp_sign = wp.where(c == 45, -1, 1)
-            i += wp.where(c == 43 or c == 45, 1, 0)
-            c = int(text[i])
-            at = i
-            exponent = int(0)
-            while c >= 48 and c <= 57:
-                exponent = wp.min(exponent * 10 + (c - 48), 100000)
-                i += 1
-                c = int(text[i])
-            if i == at:
-                s = BAD
-                break
-            scale += exp_sign * exponent
-        if not (_is_separator(c) or i == end):
-            s = BAD
-            break
-        # leading zeros leave the mantissa 0: past 18 digits, only significant ones overflow
-        ok = digits <= _MAX_DIGITS or _significant_digits(text, start, digits) <= _MAX_DIGITS
+        ok = (flags & wp.int64(_LONG)) == wp.int64(0)
         if mantissa == wp.int64(0):
             value = wp.float64(0.0)
         elif ok and mantissa <= _EXACT_MANTISSA and scale <= 22 and scale >= -22:
@@ -173,7 +175,8 @@ def parse_lines_kernel(
             ok = False
             value = wp.float64(0.0)
         if ok:
-            out[t, col] = value * sign  # times the sign: unary minus turns -0.0 into 0.0
+            # times the sign: unary minus turns -0.0 into 0.0
+            out[t, col] = value * wp.where(flags & wp.int64(_NEGATIVE), wp.float64(-1.0), wp.float64(1.0))
         else:
             s = SLOW
         col += 1
@@ -202,7 +205,7 @@ def parse_lines(body: bytes, columns: int) -> tuple[np.ndarray, np.ndarray, np.n
     starts = line_starts(body)
     lines = len(starts) - 1
     text = np.frombuffer(body, dtype=np.uint8)
-    if body and body[-1:] not in (b"\n", b"\r", b" ", b"\t"):  # a number ends the block
+    if body and body[-1:] not in (b"\n", b"\r", b" ", b"\t"):  # a 0 must end the last number
         text = np.concatenate([text, np.zeros(1, dtype=np.uint8)])
     out = np.empty((lines, columns), dtype=np.float64)
     state = np.empty(lines, dtype=np.int8)
