@@ -20,6 +20,8 @@ the residual of frame ``n`` (row ``n - 1`` of :func:`residuals_numpy`).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 import warp as wp
 
@@ -36,6 +38,7 @@ __all__ = [
     "StreamLayout",
     "choose_predictors",
     "integrate",
+    "integrate_streams",
 ]
 
 LAST, LINEAR, DAMPED = 0, 1, 2
@@ -287,15 +290,21 @@ def integrate(residuals: wp.array, predictor: wp.array, layout: StreamLayout, q:
     return q
 
 
-def integrate_frames(first: np.ndarray, r: np.ndarray, predictors: np.ndarray, device: wp.DeviceLike = "cpu") -> np.ndarray:
-    """:func:`integrate_numpy`'s signature on :func:`integrate_kernel` (one thread per stream):
-    the decoder's fast path when the damped recursion would loop over frames in Python."""
-    frames, streams = r.shape[0] + 1, len(first)
-    flat = np.concatenate([np.asarray(first, np.int64)[None, :], np.asarray(r, np.int64)]).reshape(-1)
-    layout = StreamLayout(np.arange(streams), np.full(streams, frames), np.full(streams, max(streams, 1)), device)
-    q = integrate(
-        wp.array(flat, dtype=wp.int64, device=device),
-        wp.array(np.asarray(predictors, np.int32), dtype=wp.int32, device=device),
-        layout,
-    )
-    return q.numpy().reshape(frames, streams)
+def integrate_streams(
+    first: np.ndarray, residuals: Sequence[np.ndarray], predictors: np.ndarray, device: wp.DeviceLike = "cpu"
+) -> np.ndarray:
+    """Stream-major int64 ``(S, F)`` from each stream's first value and its ``F - 1`` residuals
+    (as the entropy coder returns them), on :func:`integrate_kernel`: the decoder's fast path.
+    Each stream stays contiguous (numpy's per-predictor column gathers and cumsums cost
+    several times more), and the recursion runs in place: a thread reads each value before
+    it overwrites it."""
+    streams = len(first)
+    frames = 1 + (len(residuals[0]) if streams else 0)
+    flat = np.empty((streams, frames), np.int64)
+    flat[:, 0] = first
+    if streams:
+        np.stack(residuals, out=flat[:, 1:])
+    layout = StreamLayout(np.arange(streams) * frames, np.full(streams, frames), np.ones(streams), device)
+    buf = wp.array(flat.reshape(-1), dtype=wp.int64, device=device, copy=False)  # aliased on the CPU
+    integrate(buf, wp.array(np.asarray(predictors, np.int32), dtype=wp.int32, device=device), layout, q=buf)
+    return buf.numpy().reshape(streams, frames)

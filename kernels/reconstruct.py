@@ -119,8 +119,11 @@ def reconstruct_batch(
     total = int(sample_start[-1])
 
     def arr(parts, dtype, np_dtype, tail=()):
-        flat = np.concatenate([np.asarray(x, np_dtype).reshape((-1,) + tail) for x in parts]) if parts else np.zeros((0,) + tail, np_dtype)
-        return wp.array(np.ascontiguousarray(flat), dtype=dtype, device=device)
+        """One flat Warp array of ``parts``: a lone part is not copied again, and on the CPU
+        the array aliases the numpy buffer."""
+        flat = [np.ascontiguousarray(x, np_dtype).reshape((-1,) + tail) for x in parts]
+        joined = flat[0] if len(flat) == 1 else np.concatenate(flat) if flat else np.zeros((0,) + tail, np_dtype)
+        return wp.array(joined, dtype=dtype, device=device, copy=False)
 
     lrot = wp.empty(total, dtype=wp.quatd, device=device)
     ltrans = wp.empty(total, dtype=wp.vec3d, device=device)
@@ -130,8 +133,8 @@ def reconstruct_batch(
             reconstruct_kernel,
             dim=sum(frames),
             inputs=[
-                wp.array(np.repeat(np.arange(len(qs), dtype=np.int32), frames), dtype=wp.int32, device=device),
-                *(wp.array(x, dtype=wp.int32, device=device) for x in (
+                wp.array(np.repeat(np.arange(len(qs), dtype=np.int32), frames), dtype=wp.int32, device=device, copy=False),
+                *(wp.array(x, dtype=wp.int32, device=device, copy=False) for x in (
                     _starts(frames), _starts(joints), _starts(streams),
                     _starts([f * s for f, s in zip(frames, streams)]), sample_start,
                 )),

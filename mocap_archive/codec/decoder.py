@@ -25,7 +25,7 @@ from mocap_archive.codec.reconstruct import joint_tables, reconstruct
 from mocap_archive.errors import CorruptClipError
 from mocap_archive.kernels.fk import fk_numpy
 from mocap_archive.kernels.ik import ik_integrate_numpy
-from mocap_archive.kernels.predict import DAMPED, integrate_frames, integrate_numpy
+from mocap_archive.kernels.predict import integrate_numpy, integrate_streams
 from mocap_archive.kernels.reconstruct import reconstruct_batch
 from mocap_archive.skeleton import Skeleton
 
@@ -73,6 +73,7 @@ class Decoder:
 
     def __init__(self, *, use_kernels: bool = True) -> None:
         self.use_kernels = use_kernels
+        self._layouts: dict[tuple[str, bytes], Layout] = {}
 
     def decode(self, data: bytes, skeleton: Skeleton, frames: slice | None = None) -> DecodedClip:
         return self.decode_many([(data, skeleton)], frames)[0]
@@ -112,14 +113,7 @@ class Decoder:
             frame_time = float(frame_time_text)
         except ValueError:
             raise CorruptClipError(f"bad frame time {frame_time_text!r}") from None
-        modes = r.array(skeleton.num_joints, "u1")
-        rot_mode, trans_mode = modes & 0x0F, modes >> 4
-        if rot_mode.max(initial=0) > max(RotMode) or trans_mode.max(initial=0) > max(TransMode):
-            raise CorruptClipError("unknown joint coding mode")
-        try:
-            layout = Layout(skeleton, rot_mode, trans_mode)
-        except (KeyError, IndexError, ValueError) as exc:
-            raise CorruptClipError(f"coded clip does not fit this skeleton: {exc}") from None
+        layout = self._layout(skeleton, r.array(skeleton.num_joints, "u1"))
         fixed = r.array(len(layout.fixed_columns()), "<f8")
         steps = decode_step(r.array(len(layout.groups), "<u2"))
         pred_ids = r.array(layout.num_streams, "u1")
@@ -138,16 +132,31 @@ class Decoder:
         r.done()
         n = max(c.frames - 1, 0)
         streams = coder.decode(c.payload, [n] * (layout.num_streams + 3 * len(modes)))
-        resid = np.stack(streams, axis=1) if streams else np.zeros((n, 0), np.int64)
         if c.frames == 0:
             q = np.zeros((0, layout.num_streams), np.int64)
         elif len(modes):
+            resid = np.stack(streams, axis=1)
             q = _integrate_ik(layout, ik_chains, modes, pred_ids, first, resid, s_ee, ee_first, steps, poles)
         else:
-            q = _integrate(first, resid, pred_ids)
+            q = integrate_streams(first, streams, pred_ids).T
         if frames is not None:
             q = q[frames]
         return _Integers(layout, q, steps[layout.stream_groups()], fixed, poles, frame_time, frame_time_text)
+
+    def _layout(self, skeleton: Skeleton, modes: np.ndarray) -> Layout:
+        """The layout of the header's joint modes, reused across clips of one skeleton coded
+        alike: building it (and its per-joint tables) costs more than a short clip's geometry."""
+        key = (skeleton.fingerprint, modes.tobytes())
+        layout = self._layouts.get(key)
+        if layout is None:
+            rot_mode, trans_mode = modes & 0x0F, modes >> 4
+            if rot_mode.max(initial=0) > max(RotMode) or trans_mode.max(initial=0) > max(TransMode):
+                raise CorruptClipError("unknown joint coding mode")
+            try:
+                layout = self._layouts[key] = Layout(skeleton, rot_mode, trans_mode)
+            except (KeyError, IndexError, ValueError) as exc:
+                raise CorruptClipError(f"coded clip does not fit this skeleton: {exc}") from None
+        return layout
 
 
 @dataclass
@@ -198,14 +207,6 @@ def _integrate_ik(layout, chains, modes, pred_ids, first, resid, s_ee, ee_first,
     q = integrate_numpy(first, resid[:, :streams], temporal)
     table = chain_table(layout, chains, poles, steps)
     return ik_integrate_numpy(q, resid[:, :streams], table, ee.reshape(len(q), -1, 3), s_ee, modes)
-
-
-def _integrate(first: np.ndarray, resid: np.ndarray, pred_ids: np.ndarray) -> np.ndarray:
-    """Integer streams from residuals; the damped recursion runs as a compiled Warp CPU kernel
-    (a frame loop in numpy costs milliseconds), everything else as numpy cumulative sums."""
-    if len(resid) > 32 and np.any(pred_ids == DAMPED):
-        return integrate_frames(first, resid, pred_ids)
-    return integrate_numpy(first, resid, pred_ids)
 
 
 def decode(data: bytes, skeleton: Skeleton, frames: slice | None = None) -> DecodedClip:

@@ -134,6 +134,53 @@ class Layout:
         """Motion columns whose values are stored exactly (FIXED joints), in column order."""
         return self._fixed_columns
 
+    # Per-joint tables that depend on the layout only: computed once per layout, so that a
+    # decoder reusing its layouts builds a clip's joint tables without a loop over joints.
+
+    @cached_property
+    def rot_columns(self) -> np.ndarray:
+        """int32 (J,): first rotation stream of LOCAL / DIRECTION joints (ROTVEC x or THETA), -1 else."""
+        out = np.full(self.skeleton.num_joints, -1, np.int32)
+        for i, s in enumerate(self.streams):
+            if s.kind in (StreamKind.ROTVEC, StreamKind.THETA) and s.component == 0:
+                out[s.joint] = i
+        return out
+
+    @cached_property
+    def trans_columns(self) -> np.ndarray:
+        """int32 (J, 3): stream of each CODED translation axis, -1 where the axis is not coded."""
+        out = np.full((self.skeleton.num_joints, 3), -1, np.int32)
+        for i, s in enumerate(self.streams):
+            if s.kind == StreamKind.TRANS:
+                out[s.joint, s.component] = i
+        return out
+
+    @cached_property
+    def fixed_rotation_slots(self) -> list[tuple[str, np.ndarray, np.ndarray]]:
+        """Per rotation order: (FIXED joints (K,), positions (K, len(order)) of their rotation
+        channels in the stored fixed values), for one Euler conversion per order."""
+        sk = self.skeleton
+        slot = {c: i for i, c in enumerate(self._fixed_columns.tolist())}
+        by_order: dict[str, tuple[list[int], list[list[int]]]] = {}
+        for j in np.flatnonzero(self.rot_mode == RotMode.FIXED).tolist():
+            joints, positions = by_order.setdefault(sk.rotation_order(j), ([], []))
+            joints.append(j)
+            positions.append([slot[int(sk.channel_start[j]) + k] for k, c in enumerate(sk.channels[j]) if c.endswith("rotation")])
+        return [(order, np.array(j, np.int64), np.array(p, np.int64)) for order, (j, p) in by_order.items()]
+
+    @cached_property
+    def fixed_translation_slots(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(joints, axes, positions in the stored fixed values) of FIXED position channels."""
+        sk = self.skeleton
+        slot = {c: i for i, c in enumerate(self._fixed_columns.tolist())}
+        rows = [
+            (j, a, slot[c])
+            for j in np.flatnonzero(self.trans_mode == TransMode.FIXED).tolist()
+            for a, c in zip(sk.position_axes(j), (int(sk.channel_start[j]) + k for k, n in enumerate(sk.channels[j]) if n.endswith("position")))
+        ]
+        joints, axes, positions = (np.array(x, np.int64) for x in zip(*rows)) if rows else (np.zeros(0, np.int64),) * 3
+        return joints, axes, positions
+
 
 def axis_children(skeleton: Skeleton) -> np.ndarray:
     """int32 (J,): each joint's axis child (longest child link, >= MIN_LINK), or -1 if none.

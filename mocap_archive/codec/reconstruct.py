@@ -16,7 +16,7 @@ from typing import Callable
 
 import numpy as np
 
-from mocap_archive.codec.layout import Layout, RotMode, StreamKind, TransMode
+from mocap_archive.codec.layout import Layout, RotMode, StreamKind
 from mocap_archive.codec.twoangle import direction_rotation, pole_frame_axes, spherical_to_unit
 from mocap_archive.kernels.quantize import JointTables
 from mocap_archive.rotations import euler_to_quat, quat_conj, quat_identity, quat_mul, rotvec_to_quat
@@ -47,15 +47,15 @@ def reconstruct(
     sk = layout.skeleton
     frames = values.shape[0]
     lrot = quat_identity((frames, sk.num_joints))
-    fixed_of = dict(zip(layout.fixed_columns().tolist(), np.asarray(fixed, dtype=np.float64)))
+    fixed = np.asarray(fixed, dtype=np.float64)
     col = layout.columns
     mode = layout.rot_mode
-    lrot[:] = _fixed_rotations(layout, fixed_of)[None, :]  # identity except FIXED joints
+    lrot[:] = _fixed_rotations(layout, fixed)[None, :]  # identity except FIXED joints
     needs_world = fill is not None or np.any(mode == RotMode.DIRECTION)
     if not needs_world:  # the decoder's common case: every rotation is local already
         local = np.flatnonzero(mode == RotMode.LOCAL)
-        lrot[:, local] = rotvec_to_quat(values[:, _rotvec_columns(col, local)])
-        return lrot, _translations(layout, values, fixed_of)
+        lrot[:, local] = rotvec_to_quat(values[:, _rotvec_columns(layout, local)])
+        return lrot, _translations(layout, values, fixed)
     # world rotations, one extra slot holding the identity for roots' parents
     grot = quat_identity((frames, sk.num_joints + 1))
     parents = np.where(sk.parents < 0, sk.num_joints, sk.parents)
@@ -65,7 +65,7 @@ def reconstruct(
         if len(local):
             if fill is not None:
                 fill(local, grot[:, parents[local]], values)
-            lrot[:, local] = rotvec_to_quat(values[:, _rotvec_columns(col, local)])
+            lrot[:, local] = rotvec_to_quat(values[:, _rotvec_columns(layout, local)])
         direction = np.flatnonzero(at & (mode == RotMode.DIRECTION))
         if len(direction):
             parent_rot = grot[:, parents[direction]]
@@ -79,79 +79,53 @@ def reconstruct(
             lrot[:, direction] = quat_mul(quat_conj(parent_rot), world)
         joints = np.flatnonzero(at)
         grot[:, joints] = quat_mul(grot[:, parents[joints]], lrot[:, joints])
-    return lrot, _translations(layout, values, fixed_of)
+    return lrot, _translations(layout, values, fixed)
 
 
-def _fixed_rotations(layout: Layout, fixed_of: dict[int, float]) -> np.ndarray:
+def _fixed_rotations(layout: Layout, fixed: np.ndarray) -> np.ndarray:
     """(J, 4) local rotations of FIXED joints from their exact channel values (identity for
     the others), one Euler conversion per rotation order rather than per joint."""
-    sk = layout.skeleton
-    out = quat_identity((sk.num_joints,))
-    by_order: dict[str, list[int]] = {}
-    for j in np.flatnonzero(layout.rot_mode == RotMode.FIXED).tolist():
-        by_order.setdefault(sk.rotation_order(j), []).append(j)
-    for order, joints in by_order.items():
-        angles = [
-            [fixed_of[int(sk.channel_start[j]) + k] for k, c in enumerate(sk.channels[j]) if c.endswith("rotation")]
-            for j in joints
-        ]
-        out[joints] = euler_to_quat(np.array(angles), order)
+    out = quat_identity((layout.skeleton.num_joints,))
+    for order, joints, positions in layout.fixed_rotation_slots:
+        out[joints] = euler_to_quat(fixed[positions], order)
     return out
 
 
-def _rotvec_columns(col: dict, joints: np.ndarray) -> np.ndarray:
-    """(K, 3) stream columns of the rotation vectors of LOCAL ``joints``."""
-    return np.array([[col[(int(j), StreamKind.ROTVEC, c)] for c in range(3)] for j in joints], dtype=np.int64).reshape(-1, 3)
+def _rotvec_columns(layout: Layout, joints: np.ndarray) -> np.ndarray:
+    """(K, 3) stream columns of the rotation vectors of LOCAL ``joints`` (x, y, z in a row)."""
+    return layout.rot_columns[joints].astype(np.int64)[:, None] + np.arange(3)
 
 
-def _translations(layout: Layout, values: np.ndarray, fixed_of: dict[int, float]) -> np.ndarray:
+def _base_translations(layout: Layout, fixed: np.ndarray) -> np.ndarray:
+    """(J, 3) offsets with the FIXED position channels in place."""
+    out = np.array(layout.skeleton.offsets, dtype=np.float64)
+    joints, axes, positions = layout.fixed_translation_slots
+    out[joints, axes] = fixed[positions]
+    return out
+
+
+def _translations(layout: Layout, values: np.ndarray, fixed: np.ndarray) -> np.ndarray:
     """Offsets, with FIXED and CODED position channels in place."""
-    sk = layout.skeleton
-    ltrans = np.broadcast_to(sk.offsets, (values.shape[0], sk.num_joints, 3)).copy()
-    for j in np.flatnonzero(layout.trans_mode != TransMode.NONE):
-        start = int(sk.channel_start[j])
-        pos_cols = [start + k for k, c in enumerate(sk.channels[j]) if c.endswith("position")]
-        for a, cidx in zip(sk.position_axes(j), pos_cols):
-            if layout.trans_mode[j] == TransMode.FIXED:
-                ltrans[:, j, a] = fixed_of[cidx]
-            else:
-                ltrans[:, j, a] = values[:, layout.columns[(int(j), StreamKind.TRANS, a)]]
+    ltrans = np.broadcast_to(_base_translations(layout, fixed), (values.shape[0], layout.skeleton.num_joints, 3)).copy()
+    joints, axes = np.nonzero(layout.trans_columns >= 0)
+    ltrans[:, joints, axes] = values[:, layout.trans_columns[joints, axes]]
     return ltrans
 
 
 def joint_tables(layout: Layout, fixed: np.ndarray, poles: np.ndarray) -> JointTables:
     """The per-joint tables the Warp kernels walk (``kernels.reconstruct``, ``kernels.quantize``)."""
-    sk = layout.skeleton
-    joints = sk.num_joints
-    col = layout.columns
-    fixed_of = dict(zip(layout.fixed_columns().tolist(), np.asarray(fixed, dtype=np.float64)))
-    rot_col = np.full(joints, -1, np.int32)
-    trans_col = np.full((joints, 3), -1, np.int32)
-    fixed_rot = quat_identity((joints,))
-    base_trans = np.array(sk.offsets, dtype=np.float64)
-    pole_frame = np.broadcast_to(np.eye(3), (joints, 3, 3)).copy()
-    fixed_rot[:] = _fixed_rotations(layout, fixed_of)
-    for j, mode in enumerate(layout.rot_mode.tolist()):
-        start = int(sk.channel_start[j])
-        if mode == RotMode.LOCAL:
-            rot_col[j] = col[(j, StreamKind.ROTVEC, 0)]
-        elif mode == RotMode.DIRECTION:
-            rot_col[j] = col[(j, StreamKind.THETA, 0)]
-            pole_frame[j] = np.stack(pole_frame_axes(poles[j]))
-        if layout.trans_mode[j] != TransMode.NONE:
-            pos_cols = [start + k for k, c in enumerate(sk.channels[j]) if c.endswith("position")]
-            for axis, cidx in zip(sk.position_axes(j), pos_cols):
-                if layout.trans_mode[j] == TransMode.FIXED:
-                    base_trans[j, axis] = fixed_of[cidx]
-                else:
-                    trans_col[j, axis] = col[(j, StreamKind.TRANS, axis)]
+    fixed = np.asarray(fixed, dtype=np.float64)
+    direction = np.flatnonzero(layout.rot_mode == RotMode.DIRECTION)
+    pole_frame = np.broadcast_to(np.eye(3), (layout.skeleton.num_joints, 3, 3)).copy()
+    if len(direction):
+        pole_frame[direction] = np.stack(pole_frame_axes(poles[direction]), axis=1)
     return JointTables(
-        parents=np.asarray(sk.parents, np.int32),
+        parents=np.asarray(layout.skeleton.parents, np.int32),
         rot_mode=layout.rot_mode.astype(np.int32),
-        rot_col=rot_col,
-        trans_col=trans_col,
-        fixed_rot=fixed_rot,
-        base_trans=base_trans,
+        rot_col=layout.rot_columns,
+        trans_col=layout.trans_columns,
+        fixed_rot=_fixed_rotations(layout, fixed),
+        base_trans=_base_translations(layout, fixed),
         pole_frame=pole_frame,
         rest_axis=layout.rest_axis,
     )
