@@ -1,9 +1,10 @@
-"""MOTION parsing throughput: ``read_bvh``'s vectorised parse against ``np.loadtxt``, same run.
+"""MOTION parsing throughput: ``read_bvh`` against ``np.loadtxt``, same run.
 
 Input: the cmu-cgspeed-120hz dev files (the longest real clips), or a generated 120 Hz file
 when the dev data is absent. MB/s counts only MOTION-block bytes (the rows after
-``Frame Time:``), single thread, best of several repeats. Writes benchmarks/results/parse.md
-and parse.json.
+``Frame Time:``), single thread, best of several repeats. Also times the MOTION kernel alone
+(``kernels.parse.parse_lines``) and the whole-file read less it, so a miss says which part
+limits. Writes benchmarks/results/parse.md and parse.json. The target: read_bvh >= 200 MB/s.
 
     python benchmarks/parse.py [--repeats N]
 """
@@ -23,6 +24,7 @@ import numpy as np
 from mocap_archive.bvh import parse_bvh_text, write_bvh
 from mocap_archive.clip import Clip
 from mocap_archive.devdata import dev_bvh_files
+from mocap_archive.kernels.parse import parse_lines
 from mocap_archive.skeleton import Skeleton
 
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -82,9 +84,11 @@ def main() -> None:
         assert np.loadtxt(lines[: clip.num_frames], ndmin=2).tobytes() == clip.motion.tobytes()
 
     written = [write_bvh(c, None) for c in clips]
+    raw = [motion_block(data) for _, data in inputs]
     times = best_times(
         {
             "ours": lambda: [parse_bvh_text(data, name) for name, data in inputs],
+            "kernel": lambda: [parse_lines(b, c.motion.shape[1]) for b, c in zip(raw, clips)],
             "loadtxt": lambda: [np.loadtxt(b, ndmin=2) for b in blocks],
             "write": lambda: [write_bvh(c, None) for c in clips],
         },
@@ -93,8 +97,10 @@ def main() -> None:
     t_ours, t_loadtxt, t_write = times["ours"], times["loadtxt"], times["write"]
     written_bytes = sum(len(motion_block(w.encode())) for w in written)
 
+    rest_ms = (t_ours - times["kernel"]) / len(inputs) * 1e3
     rows = [
         ("read_bvh (whole file, MOTION bytes counted)", motion_bytes / t_ours / 1e6),
+        ("MOTION kernel alone (kernels.parse.parse_lines)", motion_bytes / times["kernel"] / 1e6),
         ("np.loadtxt (MOTION lines only)", motion_bytes / t_loadtxt / 1e6),
         ("write_bvh, exact digits (MOTION bytes written)", written_bytes / t_write / 1e6),
     ]
@@ -111,6 +117,9 @@ def main() -> None:
         "load_average_1min": round(os.getloadavg()[0], 2),  # other work on the machine skews MB/s
         "mb_per_s": {name: round(rate, 1) for name, rate in rows},
         "speedup_vs_loadtxt": round(t_loadtxt / t_ours, 2),
+        "target_mb_per_s": 200.0,
+        "target_met": motion_bytes / t_ours / 1e6 >= 200.0,
+        "rest_of_read_ms_per_file": round(rest_ms, 2),
         "python": platform.python_version(),
         "numpy": np.__version__,
         "pyarrow": __import__("pyarrow").__version__,
@@ -126,7 +135,10 @@ def main() -> None:
         f"- input: {source}, {len(inputs)} files, {record['frames']} frames, "
         f"{record['motion_mb']} MB of MOTION text; best of {args.repeats}\n\n"
         f"{table}\n\nread_bvh vs np.loadtxt: {record['speedup_vs_loadtxt']}x "
-        "(identical float64 values, checked in the run).\n"
+        "(identical float64 values, checked in the run).\n\n"
+        f"Target read_bvh >= 200 MB/s per core: {'met' if record['target_met'] else 'MISSED'}. "
+        f"Besides the MOTION kernel, a read spends {rest_ms:.2f} ms per file (HIERARCHY and header lines, "
+        "checks, clip assembly).\n"
     )
     print(md)
     RESULTS.mkdir(parents=True, exist_ok=True)
