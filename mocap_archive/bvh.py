@@ -16,9 +16,11 @@ from __future__ import annotations
 
 import math
 import re
+from bisect import bisect_right
 from functools import lru_cache
+from itertools import accumulate, chain
 from pathlib import Path
-from typing import NoReturn
+from typing import Iterator, NoReturn
 
 import numpy as np
 import pyarrow as pa
@@ -35,12 +37,12 @@ __all__ = ["read_bvh", "parse_bvh_text", "write_bvh", "hierarchy_text", "read_hi
 END_SITE = "End Site"
 _CHANNEL_BY_LOWER = {c.lower(): c for c in VALID_CHANNELS}
 _NUMBER = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?", re.ASCII)  # float() takes other digits too
-_TOKEN = re.compile(r"[{}]|[^\s{}]+")
 _MOTION_LINE = re.compile(rb"(?im)(?:^|(?<=\r))[ \t]*motion[ \t]*(?=\r|$)")  # any line ending
 _FRAME_TIME_END = re.compile(rb"(?i)frame[ \t]*time[^\r\n]*(?:\r\n?|\n|\Z)")
 _FRAMES_LINE = re.compile(rb"(?i)^\s*frames\s*:?\s*(\S+)\s*$")
 _FRAME_TIME_LINE = re.compile(rb"(?i)^\s*frame\s*time\s*:?\s*(\S+)\s*$")
 _FIRST_ROW = re.compile(rb"[\r\n]*([^\r\n]*)")
+_SEARCH_WINDOW = 1 << 14  # holds a typical HIERARCHY
 _BLOCK_SIZE = 1 << 20  # fits in L2; ~30% faster than one huge block
 _SLOW_ROWS_SHARE = 50  # more than 1 row in 50 past the kernel's exact conversion: use pyarrow
 
@@ -64,11 +66,11 @@ def parse_bvh_text(data: bytes, path: str | Path | None) -> Clip:
         raise BVHParseError(path, 1, "empty file")
     # Only the header (up to the Frame Time line) is line-normalised; the MOTION rows go to the
     # CSV reader as they are, since it takes LF, CRLF and CR alike: no copy of the bulk.
-    match = _MOTION_LINE.search(data)
+    match = _motion_line(data)
     split = match and _FRAME_TIME_END.search(data, match.end())
     split_at = split.end() if split else len(data)
     head = _lf(data[:split_at])
-    match = _MOTION_LINE.search(head)
+    match = _motion_line(head)
     header_end = match.start() if match else len(head)
     skeleton = _parse_hierarchy(_decode(head[:header_end]), path)
     if match is None:
@@ -112,6 +114,33 @@ def read_hierarchy(text: str, path: str | Path | None = None) -> Skeleton:
     return _parse_hierarchy(text.replace("\r\n", "\n").replace("\r", "\n"), path)
 
 
+def _motion_line(data: bytes) -> re.Match[bytes] | None:
+    """``_MOTION_LINE.search(data)``: that regex is tried at every offset of the hierarchy, so
+    find the word first and try the regex only where a line holding it starts."""
+    for at in _find_any_case(data, b"motion"):
+        start = at
+        while start and data[start - 1] in b" \t":
+            start -= 1
+        if line := _MOTION_LINE.match(data, start):
+            return line
+    return None
+
+
+def _find_any_case(data: bytes, word: bytes) -> Iterator[int]:
+    """Offsets of lower-case ``word`` in ``data``, in any ASCII case: find() in lower-cased
+    windows that double in size, ~5x faster than a case-insensitive regex, and only the
+    start of a big file is copied."""
+    start, size = 0, _SEARCH_WINDOW
+    while start < len(data):
+        window = data[start : start + size].lower()
+        at = window.find(word)
+        while at >= 0:
+            yield start + at
+            at = window.find(word, at + 1)
+        start += size - len(word) + 1  # windows overlap by one byte less than the word
+        size *= 2
+
+
 def _lf(data: bytes) -> bytes:
     """CRLF, CR-only or mixed line endings to LF, counting lines as universal newlines do."""
     return data.replace(b"\r\n", b"\n").replace(b"\r", b"\n") if b"\r" in data else data
@@ -147,54 +176,107 @@ def _header_value(
 
 
 class _Tokens:
-    """HIERARCHY tokens with their line numbers; braces are tokens even when glued to words."""
+    """HIERARCHY tokens and a cursor; braces are tokens even when glued to words. Token lines
+    are needed only for names and errors, so each line's end is kept as a token index and a
+    token's line is looked up on demand instead of being stored with every token."""
 
     def __init__(self, text: str, path: str | Path | None) -> None:
-        self.items = [
-            (tok, n) for n, ln in enumerate(text.split("\n"), start=1) for tok in _TOKEN.findall(ln)
-        ]
+        # str.split() breaks at exactly the characters a str regex's \s matches
+        lines = list(map(str.split, text.replace("{", " { ").replace("}", " } ").split("\n")))
+        self.words = list(chain.from_iterable(lines))
+        self.ends = list(accumulate(map(len, lines)))  # index past each line's last token
         self.i = 0
         self.path = path
-        self.last_line = text.count("\n") + 1
 
-    def take(self) -> tuple[str | None, int]:
-        if self.i >= len(self.items):
-            return None, self.last_line
+    def line(self, at: int) -> int:
+        """The 1-based line of token ``at``; past the last token, the last line."""
+        return min(bisect_right(self.ends, at), len(self.ends) - 1) + 1
+
+    def take(self) -> str | None:
+        try:
+            tok = self.words[self.i]
+        except IndexError:
+            return None
         self.i += 1
-        return self.items[self.i - 1]
+        return tok
 
-    def peek(self) -> str | None:
-        return self.items[self.i][0] if self.i < len(self.items) else None
-
-    def name(self, keyword: str, line: int) -> str:
-        """The rest of ``line`` up to a brace: joint names may contain spaces."""
-        words = []
-        while self.i < len(self.items) and self.items[self.i][1] == line:
-            tok = self.items[self.i][0]
-            if tok in "{}":
-                break
-            words.append(tok)
-            self.i += 1
-        if not words:
-            self.fail(line, f"{keyword} without a name")
-        return " ".join(words)
+    def name(self, keyword: str, at: int) -> str:
+        """The rest of token ``at``'s line up to a brace: joint names may contain spaces."""
+        words, start, stop = self.words, self.i, self.ends[bisect_right(self.ends, at)]
+        end = start
+        while end < stop and words[end] != "{" and words[end] != "}":
+            end += 1
+        if end == start:
+            self.fail(at, f"{keyword} without a name")
+        self.i = end
+        return " ".join(words[start:end])
 
     def expect(self, want: str, context: str) -> None:
-        tok, line = self.take()
+        at, tok = self.i, self.take()
         if tok is None or tok.lower() != want.lower():
-            self.fail(line, f"expected {want!r} {context}, found {_shown(tok)}")
+            self.fail(at, f"expected {want!r} {context}, found {_shown(tok)}")
 
     def number(self, context: str) -> float:
-        tok, line = self.take()
+        at, tok = self.i, self.take()
         if tok is None or not _NUMBER.fullmatch(tok):
-            self.fail(line, f"expected a number {context}, found {_shown(tok)}")
+            self.fail(at, f"expected a number {context}, found {_shown(tok)}")
         value = float(tok)
         if not math.isfinite(value):
-            self.fail(line, f"non-finite value {tok!r} {context}")
+            self.fail(at, f"non-finite value {tok!r} {context}")
         return value
 
-    def fail(self, line: int, reason: str) -> NoReturn:
-        raise BVHParseError(self.path, line, reason)
+    def numbers(self, count: int, context: str) -> list[float]:
+        """The next ``count`` numbers, checked together; when one is off, :meth:`number`
+        re-reads them one by one to name it."""
+        chunk = self.words[self.i : self.i + count]
+        values = _plain_floats(chunk) if len(chunk) == count else None
+        if values is None:
+            return [self.number(context) for _ in range(count)]
+        self.i += count
+        return values
+
+    def channels(self, count: int) -> tuple[str, ...] | None:
+        """The next ``count`` channel names, canonically spelt, if exactly that many are listed."""
+        ahead = self.words[self.i : self.i + count + 1]
+        found = _channel_names(tuple(ahead[:count]))
+        runs_on = len(ahead) > count and ahead[count].lower() in _CHANNEL_BY_LOWER
+        if found is None or len(found) != count or runs_on:
+            return None
+        self.i += count
+        return found
+
+    def listed_channels(self) -> int:
+        """How many channel names follow in a row (for the message when the count is off)."""
+        n = self.i
+        while n < len(self.words) and self.words[n].lower() in _CHANNEL_BY_LOWER:
+            n += 1
+        return n - self.i
+
+    def fail(self, at: int, reason: str) -> NoReturn:
+        """Raise for token ``at``, counting its line only now."""
+        raise BVHParseError(self.path, self.line(at), reason)
+
+
+def _plain_floats(tokens: list[str]) -> list[float] | None:
+    """The tokens as floats if all are finite plain decimals (what ``_NUMBER`` matches), else
+    None. float() takes those plus non-ASCII digits, underscores and inf/nan; ruling these out
+    costs less than a regex match per token."""
+    joined = "".join(tokens)
+    if not joined.isascii() or "_" in joined:
+        return None
+    try:
+        values = list(map(float, tokens))
+    except ValueError:
+        return None
+    return values if all(map(math.isfinite, values)) else None
+
+
+@lru_cache(maxsize=256)
+def _channel_names(tokens: tuple[str, ...]) -> tuple[str, ...] | None:
+    """Channel tokens in canonical spelling, None if one is not a channel; cached, as a file
+    repeats the same few lists for all its joints."""
+    found = tuple(_CHANNEL_BY_LOWER.get(tok.lower()) for tok in tokens)
+    return None if None in found else found  # type: ignore[return-value]
 
 
 def _shown(tok: str | None) -> str:
@@ -210,13 +292,13 @@ def _parse_hierarchy(text: str, path: str | Path | None) -> Skeleton:
     offsets: list[list[float] | None] = []
     channels: list[tuple[str, ...]] = []
     end_site: list[bool] = []
-    opened_at: dict[str, int] = {}
+    opened_at: dict[str, int] = {}  # token index of each joint's keyword
     stack: list[int] = []
 
-    def open_joint(name: str, parent: int, line: int, is_end: bool) -> None:
+    def open_joint(name: str, parent: int, at: int, is_end: bool) -> None:
         if name in opened_at:
-            toks.fail(line, f"duplicate joint name {name!r} (first at line {opened_at[name]})")
-        opened_at[name] = line
+            toks.fail(at, f"duplicate joint name {name!r} (first at line {toks.line(opened_at[name])})")
+        opened_at[name] = at
         toks.expect("{", f"after {name!r}")
         stack.append(len(names))
         names.append(name)
@@ -225,66 +307,62 @@ def _parse_hierarchy(text: str, path: str | Path | None) -> Skeleton:
         channels.append(())
         end_site.append(is_end)
 
-    tok, line = toks.take()
+    at, tok = toks.i, toks.take()
     if tok is None or tok.lower() != "hierarchy":
-        toks.fail(line, f"expected 'HIERARCHY', found {_shown(tok)}")
+        toks.fail(at, f"expected 'HIERARCHY', found {_shown(tok)}")
     while True:
-        tok, line = toks.take()
+        at, tok = toks.i, toks.take()
         key = tok.lower() if tok is not None else None
         if not stack:
             if key == "root":
-                open_joint(toks.name("ROOT", line), -1, line, False)
+                open_joint(toks.name("ROOT", at), -1, at, False)
                 continue
             if names and key in (None, "motion"):
                 break
-            toks.fail(line, f"expected 'ROOT', found {_shown(tok)}")
+            toks.fail(at, f"expected 'ROOT', found {_shown(tok)}")
         j = stack[-1]
-        if key is None:
-            kind = END_SITE if end_site[j] else "JOINT"
-            toks.fail(line, f"file ends inside {kind} {names[j]!r} (opened at line {opened_at[names[j]]})")
-        elif key == "}":
+        if key == "}":
             if offsets[j] is None:
-                toks.fail(line, f"{names[j]!r} has no OFFSET")
+                toks.fail(at, f"{names[j]!r} has no OFFSET")
             stack.pop()
         elif key == "offset":
             if offsets[j] is not None:
-                toks.fail(line, f"second OFFSET in {names[j]!r}")
-            offsets[j] = [toks.number(f"in OFFSET of {names[j]!r}") for _ in range(3)]
+                toks.fail(at, f"second OFFSET in {names[j]!r}")
+            offsets[j] = toks.numbers(3, f"in OFFSET of {names[j]!r}")
+        elif key is None:
+            kind = END_SITE if end_site[j] else "JOINT"
+            opened = toks.line(opened_at[names[j]])
+            toks.fail(at, f"file ends inside {kind} {names[j]!r} (opened at line {opened})")
         elif end_site[j]:
-            toks.fail(line, f"unexpected {_shown(tok)} in End Site of {names[parents[j]]!r}")
+            toks.fail(at, f"unexpected {_shown(tok)} in End Site of {names[parents[j]]!r}")
         elif key == "channels":
-            channels[j] = _read_channels(toks, names[j], line)
+            channels[j] = _read_channels(toks, names[j], at)
         elif key == "joint":
-            open_joint(toks.name("JOINT", line), j, line, False)
+            open_joint(toks.name("JOINT", at), j, at, False)
         elif key in ("end", "endsite"):
             if key == "end":
                 toks.expect("Site", "after 'End'")
-            open_joint(f"{names[j]}/{END_SITE}", j, line, True)
+            open_joint(f"{names[j]}/{END_SITE}", j, at, True)
         else:
-            toks.fail(line, f"unexpected {_shown(tok)} in JOINT {names[j]!r}")
+            toks.fail(at, f"unexpected {_shown(tok)} in JOINT {names[j]!r}")
     try:
         return Skeleton(tuple(names), np.array(parents), np.array(offsets), tuple(channels), np.array(end_site))
     except ValueError as exc:  # duplicate channels within a joint and the like
         raise BVHParseError(path, None, f"invalid hierarchy: {exc}") from exc
 
 
-def _read_channels(toks: _Tokens, joint: str, line: int) -> tuple[str, ...]:
-    tok, _ = toks.take()
+def _read_channels(toks: _Tokens, joint: str, at: int) -> tuple[str, ...]:
+    """The channels after the CHANNELS keyword (token ``at``); errors name its line."""
+    tok = toks.take()
     if tok is None or not (tok.isascii() and tok.isdigit()):  # str.isdigit also takes '²', '٣'
-        toks.fail(line, f"CHANNELS of {joint!r} needs a count, found {_shown(tok)}")
+        toks.fail(at, f"CHANNELS of {joint!r} needs a count, found {_shown(tok)}")
     count = int(tok)
-    found: list[str] = []
-    while len(found) < count and (toks.peek() or "").lower() in _CHANNEL_BY_LOWER:
-        found.append(_CHANNEL_BY_LOWER[toks.take()[0].lower()])  # type: ignore[union-attr]
-    extra = 0
-    while (toks.peek() or "").lower() in _CHANNEL_BY_LOWER:
-        toks.take()
-        extra += 1
-    if len(found) != count or extra:
-        toks.fail(line, f"CHANNELS of {joint!r} declares {count} channels but lists {len(found) + extra}")
+    found = toks.channels(count)
+    if found is None:
+        toks.fail(at, f"CHANNELS of {joint!r} declares {count} channels but lists {toks.listed_channels()}")
     if len(set(found)) != len(found):
-        toks.fail(line, f"CHANNELS of {joint!r} repeats a channel: {' '.join(found)}")
-    return tuple(found)
+        toks.fail(at, f"CHANNELS of {joint!r} repeats a channel: {' '.join(found)}")
+    return found
 
 
 @lru_cache(maxsize=64)

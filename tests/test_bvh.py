@@ -238,6 +238,12 @@ ERRORS = [
     (TWO_JOINTS.replace("OFFSET 0 10 0", "OFFSET 0 ten 0"), 8, "expected a number"),
     (TWO_JOINTS.replace("OFFSET 0 10 0", "OFFSET 0 nan 0"), 8, "expected a number"),
     (TWO_JOINTS.replace("    OFFSET 0 10 0\n", ""), 13, "'B' has no OFFSET"),
+    (TWO_JOINTS.replace("OFFSET 0 10 0", "OFFSET 0 1_0 0"), 8, "expected a number"),
+    (TWO_JOINTS.replace("OFFSET 0 10 0", "OFFSET 0 \u0661\u0660 0"), 8, "expected a number"),
+    (TWO_JOINTS.replace("OFFSET 0 10 0", "OFFSET 0 1e999 0"), 8, "non-finite value '1e999'"),
+    (TWO_JOINTS.replace("OFFSET 0 10 0", "OFFSET 0 10"), 9, "expected a number in OFFSET of 'B', found 'CHANNELS'"),
+    (TWO_JOINTS.replace("JOINT B", "JOINT\nB"), 6, "JOINT without a name"),
+    (TWO_JOINTS[: TWO_JOINTS.index("OFFSET 0 5 0")], 12, "file ends inside End Site 'B/End Site' (opened at line 10)"),
     (TWO_JOINTS.replace("Frames: 2", "Frames: two"), 17, "not a whole number"),
     (TWO_JOINTS.replace("Frames: 2", "Frames: 0"), 18, "no frames"),
     (TWO_JOINTS.replace("Frame Time: .0083333", "Frame Time: 0"), 18, "finite number > 0"),
@@ -263,6 +269,16 @@ def test_errors_name_their_line(text, line, reason):
     assert reason in err.reason
     assert err.line == line
     assert str(err).startswith(f"bad.bvh:{line}: ")
+
+
+def test_motion_line_found_after_a_long_hierarchy():
+    """Joint names holding the word 'motion' are no MOTION line, however far it is."""
+    joints = 2000
+    inner = "".join(f"JOINT motion{i}\n{{\nOFFSET 0 1 0\nCHANNELS 1 Xrotation\n" for i in range(joints))
+    text = "HIERARCHY\nROOT A\n{\nOFFSET 0 0 0\nCHANNELS 1 Xrotation\n" + inner + "}\n" * (joints + 1)
+    clip = parse_bvh_text(f"{text} \tMotion \r\nFrames: 1\nFrame Time: 0.1\n{' 0' * (joints + 1)}\n".encode(), None)
+    assert clip.skeleton.names[-1] == f"motion{joints - 1}"
+    assert clip.motion.shape == (1, joints + 1)
 
 
 def test_deep_nesting_is_a_parse_error_not_a_recursion_error():
