@@ -188,7 +188,7 @@ def parse_lines_kernel(
     state[t] = wp.int8(s)
 
 
-def line_starts(body: bytes) -> np.ndarray:
+def line_starts(body: bytes | memoryview) -> np.ndarray:
     """Offsets where each LF-terminated line of ``body`` begins, plus the end: line t is
     ``body[starts[t]:starts[t + 1]]``."""
     breaks = np.flatnonzero(np.frombuffer(body, dtype=np.uint8) == 10) + 1
@@ -196,7 +196,7 @@ def line_starts(body: bytes) -> np.ndarray:
     return np.concatenate([[0], breaks, tail]).astype(np.int32)
 
 
-def parse_lines(body: bytes, columns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def parse_lines(body: bytes | memoryview, columns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Every line of ``body`` as (values (lines, columns), state per line, line starts), on the
     CPU. A line's values are meaningful only where its state is OK; SLOW lines hold valid
     numbers that need the caller's general conversion."""

@@ -91,7 +91,8 @@ def parse_bvh_text(data: bytes, path: str | Path | None) -> Clip:
     if skeleton.num_channels == 0:
         raise BVHParseError(path, line, "the hierarchy declares no channels")
 
-    body = data[split_at:] if pos >= len(head) else head[pos:] + data[split_at:]
+    # a view, not a copy of the bulk (the kernel reads any buffer)
+    body = memoryview(data)[split_at:] if pos >= len(head) else head[pos:] + data[split_at:]
     motion, extra_rows = _parse_motion(body, frames, skeleton.num_channels, path, line + 1)
     warnings = []
     if extra_rows:
@@ -382,7 +383,7 @@ def _csv_options(
     )
 
 
-def _kernel_table(body: bytes, frames: int, columns: int) -> tuple[np.ndarray, int] | None:
+def _kernel_table(body: bytes | memoryview, frames: int, columns: int) -> tuple[np.ndarray, int] | None:
     """The compiled per-line parser (``kernels.parse``): the first ``frames`` non-blank rows
     and the count beyond them, or None when a row is bad or the rows need the general path
     (CR-only line ends, many numbers outside the exact fast conversion)."""
@@ -398,7 +399,7 @@ def _kernel_table(body: bytes, frames: int, columns: int) -> tuple[np.ndarray, i
         return None
     table = values[:frames] if first[-1] == frames - 1 else values[first]  # a view, unless blank lines
     for r in np.flatnonzero(state[first] == SLOW):  # rare: numbers like 1e-30 or 17 digits
-        line = body[starts[first[r]] : starts[first[r] + 1]]
+        line = bytes(body[starts[first[r]] : starts[first[r] + 1]])
         table[r] = [float(tok) for tok in line.split()]
     if kinds[SLOW] and not np.isfinite(table).all():
         return None
@@ -433,12 +434,13 @@ def _collapse_spaces(body: bytes) -> bytes:
 
 
 def _parse_motion(
-    body: bytes, frames: int, columns: int, path: str | Path | None, first_line: int
+    body: bytes | memoryview, frames: int, columns: int, path: str | Path | None, first_line: int
 ) -> tuple[np.ndarray, int]:
     """The first ``frames`` non-blank rows as float64 and the count of rows beyond them."""
     fast = _kernel_table(body, frames, columns)
     if fast is not None:
         return fast
+    body = bytes(body)
     table = _fast_table(body, columns)
     if table is not None and table.shape[0] >= frames and np.isfinite(table[:frames]).all():
         return table[:frames], table.shape[0] - frames
