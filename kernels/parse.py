@@ -4,7 +4,7 @@ numpy finds the line breaks (a few GB/s); the kernel then converts each line's n
 compiled code, which on one CPU core outruns the best library CSV readers (about 230 MB/s on
 these rows, ``../shared/reference/measured-facts.md``), and each thread is independent, so the
 same launch runs on CUDA. Lines hold numbers ``[+-]digits[.digits][e[+-]digits]`` separated by
-spaces, tabs or a CR (so CRLF works). The digits are scanned by a native snippet
+spaces, tabs or a CR (so CRLF and CR-only files work). The digits are scanned by a native snippet
 (``wp.func_native``): Warp's own array indexing (negative-index wrap, strides) costs several
 instructions a byte, and the pure-Warp scanner ran at about half the speed.
 
@@ -13,7 +13,8 @@ Every number converts exactly, to the bits of Python's ``float``:
   exact doubles, so one IEEE multiply or divide rounds correctly;
 - mantissas past 2**53 (17-digit output) or powers down to 1e-27 (float noise such as
   3.88e-19, two in every CMU row): a long division by 5**k in uint64, rounded half to even;
-- anything else (1e-30, 20 significant digits) marks its line SLOW, for the caller's float().
+- anything else (1e-31 noise, 20 significant digits) is converted by ``float`` after the
+  launch, up to 16 a line; a line with more is SLOW, left to the caller.
 
 ``parse_lines_numpy`` is the reference: Python's ``float`` on the split tokens.
 """
@@ -31,6 +32,7 @@ __all__ = ["OK", "BLANK", "BAD", "SLOW", "MAX_BYTES", "parse_lines_kernel", "lin
 # per-line states
 OK, BLANK, BAD, SLOW = 0, 1, 2, 3
 MAX_BYTES = 2**31 - 1  # offsets are int32
+_PATCHES = 16  # numbers per line the kernel may leave to float() before the line is SLOW
 
 _EXACT_MANTISSA = wp.constant(wp.int64(2**53))  # every integer up to it is a double
 _NUMBER = re.compile(rb"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")  # what the kernel takes
@@ -138,14 +140,19 @@ def parse_lines_kernel(
     pow2: wp.array(dtype=wp.float64),
     out: wp.array2d(dtype=wp.float64),
     state: wp.array(dtype=wp.int8),
+    patches: wp.array3d(dtype=wp.int32),
+    patch_count: wp.array(dtype=wp.int8),
 ):
     """Thread t converts line t, bytes ``[starts[t], starts[t + 1])``, into ``out[t]``. The byte
-    after every number must be readable: a line break, or a 0 the caller appended."""
+    after every number must be readable: a line break, or a 0 the caller appended. Numbers it
+    cannot convert go to ``patches[t]`` as (start, end, column), up to its length; past that
+    the line is SLOW."""
     t = wp.tid()
     i = int(starts[t])
     end = int(starts[t + 1])
     col = int(0)
     s = int(OK)
+    patched = int(0)
     while i < end:
         c = int(text[i])
         if _is_separator(c):
@@ -154,6 +161,7 @@ def parse_lines_kernel(
         if col >= columns:
             s = BAD
             break
+        start = i
         number = _scan_number(text, i, end)
         i = int(number[0])
         mantissa = number[1]
@@ -177,6 +185,11 @@ def parse_lines_kernel(
         if ok:
             # times the sign: unary minus turns -0.0 into 0.0
             out[t, col] = value * wp.where(flags & wp.int64(_NEGATIVE), wp.float64(-1.0), wp.float64(1.0))
+        elif patched < patches.shape[1]:
+            patches[t, patched, 0] = start
+            patches[t, patched, 1] = i
+            patches[t, patched, 2] = col
+            patched += 1
         else:
             s = SLOW
         col += 1
@@ -186,20 +199,26 @@ def parse_lines_kernel(
         elif col != columns:
             s = BAD
     state[t] = wp.int8(s)
+    patch_count[t] = wp.int8(patched)
 
 
 def line_starts(body: bytes | memoryview) -> np.ndarray:
-    """Offsets where each LF-terminated line of ``body`` begins, plus the end: line t is
-    ``body[starts[t]:starts[t + 1]]``."""
-    breaks = np.flatnonzero(np.frombuffer(body, dtype=np.uint8) == 10) + 1
-    tail = [len(body)] if body and body[-1:] != b"\n" else []
+    """Offsets where each line of ``body`` begins, plus the end: line t is
+    ``body[starts[t]:starts[t + 1]]``. Lines end in LF (CRLF included), or in CR alone where
+    the block holds no LF (old Mac exporters)."""
+    codes = np.frombuffer(body, dtype=np.uint8)
+    breaks = np.flatnonzero(codes == 10) + 1
+    if not len(breaks):
+        breaks = np.flatnonzero(codes == 13) + 1
+    tail = [len(body)] if len(body) and (not len(breaks) or breaks[-1] != len(body)) else []
     return np.concatenate([[0], breaks, tail]).astype(np.int32)
 
 
 def parse_lines(body: bytes | memoryview, columns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Every line of ``body`` as (values (lines, columns), state per line, line starts), on the
-    CPU. A line's values are meaningful only where its state is OK; SLOW lines hold valid
-    numbers that need the caller's general conversion."""
+    CPU. A line's values are meaningful only where its state is OK. The few numbers past the
+    kernel's exact conversion are converted here by ``float`` (a line with a non-finite one
+    is SLOW); SLOW lines hold valid numbers that need the caller's general conversion."""
     if len(body) >= MAX_BYTES:
         raise ValueError("MOTION block over 2 GiB: the kernel's offsets are int32")
     starts = line_starts(body)
@@ -209,6 +228,8 @@ def parse_lines(body: bytes | memoryview, columns: int) -> tuple[np.ndarray, np.
         text = np.concatenate([text, np.zeros(1, dtype=np.uint8)])
     out = np.empty((lines, columns), dtype=np.float64)
     state = np.empty(lines, dtype=np.int8)
+    patches = np.empty((lines, _PATCHES, 3), dtype=np.int32)
+    patch_count = np.zeros(lines, dtype=np.int8)
     if lines:
         wp.launch(
             parse_lines_kernel,
@@ -222,10 +243,28 @@ def parse_lines(body: bytes | memoryview, columns: int) -> tuple[np.ndarray, np.
                 wp.array(_POW2, dtype=wp.float64, copy=False, device="cpu"),
                 wp.array(out, dtype=wp.float64, copy=False, device="cpu"),
                 wp.array(state, dtype=wp.int8, copy=False, device="cpu"),
+                wp.array(patches, dtype=wp.int32, copy=False, device="cpu"),
+                wp.array(patch_count, dtype=wp.int8, copy=False, device="cpu"),
             ],
             device="cpu",
         )
+    _apply_patches(body, out, state, patches, patch_count)
     return out, state, starts
+
+
+def _apply_patches(
+    body: bytes | memoryview, out: np.ndarray, state: np.ndarray, patches: np.ndarray, patch_count: np.ndarray
+) -> None:
+    """``float`` for the numbers the kernel left in ``patches`` (noise such as 1.7e-31 in
+    Mixamo exports: about one number in a hundred there)."""
+    line, slot = np.nonzero(patch_count[:, None] > np.arange(_PATCHES))
+    if not len(line):
+        return
+    data = bytes(body)
+    where = patches[line, slot]
+    values = np.array([float(data[a:b]) for a, b in where[:, :2].tolist()])
+    out[line, where[:, 2]] = values
+    state[line[~np.isfinite(values)]] = SLOW
 
 
 def parse_lines_numpy(body: bytes, columns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

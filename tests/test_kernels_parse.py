@@ -85,13 +85,23 @@ def test_negative_zero_keeps_its_sign() -> None:
         (b". 1\n", [BAD]),
         (b"1e 1\n", [BAD]),
         (b"1 nan\n", [BAD]),
-        (b"1 1e-40\n", [SLOW]),  # valid, but past the kernel's conversion
-        (b"1 1e400\n", [SLOW]),  # the caller's float() makes it inf and refuses it
+        (b"1 1e-40\n", [OK]),  # past the kernel's conversion: float() after the launch
+        (b"1 1e400\n", [SLOW]),  # float() makes it inf: the caller refuses it
+        (b"1 2\r3 4\r", [OK, OK]),  # CR alone ends lines where there is no LF
     ],
 )
 def test_line_states(body: bytes, states: list[int]) -> None:
     _, state = _agree(body, 2)
     assert list(state) == states
+
+
+def test_a_line_of_many_unconvertible_numbers_is_slow() -> None:
+    """Up to 16 numbers a line past the exact conversion are patched with float(); more make
+    the whole line SLOW, and the caller converts it."""
+    few = " ".join(["1e-40"] * 16 + ["1"] * 4).encode() + b"\n"
+    many = " ".join(["1e-40"] * 17 + ["1"] * 3).encode() + b"\n"
+    out, state = _agree(few + many, 20)
+    assert list(state) == [OK, SLOW] and out[0, 0] == 1e-40
 
 
 @settings(max_examples=150, deadline=None)
