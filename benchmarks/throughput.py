@@ -92,14 +92,19 @@ def sync(device: str) -> None:
         wp.synchronize_device(device)
 
 
-def top_profile(fn, entries: int = 12) -> list[str]:
+def top_profile(fn, entries: int = 12, repeats: int = 1) -> list[str]:
+    """The functions with the most self time over ``repeats`` calls of ``fn`` (cProfile), as
+    lines 'share of all self time, ms per call, function': what a missed target spends on."""
     prof = cProfile.Profile()
     prof.enable()
-    fn()
+    for _ in range(repeats):
+        fn()
     prof.disable()
-    s = io.StringIO()
-    pstats.Stats(prof, stream=s).sort_stats("cumulative").print_stats(entries)
-    return [ln.rstrip() for ln in s.getvalue().splitlines() if ln.strip() and "{" not in ln[:8]][-entries - 1:]
+    stats = pstats.Stats(prof).stats  # (file, line, name) -> (calls, ncalls, tottime, cumtime, callers)
+    total = sum(v[2] for v in stats.values()) or 1.0
+    top = sorted(stats.items(), key=lambda kv: kv[1][2], reverse=True)[:entries]
+    return [f"{100 * v[2] / total:5.1f} %  {1e3 * v[2] / repeats:8.3f} ms  {Path(k[0]).name}:{k[1]}({k[2]})"
+            for k, v in top]
 
 
 def stage_parse(inputs) -> dict:
@@ -288,7 +293,7 @@ def stage_decode(archive_dir: Path, decodes: int) -> dict:
     return {"clip": target, "frames": frames[target], "joints": sk.num_joints, "decodes": decodes,
             "p50_ms": float(np.percentile(lat_ms, 50)), "p99_ms": float(np.percentile(lat_ms, 99)),
             "batch_clips": len(ids), "batch_seconds": t, "batch_frames_per_s": total_frames / t,
-            "batch_clips_per_s": len(ids) / t, "profile": top_profile(lambda: arc.decode(target))}
+            "batch_clips_per_s": len(ids) / t, "profile": top_profile(lambda: arc.decode(target), repeats=20)}
 
 
 def main() -> None:
@@ -384,7 +389,9 @@ def targets(res: dict, backends: list[str]) -> list[dict]:
         out.append({"target": f"decode by id < {TARGET_DECODE_P50_MS} ms p50 on the CPU",
                     "measured": f"p50 {d['p50_ms']:.2f} ms, p99 {d['p99_ms']:.2f} ms ({d['frames']} frames, {d['joints']} joints)",
                     "met": d["p50_ms"] < TARGET_DECODE_P50_MS,
-                    "gap": None if d["p50_ms"] < TARGET_DECODE_P50_MS else f"{d['p50_ms'] / TARGET_DECODE_P50_MS:.1f}x over"})
+                    "gap": None if d["p50_ms"] < TARGET_DECODE_P50_MS else
+                    f"{d['p50_ms'] / TARGET_DECODE_P50_MS:.1f}x over; most self time: "
+                    + "; ".join(line.split("%", 1)[1].strip() for line in d["profile"][:3])})
     return out
 
 
@@ -422,14 +429,14 @@ def render(res: dict, cuda_note: str) -> str:
                      for r in res["pack"]])]
     d = res.get("decode")
     if d:
-        md += ["", f"## Decode by id (CPU, numpy decoder): p50 {d['p50_ms']:.2f} ms, p99 {d['p99_ms']:.2f} ms over "
+        md += ["", f"## Decode by id (CPU, Warp-CPU decoder kernels): p50 {d['p50_ms']:.2f} ms, p99 {d['p99_ms']:.2f} ms over "
                f"{d['decodes']} decodes of `{d['clip']}` ({d['frames']} frames, {d['joints']} joints incl. End Sites)", "",
                f"Batch decode (decode_many over {d['batch_clips']} clips): {d['batch_frames_per_s']:.0f} frames/s, "
-               f"{d['batch_clips_per_s']:.1f} clips/s.", "", "Decode profile (cProfile, cumulative):", "", "```",
+               f"{d['batch_clips_per_s']:.1f} clips/s.", "", "Decode profile (cProfile over 20 decodes; self time):", "", "```",
                *d["profile"], "```"]
     p = res.get("pack_profile")
     if p:
-        md += ["", f"## Pack profile ({p['backend']}, {p['clips']} clips; cProfile, cumulative)", "", "```", *p["top"], "```"]
+        md += ["", f"## Pack profile ({p['backend']}, {p['clips']} clips; cProfile, self time)", "", "```", *p["top"], "```"]
     return "\n".join(md)
 
 
