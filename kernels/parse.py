@@ -2,11 +2,13 @@
 
 numpy finds the line breaks (a few GB/s); the kernel then converts each line's numbers in
 compiled code, which on one CPU core outruns the best library CSV readers (about 230 MB/s on
-these rows, ``../shared/reference/measured-facts.md``), and each thread is independent, so the
-same launch runs on CUDA. Lines hold numbers ``[+-]digits[.digits][e[+-]digits]`` separated by
-spaces, tabs or a CR (so CRLF and CR-only files work). The digits are scanned by a native snippet
-(``wp.func_native``): Warp's own array indexing (negative-index wrap, strides) costs several
-instructions a byte, and the pure-Warp scanner ran at about half the speed.
+these rows, ``../shared/reference/measured-facts.md``). Threads are independent, but the
+launch stays on the CPU: the text is in host memory, and parsing does not limit a pack.
+
+Lines hold numbers ``[+-]digits[.digits][e[+-]digits]`` separated by spaces, tabs or a CR (so
+CRLF and CR-only files work). The digits are scanned by a native snippet (``wp.func_native``):
+Warp's own array indexing (negative-index wrap, strides) costs several instructions a byte,
+and the pure-Warp scanner ran at about half the speed.
 
 Every number converts exactly, to the bits of Python's ``float``:
 - Clinger's fast path: a mantissa of at most 2**53 and a power of ten within 1e+-22 are both
