@@ -305,3 +305,19 @@ def test_auto_representation_keeps_the_smaller(warp_cpu, clips):
         ]
         assert res.size == min(sizes)
         assert decoded_error(enc, clip, res.data) <= enc.settings.error_bound
+
+
+def test_frame_chunks_bound_the_clips_analysed_at_once():
+    """Clips are analysed a chunk at a time: consecutive, every clip once, at most max_frames
+    frames a chunk unless one clip alone is longer, and no chunk closed early."""
+    from types import SimpleNamespace
+
+    from mocap_archive.codec.batch import _frame_chunks
+
+    lengths = [30, 30, 50, 200, 10, 10, 10, 90]
+    chunks = _frame_chunks([SimpleNamespace(num_frames=n) for n in lengths], 100)
+    assert [i for c in chunks for i in c] == list(range(len(lengths)))
+    for c in chunks:
+        assert len(c) == 1 or sum(lengths[i] for i in c) <= 100
+    for c, nxt in zip(chunks, chunks[1:]):  # each chunk is as full as the next clip allows
+        assert sum(lengths[i] for i in c) + lengths[nxt[0]] > 100

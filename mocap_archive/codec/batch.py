@@ -146,17 +146,34 @@ def encode_batch_device(
         return out
 
     dev = wp.get_device(device)
+    max_frames = max(1, int(max_frames))
     results: list[EncodedClip | MocapArchiveError | None] = [None] * len(clips)
-    jobs: list[_Job] = []
-    for i, job in enumerate(_host_map(lambda ic: _prepare(encoder, *ic), list(enumerate(clips)))):
-        if isinstance(job, MocapArchiveError):
-            results[i] = job
-        else:
-            jobs.append(job)
-    for group in _launch_groups(jobs, max(1, int(max_frames)), _budget(dev, max_bytes)):
-        for job, res in zip(group, _encode_group(encoder, group, dev)):
-            results[job.index] = res
+    for chunk in _frame_chunks(clips, max_frames):
+        jobs: list[_Job] = []
+        for i, job in zip(chunk, _host_map(lambda i: _prepare(encoder, i, clips[i]), chunk)):
+            if isinstance(job, MocapArchiveError):
+                results[i] = job
+            else:
+                jobs.append(job)
+        for group in _launch_groups(jobs, max_frames, _budget(dev, max_bytes)):
+            for job, res in zip(group, _encode_group(encoder, group, dev)):
+                results[job.index] = res
     return results  # type: ignore[return-value]
+
+
+def _frame_chunks(clips: Sequence[Clip], max_frames: int) -> list[list[int]]:
+    """Indices of consecutive clips, up to ``max_frames`` frames a chunk: clips are analysed
+    one chunk at a time, so host memory holds at most one launch group's analyses (about 18 KB
+    a frame for a 57-joint clip), however many clips the batch has."""
+    chunks: list[list[int]] = []
+    frames = 0
+    for i, clip in enumerate(clips):
+        if not chunks or frames + clip.num_frames > max_frames:
+            chunks.append([])
+            frames = 0
+        chunks[-1].append(i)
+        frames += clip.num_frames
+    return chunks
 
 
 def _host_map(fn, items: list) -> list:
