@@ -157,6 +157,9 @@ def parse_lines_kernel(
     patched = int(0)
     while i < end:
         c = int(text[i])
+        if c == 13 and i + 1 < end and int(text[i + 1]) != 10:
+            s = BAD  # a CR alone inside a line breaks it (mixed line ends): the caller splits
+            break
         if _is_separator(c):
             i += 1
             continue
@@ -277,8 +280,11 @@ def parse_lines_numpy(body: bytes, columns: int) -> tuple[np.ndarray, np.ndarray
     out = np.zeros((len(lines), columns), dtype=np.float64)
     state = np.full(len(lines), OK, dtype=np.int8)
     for t, line in enumerate(lines):
-        tokens = line.replace(b"\r", b" ").split()
-        if not tokens:
+        content = line.removesuffix(b"\n").removesuffix(b"\r")  # the line end, LF, CRLF or CR
+        tokens = content.split()
+        if b"\r" in content:
+            state[t] = BAD  # a line break of its own, which the caller's general path splits at
+        elif not tokens:
             state[t] = BLANK
         elif len(tokens) != columns or not all(_NUMBER.fullmatch(tok) for tok in tokens):
             state[t] = BAD

@@ -88,6 +88,7 @@ def test_negative_zero_keeps_its_sign() -> None:
         (b"1 1e-40\n", [OK]),  # past the kernel's conversion: float() after the launch
         (b"1 1e400\n", [SLOW]),  # float() makes it inf: the caller refuses it
         (b"1 2\r3 4\r", [OK, OK]),  # CR alone ends lines where there is no LF
+        (b"1\r2\n", [BAD]),  # a lone CR among LF lines is a line break: not one row of two
     ],
 )
 def test_line_states(body: bytes, states: list[int]) -> None:
