@@ -118,3 +118,47 @@ def test_a_line_of_many_unconvertible_numbers_is_slow() -> None:
 def test_formatted_floats(rows: list[list[float]], fmt: str, newline: bytes) -> None:
     body = newline.join(" ".join(fmt.format(v) for v in row).encode() for row in rows) + newline
     _agree(body, 3)
+
+
+def test_kernel_and_general_path_agree_on_mutated_blocks(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Differential check of the reader's two MOTION paths: on blocks with random bytes put in,
+    taken out or changed, whatever the kernel path accepts the general (pyarrow, universal
+    newlines) path accepts too, with the same values and extra-row count. (What the kernel
+    passes on, the reader hands to the general path anyway.)"""
+    import mocap_archive.bvh as bvh
+    from mocap_archive.errors import BVHParseError
+    from mocap_archive.synthetic import synthetic_humanoid
+
+    clip = synthetic_humanoid(seed=3, frames=12, fps=30.0)
+    text = bvh.write_bvh(clip, None).encode()
+    body0 = text[text.index(b"\n", text.index(b"Frame Time")) + 1 :]
+    frames, columns = clip.num_frames, clip.skeleton.num_channels
+    kernel = bvh._kernel_table
+
+    def general(body: bytes) -> tuple[np.ndarray, int] | None:
+        with monkeypatch.context() as m:
+            m.setattr(bvh, "_kernel_table", lambda *args: None)
+            try:
+                return bvh._parse_motion(body, frames, columns, "mutated.bvh", 1)
+            except BVHParseError:
+                return None
+
+    rng = random.Random(5)
+    alphabet = list(b"0123456789.eE+- \t\r\nx") + [0, 200]
+    accepted = 0
+    for _ in range(300):
+        body = bytearray(body0)
+        for _ in range(rng.randint(1, 3)):
+            k = rng.randrange(len(body))
+            op = rng.random()
+            if op < 0.4:
+                body[k:k] = bytes([rng.choice(alphabet)])
+            elif op < 0.8:
+                del body[k]
+            else:
+                body[k] = rng.choice(alphabet)
+        fast, slow = kernel(bytes(body), frames, columns), general(bytes(body))
+        if fast is not None:
+            accepted += 1
+            assert slow is not None and fast[1] == slow[1] and fast[0].tobytes() == slow[0].tobytes()
+    assert accepted > 30  # the mutations leave enough valid blocks to compare
