@@ -386,7 +386,7 @@ def _csv_options(
 def _kernel_table(body: bytes | memoryview, frames: int, columns: int) -> tuple[np.ndarray, int] | None:
     """The compiled per-line parser (``kernels.parse``): the first ``frames`` non-blank rows
     and the count beyond them, or None when a row is bad or the rows need the general path
-    (CR-only line ends, many numbers outside the exact fast conversion)."""
+    (a lone CR inside an LF line, many rows full of numbers past the kernel's conversion)."""
     if len(body) >= MAX_BYTES:
         return None
     values, state, starts = parse_lines(body, columns)
@@ -398,7 +398,7 @@ def _kernel_table(body: bytes | memoryview, frames: int, columns: int) -> tuple[
     if kinds[BAD] or kinds[SLOW] > frames // _SLOW_ROWS_SHARE:
         return None
     table = values[:frames] if first[-1] == frames - 1 else values[first]  # a view, unless blank lines
-    for r in np.flatnonzero(state[first] == SLOW):  # rare: numbers like 1e-30 or 17 digits
+    for r in np.flatnonzero(state[first] == SLOW):  # rare: over 16 such numbers in one row
         line = bytes(body[starts[first[r]] : starts[first[r] + 1]])
         table[r] = [float(tok) for tok in line.split()]
     if kinds[SLOW] and not np.isfinite(table).all():
