@@ -265,9 +265,9 @@ def _apply_patches(
     line, slot = np.nonzero(patch_count[:, None] > np.arange(_PATCHES))
     if not len(line):
         return
-    data = bytes(body)
+    view = memoryview(body)  # per-number copies, not one of the whole block
     where = patches[line, slot]
-    values = np.array([float(data[a:b]) for a, b in where[:, :2].tolist()])
+    values = np.array([float(view[a:b].tobytes()) for a, b in where[:, :2].tolist()])
     out[line, where[:, 2]] = values
     state[line[~np.isfinite(values)]] = SLOW
 

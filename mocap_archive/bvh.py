@@ -2,8 +2,9 @@
 
 The HIERARCHY is small and parsed token by token; the MOTION block is most of the bytes and is
 parsed by a compiled Warp kernel, one thread per line (``kernels.parse``), with exact float
-conversion, so values equal Python's ``float(token)``. Rows it cannot take (CR-only line ends,
-many numbers past its exact conversion) go to pyarrow's CSV reader, also correctly rounded.
+conversion, so values equal Python's ``float(token)``. Rows it cannot take (a lone CR inside
+an LF line, many numbers past its exact conversion) go to pyarrow's CSV reader, also correctly
+rounded.
 Only when both fail, a slower pass walks the rows to name the offending line, so errors stay
 precise without slowing clean files.
 
@@ -65,7 +66,7 @@ def parse_bvh_text(data: bytes, path: str | Path | None) -> Clip:
     if not data or data.isspace():
         raise BVHParseError(path, 1, "empty file")
     # Only the header (up to the Frame Time line) is line-normalised; the MOTION rows go to the
-    # CSV reader as they are, since it takes LF, CRLF and CR alike: no copy of the bulk.
+    # parse kernel as they are, since it takes LF, CRLF and CR alike: no copy of the bulk.
     match = _motion_line(data)
     split = match and _FRAME_TIME_END.search(data, match.end())
     split_at = split.end() if split else len(data)
