@@ -9,8 +9,8 @@ Only when both fail, a slower pass walks the rows to name the offending line, so
 precise without slowing clean files.
 
 The writer emits LF line endings and tab indentation, keeps names, channel orders and the
-``Frame Time`` text, and by default prints just enough digits for every value to read back to
-the identical float64.
+``Frame Time`` text, and by default writes every value as the shortest decimal that reads back
+to the same float64.
 """
 
 from __future__ import annotations
@@ -30,7 +30,6 @@ import pyarrow.csv as pacsv
 
 from mocap_archive.clip import Clip
 from mocap_archive.errors import BVHParseError, SettingsError
-from mocap_archive.kernels.parse import BAD, BLANK, MAX_BYTES, SLOW, parse_lines
 from mocap_archive.skeleton import VALID_CHANNELS, Skeleton
 
 __all__ = ["read_bvh", "parse_bvh_text", "write_bvh", "hierarchy_text", "read_hierarchy"]
@@ -46,6 +45,15 @@ _FIRST_ROW = re.compile(rb"[\r\n]*([^\r\n]*)")
 _SEARCH_WINDOW = 1 << 14  # holds a typical HIERARCHY
 _BLOCK_SIZE = 1 << 20  # fits in L2; ~30% faster than one huge block
 _SLOW_ROWS_SHARE = 50  # more than 1 row in 50 past the kernel's exact conversion: use pyarrow
+_BOM = b"\xef\xbb\xbf"  # UTF-8 byte order mark, written by some Windows tools
+
+#: Limits on a hierarchy, far above real rigs (the 266 dev files: at most 212 joints, 14 levels
+#: deep); past them a file is refused with its line instead of costing time and memory that
+#: grow faster than the file (packing a 9,981-joint star took 27 s and 2.7 GB, a 4,001-joint
+#: one 4 s and 0.64 GB; a 10,000-level chain 58 s and 2.7 GB).
+MAX_JOINTS = 4_096  # joints, End Sites included
+MAX_DEPTH = 1_000  # levels below the root
+MAX_HIERARCHY_CHARS = 8 << 20  # HIERARCHY text, checked before it is split into tokens
 
 
 # ----------------------------------------------------------------------------------- reading
@@ -63,6 +71,8 @@ def parse_bvh_text(data: bytes, path: str | Path | None) -> Clip:
 
     Raises :class:`BVHParseError` (with the 1-based line) for anything that is not a usable BVH.
     """
+    if data.startswith(_BOM):
+        data = data[len(_BOM) :]
     if not data or data.isspace():
         raise BVHParseError(path, 1, "empty file")
     # Only the header (up to the Frame Time line) is line-normalised; the MOTION rows go to the
@@ -288,6 +298,9 @@ def _shown(tok: str | None) -> str:
 def _parse_hierarchy(text: str, path: str | Path | None) -> Skeleton:
     """HIERARCHY text to a Skeleton, stopping at the end or at MOTION; iterative, so deeply
     nested junk cannot overflow the Python stack."""
+    if len(text) > MAX_HIERARCHY_CHARS:
+        line = text.count("\n", 0, MAX_HIERARCHY_CHARS) + 1
+        raise BVHParseError(path, line, f"HIERARCHY section longer than {MAX_HIERARCHY_CHARS >> 20} MiB (the limit)")
     toks = _Tokens(text, path)
     names: list[str] = []
     parents: list[int] = []
@@ -298,6 +311,10 @@ def _parse_hierarchy(text: str, path: str | Path | None) -> Skeleton:
     stack: list[int] = []
 
     def open_joint(name: str, parent: int, at: int, is_end: bool) -> None:
+        if len(names) == MAX_JOINTS:
+            toks.fail(at, f"more than {MAX_JOINTS:,} joints (the limit, End Sites included)")
+        if len(stack) > MAX_DEPTH:
+            toks.fail(at, f"joints nested more than {MAX_DEPTH:,} levels deep (the limit)")
         if name in opened_at:
             toks.fail(at, f"duplicate joint name {name!r} (first at line {toks.line(opened_at[name])})")
         opened_at[name] = at
@@ -343,7 +360,7 @@ def _parse_hierarchy(text: str, path: str | Path | None) -> Skeleton:
             open_joint(toks.name("JOINT", at), j, at, False)
         elif key in ("end", "endsite"):
             if key == "end":
-                toks.expect("Site", "after 'End'")
+                _end_site_label(toks, at)
             open_joint(f"{names[j]}/{END_SITE}", j, at, True)
         else:
             toks.fail(at, f"unexpected {_shown(tok)} in JOINT {names[j]!r}")
@@ -351,6 +368,19 @@ def _parse_hierarchy(text: str, path: str | Path | None) -> Skeleton:
         return Skeleton(tuple(names), np.array(parents), np.array(offsets), tuple(channels), np.array(end_site))
     except ValueError as exc:  # duplicate channels within a joint and the like
         raise BVHParseError(path, None, f"invalid hierarchy: {exc}") from exc
+
+
+def _end_site_label(toks: _Tokens, at: int) -> None:
+    """Consume what follows ``End`` (token ``at``): ``Site``, or the name some exporters give
+    an End Site (``End LeftToeBase_End``, ``End headSite``), dropped since End Sites are named
+    after their parent."""
+    following = toks.words[toks.i] if toks.i < len(toks.words) else None
+    if following is not None and following.lower() == "site":
+        toks.i += 1
+    elif following is None or following in ("{", "}"):
+        toks.fail(at, f"expected 'Site' or a name after 'End', found {_shown(following)}")
+    else:
+        toks.name("End", at)
 
 
 def _read_channels(toks: _Tokens, joint: str, at: int) -> tuple[str, ...]:
@@ -388,6 +418,9 @@ def _kernel_table(body: bytes | memoryview, frames: int, columns: int) -> tuple[
     """The compiled per-line parser (``kernels.parse``): the first ``frames`` non-blank rows
     and the count beyond them, or None when a row is bad or the rows need the general path
     (a lone CR inside an LF line, many rows full of numbers past the kernel's conversion)."""
+    # imported here: Warp loads only when motion is read, not for hierarchies or writing
+    from mocap_archive.kernels.parse import BAD, BLANK, MAX_BYTES, SLOW, parse_lines
+
     if len(body) >= MAX_BYTES:
         return None
     values, state, starts = parse_lines(body, columns)
@@ -495,18 +528,16 @@ def _locate_motion_error(
 def write_bvh(clip: Clip, dest: str | Path | None, *, precision: int | None = None) -> str | None:
     """Write ``clip`` as BVH to ``dest`` (LF endings), or return the text when ``dest`` is None.
 
-    ``precision=None`` picks the fewest significant digits (6 to 17) with which every motion
-    value reads back to the identical float64; an int writes that many digits instead.
+    ``precision=None`` writes each motion value as the shortest decimal that reads back to the
+    same float64, bit for bit (Python's ``repr``, ``12`` for ``12.0``, ``-0`` for ``-0.0``); an
+    int writes that many significant digits instead.
     """
     if precision is not None and not (isinstance(precision, int) and 1 <= precision <= 17):
         raise SettingsError(f"precision must be an int in 1..17 or None, got {precision!r}")
     motion = np.ascontiguousarray(clip.motion, dtype=np.float64)
     if not np.isfinite(motion).all():
         raise ValueError("motion holds nan or inf, which BVH cannot represent")
-    if precision is None:
-        rows = _exact_rows(motion)
-    else:
-        rows = _format_rows(motion, precision)
+    rows = _shortest_rows(motion) if precision is None else _format_rows(motion, f"%.{precision}g")
     text = (
         f"{hierarchy_text(clip.skeleton)}MOTION\nFrames: {clip.num_frames}\n"
         f"Frame Time: {clip.frame_time_text}\n{rows}"
@@ -517,42 +548,18 @@ def write_bvh(clip: Clip, dest: str | Path | None, *, precision: int | None = No
     return None
 
 
-def _format_rows(motion: np.ndarray, digits: int) -> str:
+def _format_rows(values: np.ndarray, spec: str) -> str:
     """One ``%`` call for the whole matrix: the formatting loop runs in C, not per value in Python."""
-    frames, columns = motion.shape
-    row = " ".join([f"%.{digits}g"] * columns) + "\n"
-    return (row * frames) % tuple(motion.ravel().tolist())
+    frames, columns = values.shape
+    row = " ".join([spec] * columns) + "\n"
+    return (row * frames) % tuple(values.ravel().tolist())
 
 
-def _exact_rows(motion: np.ndarray) -> str:
-    """Rows at the fewest digits that round-trip, verified by reading them back."""
-    for digits in range(_predict_digits(motion.ravel()), 18):
-        rows = _format_rows(motion, digits)
-        if digits == 17:  # %.17g always round-trips a float64
-            return rows
-        back = _fast_table(rows.encode("ascii"), motion.shape[1])
-        if back is not None and np.array_equal(back.view(np.int64), motion.view(np.int64)):
-            return rows
-    raise AssertionError("unreachable: 17 digits always round-trip")
-
-
-def _predict_digits(values: np.ndarray) -> int:
-    """A cheap first guess (6..16) at the digits every value needs, from a numpy test of
-    ``round(v * 10**k) / 10**k == v``; :func:`_exact_rows` verifies it, so it may err."""
-    pending = np.abs(values[values != 0])
-    exponent = np.floor(np.log10(pending)).astype(np.int64)
-    for digits in range(6, 16):
-        scale = digits - 1 - exponent
-        usable = np.abs(scale) <= 22  # powers of ten up to 1e22 are exact in float64
-        power = 10.0 ** np.minimum(np.abs(scale), 22)
-        with np.errstate(over="ignore", invalid="ignore"):  # huge values are not usable anyway
-            mantissa = np.where(scale >= 0, np.rint(pending * power), np.rint(pending / power))
-            back = np.where(scale >= 0, mantissa / power, mantissa * power)
-        keep = usable & (back != pending)
-        pending, exponent = pending[keep], exponent[keep]
-        if pending.size == 0:
-            return digits
-    return 16
+def _shortest_rows(motion: np.ndarray) -> str:
+    """Rows of shortest round-trip decimals: ``repr`` per value (about 2x faster than ``%.17g``
+    and its digit search), then ``.0`` endings dropped."""
+    text = _format_rows(motion, "%r")
+    return text.replace(".0 ", " ").replace(".0\n", "\n")
 
 
 def hierarchy_text(skeleton: Skeleton) -> str:

@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 
 from mocap_archive.archive import Archive, pack
-from mocap_archive.bvh import parse_bvh_text, read_bvh
+from mocap_archive.bvh import MAX_DEPTH, MAX_JOINTS, parse_bvh_text, read_bvh
 from mocap_archive.errors import BVHParseError, MocapArchiveError
 from mocap_archive.synthetic import tiny_rig_hierarchy
 
@@ -257,6 +257,11 @@ def _cases() -> list[Case]:
         Case("1000-joint-star", bvh(hierarchy=star_hierarchy(500), frames=3,  # 500 joints + 500 End Sites
                                     rows=rows_text(np.round(np.random.default_rng(2).normal(0, 5, (3, 6 + 3 * 500)), 3))), "load"),
         Case("10000-frames", bvh(frames=10000), "load"),
+        # past the documented limits: refused at the joint that crosses them, in bounded time
+        Case("chain-past-depth-limit", bvh(hierarchy=chain_hierarchy(MAX_DEPTH + 2), frames=1, rows="0 " * 3),
+             "refuse", 2 + 4 * (MAX_DEPTH + 1)),
+        Case("star-past-joint-limit", bvh(hierarchy=star_hierarchy(MAX_JOINTS // 2), frames=1, rows="0 " * 6),
+             "refuse"),
         Case("huge-declared-frames", bvh(declared="99999999999999999999"), "refuse"),
         Case("one-frame", bvh(frames=1), "load"),
         Case("one-giant-line", bvh(rows="1 " * 2_000_000 + "\n"), "refuse"),
@@ -294,6 +299,8 @@ def _cases() -> list[Case]:
         Case("text-before-MOTION", GOOD.replace(b"MOTION", b"garbage here\nMOTION"), "refuse"),
         Case("two-roots", bvh(hierarchy=JOINTS3 + JOINTS3.replace("HIERARCHY\n", "").replace("Hips", "Hips2")
                               .replace("Spine", "Spine2").replace("Head", "Head2"), rows=rows_text(motion_rows(4, 2 * COLUMNS))), "load"),
+        Case("utf8-bom", b"\xef\xbb\xbf" + GOOD, "load"),
+        Case("end-site-with-a-name", GOOD.replace(b"End Site", b"End Head_End"), "load"),
         Case("unicode-names", GOOD.replace(b"Head", "K\u00f6pf\u00e9".encode()), "load"),
         Case("latin1-names", GOOD.replace(b"Head", "K\u00f6pf".encode("latin-1")), "load"),
         Case("crlf-and-cr-mixed", GOOD.replace(b"\n", b"\r\n", 10).replace(b"\n", b"\r", 3), "either"),

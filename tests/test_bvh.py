@@ -7,7 +7,16 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from mocap_archive.bvh import hierarchy_text, parse_bvh_text, read_bvh, read_hierarchy, write_bvh
+from mocap_archive.bvh import (
+    MAX_DEPTH,
+    MAX_HIERARCHY_CHARS,
+    MAX_JOINTS,
+    hierarchy_text,
+    parse_bvh_text,
+    read_bvh,
+    read_hierarchy,
+    write_bvh,
+)
 from mocap_archive.clip import Clip
 from mocap_archive.errors import BVHParseError
 
@@ -214,6 +223,50 @@ def test_writer_digits():
     assert "Frame Time: .0083333\n" in text
 
 
+def test_writer_gives_each_value_its_own_shortest_digits():
+    """One value that needs 17 digits no longer drags every other value to 17 digits."""
+    clip = parse(TWO_JOINTS)
+    clip.motion[0, :3] = [1e-4, 0.1 + 0.2, -0.0]
+    rows = write_bvh(clip, None).splitlines()[-2:]
+    assert rows == ["0.0001 0.30000000000000004 -0 90 0 0 0 90 0", "0 0 0 0 0 0 0 0 0"]
+    assert_same(clip, parse(write_bvh(clip, None)))
+
+
+def test_utf8_bom_before_hierarchy():
+    bom = parse_bvh_text(b"\xef\xbb\xbf" + TWO_JOINTS.encode(), "bom.bvh")
+    assert_same(parse(TWO_JOINTS), bom)
+
+
+@pytest.mark.parametrize("label", ["LeftToeBase_End", "headSite", "ltoes", "Site"])
+def test_end_site_written_with_a_name(label):
+    text = TWO_JOINTS.replace("End Site", f"End {label}")
+    clip = parse(text)
+    assert clip.skeleton.names[-1] == "B/End Site" and clip.skeleton.end_site[-1]
+    assert_same(parse(TWO_JOINTS), clip)
+
+
+def test_end_without_site_or_name_is_an_error():
+    err = error_of(TWO_JOINTS.replace("End Site", "End"))
+    assert "expected 'Site' or a name after 'End'" in err.reason and err.line == 10
+
+
+def test_joint_count_past_the_limit_is_refused_at_its_line():
+    """A hierarchy of MAX_JOINTS sibling joints plus a root: refused at the joint past the
+    limit, before the rest of the file costs anything."""
+    inner = "".join(f"JOINT j{i}\n{{\nOFFSET 0 1 0\n}}\n" for i in range(MAX_JOINTS))
+    text = "HIERARCHY\nROOT A\n{\nOFFSET 0 0 0\nCHANNELS 1 Xrotation\n" + inner + "}\n"
+    err = error_of(text)
+    assert f"more than {MAX_JOINTS:,} joints" in err.reason
+    assert err.line == 6 + 4 * (MAX_JOINTS - 1)  # the JOINT line of the last one
+
+
+def test_hierarchy_past_the_size_limit_is_refused_before_tokenising():
+    filler = "  " + "x" * 70 + "\n"  # a long blank-ish hierarchy: no joint limit reached
+    text = "HIERARCHY\n" + filler * (MAX_HIERARCHY_CHARS // len(filler) + 2)
+    err = error_of(text + "MOTION\nFrames: 1\nFrame Time: 1\n0\n")
+    assert "longer than" in err.reason and err.line == text[:MAX_HIERARCHY_CHARS].count("\n") + 1
+
+
 def test_hierarchy_text_round_trip():
     sk = parse(ODD_OK).skeleton
     text = hierarchy_text(sk)
@@ -274,8 +327,8 @@ def test_errors_name_their_line(text, line, reason):
 def test_motion_line_found_after_a_long_hierarchy():
     """Joint names holding the word 'motion' are no MOTION line, however far it is."""
     joints = 2000
-    inner = "".join(f"JOINT motion{i}\n{{\nOFFSET 0 1 0\nCHANNELS 1 Xrotation\n" for i in range(joints))
-    text = "HIERARCHY\nROOT A\n{\nOFFSET 0 0 0\nCHANNELS 1 Xrotation\n" + inner + "}\n" * (joints + 1)
+    inner = "".join(f"JOINT motion{i}\n{{\nOFFSET 0 1 0\nCHANNELS 1 Xrotation\n}}\n" for i in range(joints))
+    text = "HIERARCHY\nROOT A\n{\nOFFSET 0 0 0\nCHANNELS 1 Xrotation\n" + inner + "}\n"
     clip = parse_bvh_text(f"{text} \tMotion \r\nFrames: 1\nFrame Time: 0.1\n{' 0' * (joints + 1)}\n".encode(), None)
     assert clip.skeleton.names[-1] == f"motion{joints - 1}"
     assert clip.motion.shape == (1, joints + 1)
@@ -285,7 +338,9 @@ def test_deep_nesting_is_a_parse_error_not_a_recursion_error():
     depth = 5000
     text = "HIERARCHY\n" + "".join(f"{'ROOT' if i == 0 else 'JOINT'} j{i}\n{{\nOFFSET 0 0 0\n" for i in range(depth))
     err = error_of(text)
-    assert "file ends inside JOINT 'j4999'" in err.reason
+    assert "file ends inside JOINT 'j999'" in error_of(text[: text.index("JOINT j1000")]).reason
+    assert f"more than {MAX_DEPTH:,} levels deep" in err.reason
+    assert err.line == 2 + 3 * (MAX_DEPTH + 1)  # the JOINT line of j1001
 
 
 def test_writer_refuses_what_bvh_cannot_hold():
