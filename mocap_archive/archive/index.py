@@ -13,16 +13,20 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import pyarrow as pa
 import pyarrow.parquet as pq
 
 from mocap_archive.bvh import hierarchy_text
 from mocap_archive.clip import Clip
-from mocap_archive.codec import CodecSettings, EncodedClip
+from mocap_archive.codec import CodecSettings
 from mocap_archive.codec.format import REPRESENTATION_IDS, unpack_container
 from mocap_archive.errors import CorruptArchiveError
 from mocap_archive.skeleton import Skeleton
+
+if TYPE_CHECKING:
+    from mocap_archive.codec import EncodedClip
 
 __all__ = [
     "CLIP_SCHEMA",

@@ -46,7 +46,7 @@ from mocap_archive.archive.shards import DEFAULT_SHARD_BYTES, ShardWriter, check
 from mocap_archive.archive.sources import SourceFile, discover
 from mocap_archive.bvh import read_bvh
 from mocap_archive.clip import Clip
-from mocap_archive.codec import CodecSettings, Encoder
+from mocap_archive.codec import CodecSettings
 from mocap_archive.errors import ArchiveExistsError, BVHParseError, MocapArchiveError
 
 __all__ = [
@@ -261,6 +261,8 @@ class _Packer:
     ) -> None:
         self.root = root
         self.settings = settings
+        from mocap_archive.codec.encoder import Encoder  # imports Warp, which index readers never need
+
         self.encoder = Encoder(settings)
         self.generation = generation
         self.created_at = created_at

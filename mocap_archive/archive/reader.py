@@ -11,7 +11,8 @@ from __future__ import annotations
 from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from functools import cached_property
+from typing import TYPE_CHECKING, Any
 
 import pyarrow as pa
 
@@ -21,9 +22,11 @@ from mocap_archive.archive.query import QuerySyntaxError, filter_table
 from mocap_archive.archive.shards import read_range
 from mocap_archive.bvh import read_hierarchy
 from mocap_archive.clip import Clip
-from mocap_archive.codec import DecodedClip, Decoder
 from mocap_archive.errors import ClipNotFoundError, CorruptArchiveError, MocapArchiveError
 from mocap_archive.skeleton import Skeleton
+
+if TYPE_CHECKING:
+    from mocap_archive.codec import DecodedClip, Decoder
 
 __all__ = ["Archive", "VerifyReport"]
 
@@ -59,7 +62,6 @@ class Archive:
             zip(skeletons.column("skeleton_id").to_pylist(), skeletons.column("hierarchy_text").to_pylist())
         )
         self._skeletons: dict[str, Skeleton] = {}
-        self._decoder = Decoder()
 
     @classmethod
     def open(cls, path: str | Path) -> "Archive":
@@ -168,6 +170,12 @@ class Archive:
         return sk
 
     # ---- decoding
+
+    @cached_property
+    def _decoder(self) -> Decoder:
+        from mocap_archive.codec.decoder import Decoder  # imports Warp: ls / query / info never need it
+
+        return Decoder()
 
     def coded_bytes(self, clip_id: str) -> bytes:
         """One clip's coded bytes, checked against the index checksum."""
