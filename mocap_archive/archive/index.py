@@ -175,7 +175,10 @@ def read_table(path: Path, schema: pa.Schema, checksum: str | None = None) -> pa
     if checksum is not None and file_checksum(data) != checksum:
         raise CorruptArchiveError(f"{path}: index table is damaged (checksum mismatch)")
     try:
-        table = pq.read_table(pa.BufferReader(data))
+        # ParquetFile.read without threads starts no Arrow worker thread (pq.read_table starts
+        # two, even with use_threads=False): a worker still alive when a short command exits
+        # aborted 1 run in ~60 with "terminate called without an active exception" (rc 134)
+        table = pq.ParquetFile(pa.BufferReader(data)).read(use_threads=False)
         table.validate(full=True)  # e.g. invalid UTF-8 in a string column, found now, not later
         missing = [n for n in schema.names if n not in table.column_names]
     except Exception as exc:  # noqa: BLE001 - whatever pyarrow raises on damaged bytes

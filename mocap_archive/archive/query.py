@@ -26,6 +26,7 @@ from collections.abc import Callable, Sequence
 
 import pyarrow as pa
 import pyarrow.compute as pc
+import pyarrow.dataset as ds
 
 from mocap_archive.errors import SettingsError
 
@@ -246,6 +247,8 @@ def filter_table(table: pa.Table, where: str | None) -> pa.Table:
         return table
     expr = parse_where(where, table.column_names)
     try:
-        return table.filter(expr)
+        # a threadless scan: Table.filter starts Arrow's CPU pool, whose workers, alive at the
+        # exit of a short command, can abort it ("terminate called without an active exception")
+        return ds.dataset(table).to_table(filter=expr, use_threads=False)
     except (pa.ArrowInvalid, pa.ArrowNotImplementedError, pa.ArrowTypeError) as exc:
         raise QuerySyntaxError(f"cannot evaluate {where!r}: {exc}") from None
