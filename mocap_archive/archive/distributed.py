@@ -303,6 +303,8 @@ def pack_distributed(
     device: str | None = "auto",
     shard_bytes: int = DEFAULT_SHARD_BYTES,
     clip_ids: Sequence[str] | None = None,
+    prefix: str = "",
+    source_names: bool = False,
     overwrite: bool = False,
     batch_samples: int = DEFAULT_DISTRIBUTED_BATCH_SAMPLES,
     batch_files: int = DEFAULT_BATCH_FILES,
@@ -332,7 +334,9 @@ def pack_distributed(
     if shard_bytes < 1 or batch_samples < 1 or batch_files < 1 or read_files < 1:
         raise SettingsError("shard_bytes, batch_samples, batch_files and read_files must be positive")
     root = Path(out_dir)
-    files = discover(sources, clip_ids=clip_ids)
+    files = discover(sources, clip_ids=clip_ids, prefix=prefix, source_names=source_names)
+    problems = [f for f in files if f.problem is not None]  # unlistable folders and the like
+    files = [f for f in files if f.problem is None]
     _prepare_new_archive(root, overwrite)
     with writer_lock(root), _connected(ray, address):
         start = time.perf_counter()
@@ -354,6 +358,8 @@ def pack_distributed(
         finally:
             run.stop()
         run.finish(packer)
+        for f in problems:
+            packer._fail(f, "SourceError", f.problem)
         packer._commit(SimpleNamespace(entries=run.shard_entries))
         packer.report.seconds = time.perf_counter() - start
         return packer.report

@@ -99,10 +99,16 @@ class FailedFile:
     reason: str
     line: int | None = None
 
+    def __post_init__(self) -> None:
+        # codec errors start with the clip's source path, which source_path already holds
+        if self.reason.startswith(f"{self.source_path}: "):
+            object.__setattr__(self, "reason", self.reason[len(self.source_path) + 2 :])
+
 
 @dataclass(frozen=True)
 class PackProgress:
-    """Handed to ``on_progress`` after each batch: files finished (packed, duplicate or failed)."""
+    """Handed to ``on_progress`` after each file read and each batch: files finished (packed,
+    duplicate or failed) and files read, of which those past ``files_done`` await encoding."""
 
     files_done: int
     files_total: int
@@ -110,6 +116,7 @@ class PackProgress:
     bytes_total: int
     clips_packed: int
     failed: int
+    files_read: int = 0
 
 
 @dataclass
@@ -156,6 +163,8 @@ def pack(
     device: str | None = None,
     shard_bytes: int = DEFAULT_SHARD_BYTES,
     clip_ids: Sequence[str] | None = None,
+    prefix: str = "",
+    source_names: bool = False,
     overwrite: bool = False,
     batch_samples: int = DEFAULT_BATCH_SAMPLES,
     on_progress: Callable[[PackProgress], None] | None = None,
@@ -164,10 +173,11 @@ def pack(
 
     Refuses (:class:`ArchiveExistsError`) an existing archive unless ``overwrite``, and any
     folder holding files of its own. ``device`` None encodes with the numpy reference path;
-    a Warp device name ("cpu", "cuda") with the batched kernels.
+    a Warp device name ("cpu", "cuda") with the batched kernels. ``clip_ids``, ``prefix`` and
+    ``source_names`` name the clips (see :func:`mocap_archive.archive.sources.discover`).
     """
     root = Path(out_dir)
-    files = discover(sources, clip_ids=clip_ids)
+    files = discover(sources, clip_ids=clip_ids, prefix=prefix, source_names=source_names)
     _prepare_new_archive(root, overwrite)
     with writer_lock(root):
         return _Packer(
@@ -212,6 +222,8 @@ def append(
     device: str | None = None,
     shard_bytes: int = DEFAULT_SHARD_BYTES,
     clip_ids: Sequence[str] | None = None,
+    prefix: str = "",
+    source_names: bool = False,
     batch_samples: int = DEFAULT_BATCH_SAMPLES,
     on_progress: Callable[[PackProgress], None] | None = None,
 ) -> PackReport:
@@ -221,7 +233,7 @@ def append(
     is a duplicate). ``settings`` default to the archive's own.
     """
     root = Path(archive)
-    files = discover(sources, clip_ids=clip_ids)
+    files = discover(sources, clip_ids=clip_ids, prefix=prefix, source_names=source_names)
     with writer_lock(root):
         m = read_manifest(root)
         return _Packer(
@@ -291,30 +303,37 @@ class _Packer:
         start = time.perf_counter()
         sizes = [_size(f.path) for f in files]
         done = done_bytes = 0
+
+        def progress(read: int) -> None:
+            if on_progress is not None:
+                report = self.report
+                on_progress(
+                    PackProgress(done, len(files), done_bytes, sum(sizes), len(report.packed), len(report.failed), read)
+                )
+
         with ShardWriter(self.root, self.generation, shard_bytes=shard_bytes) as shards:
-            for batch, consumed in self._batches(files, batch_samples):
+            for batch, consumed in self._batches(files, batch_samples, progress):
                 self._encode(batch, shards, device)
                 done_bytes += sum(sizes[done : done + consumed])
                 done += consumed
-                if on_progress is not None:
-                    on_progress(
-                        PackProgress(
-                            done, len(files), done_bytes, sum(sizes), len(self.report.packed), len(self.report.failed)
-                        )
-                    )
+                progress(done)
         if self.rows or self.row_tables or self.base is None:
             self._commit(shards)
         self.report.seconds = time.perf_counter() - start
         return self.report
 
-    def _batches(self, files: list[SourceFile], batch_samples: int) -> Iterator[tuple[list[_Pending], int]]:
+    def _batches(
+        self, files: list[SourceFile], batch_samples: int, on_read: Callable[[int], None]
+    ) -> Iterator[tuple[list[_Pending], int]]:
         """Parsed files in batches of about ``batch_samples`` frames x joints, each with the
-        number of input files it accounts for (duplicates and failures included)."""
+        number of input files it accounts for (duplicates and failures included); ``on_read``
+        gets the count of files read after each one."""
         batch: list[_Pending] = []
         samples = consumed = 0
-        for src in files:
+        for read, src in enumerate(files, 1):
             consumed += 1
             pending = self._read(src)
+            on_read(read)
             if pending is None:
                 continue
             batch.append(pending)
@@ -328,6 +347,9 @@ class _Packer:
     def _read(self, src: SourceFile) -> _Pending | None:
         """Hash and parse one file; duplicates and failures are recorded and give None."""
         path = str(src.path)
+        if src.problem is not None:  # a folder that could not be listed, a broken link, ...
+            self._fail(src, "SourceError", src.problem)
+            return None
         try:
             data = src.path.read_bytes()
         except OSError as exc:

@@ -3,35 +3,59 @@
 Clip ids must stay stable across re-packs, so they come from paths, never from order: a file
 found under a folder gets its path relative to that folder without the extension
 (``"01/01_01"``, always with ``/``); a glob's files are relative to the glob's fixed leading
-folder; a single file gets its stem. Explicit ids can be given for single files.
+folder; a single file gets its stem. Explicit ids can be given for single files. Libraries from
+several sources live in one archive under a ``prefix`` (``"cmu/01/01_01"``), or with
+``source_names`` under each source folder's own name (``col/a`` and ``col/b`` give ``a/take``
+and ``b/take``).
+
+Nothing is skipped without a word: a folder that cannot be listed, a symlink loop or a broken
+link comes back as a :class:`SourceFile` with a ``problem``, which packers count as a failed
+file; a source that holds no BVH file at all is an error, so a typo never packs an empty archive.
 """
 
 from __future__ import annotations
 
 import glob
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path, PurePath
 
 from mocap_archive.errors import SettingsError
 
-__all__ = ["SourceFile", "discover"]
+__all__ = ["SourceFile", "ClipIdClashError", "discover"]
 
 _GLOB_CHARS = set("*?[")
 
 
 @dataclass(frozen=True)
 class SourceFile:
+    """A file to pack; ``problem`` says why it (or the folder at ``path``) cannot be read."""
+
     path: Path
     clip_id: str
+    problem: str | None = None
 
 
-def _is_bvh(p: Path) -> bool:
-    return p.suffix.lower() == ".bvh" and p.is_file()
+class ClipIdClashError(SettingsError):
+    """Two different files would get the same clip id."""
+
+    def __init__(self, clip_id: str, first: Path, second: Path) -> None:
+        self.clip_id, self.first, self.second = clip_id, first, second
+        super().__init__(
+            f"clip id {clip_id!r} would name both {first} and {second}; give the sources "
+            "different prefixes, or ids that start with each source folder's name"
+        )
+
+
+def _is_bvh_name(name: str) -> bool:
+    return name.lower().endswith(".bvh")
 
 
 def _relative_id(path: Path, base: Path) -> str:
-    return path.relative_to(base).with_suffix("").as_posix()
+    """``path`` relative to ``base``, ``/``-separated, without a ``.bvh`` ending."""
+    rel = path.relative_to(base)
+    return (rel.with_suffix("") if _is_bvh_name(rel.name) else rel).as_posix()
 
 
 def _glob_base(pattern: str) -> Path:
@@ -45,32 +69,100 @@ def _glob_base(pattern: str) -> Path:
     return Path(*fixed) if fixed else Path(".")
 
 
+def _walk(top: Path) -> list[tuple[Path, str | None]]:
+    """BVH files under ``top`` in path order, following symlinked folders, with the problems
+    met on the way (a folder that cannot be listed, a link back into its own ancestors, a
+    broken link) as ``(path, reason)``; ``os.walk`` and ``Path.rglob`` drop those silently."""
+    found: list[tuple[Path, str | None]] = []
+    todo: list[tuple[Path, tuple[tuple[int, int], ...]]] = [(top, ())]
+    while todo:
+        folder, ancestors = todo.pop()
+        try:
+            st = folder.stat()
+            key = (st.st_dev, st.st_ino)
+            if key in ancestors:
+                found.append((folder, "symlink loop: links back to a folder that contains it; not followed"))
+                continue
+            with os.scandir(folder) as it:
+                entries = list(it)
+        except OSError as exc:
+            found.append((folder, f"cannot list folder: {exc.strerror or exc}"))
+            continue
+        for entry in entries:
+            path = folder / entry.name
+            try:
+                is_dir = entry.is_dir()  # follows links
+            except OSError as exc:
+                found.append((path, f"cannot read: {exc.strerror or exc}"))
+                continue
+            if is_dir:
+                todo.append((path, ancestors + (key,)))
+            elif _is_bvh_name(entry.name):
+                if entry.is_symlink() and not path.exists():
+                    found.append((path, "broken symlink"))
+                else:
+                    found.append((path, None))
+    return sorted(found)
+
+
+def _with_prefix(prefix: str, clip_id: str) -> str:
+    return "/".join(part for part in (prefix, clip_id) if part)
+
+
 def discover(
-    sources: Sequence[str | Path] | str | Path, *, clip_ids: Sequence[str] | None = None
+    sources: Sequence[str | Path] | str | Path,
+    *,
+    clip_ids: Sequence[str] | None = None,
+    prefix: str = "",
+    source_names: bool = False,
 ) -> list[SourceFile]:
-    """Expand sources into files with clip ids, folders recursively (``*.bvh`` in any case),
-    each folder's files sorted. Raises :class:`SettingsError` for a source that does not exist
-    or a glob that matches nothing, so a typo never packs an empty archive silently."""
+    """Expand sources into files with clip ids, folders recursively (``*.bvh`` in any case).
+
+    ``prefix`` goes before every id (``prefix/id``); ``source_names`` puts each source folder's
+    own name (a glob's leading folder, a file's parent) before its ids. Raises
+    :class:`SettingsError` for a source that does not exist or holds no BVH file, and
+    :class:`ClipIdClashError` when two different files would share an id.
+    """
     if isinstance(sources, (str, Path)):
         sources = [sources]
+    prefix = prefix.strip("/")
     if clip_ids is not None:
         if len(clip_ids) != len(sources) or not all(Path(s).is_file() for s in sources):
             raise SettingsError("clip_ids needs one id per source, and every source must be a file")
-        return [SourceFile(Path(s), cid) for s, cid in zip(sources, clip_ids)]
+        return [SourceFile(Path(s), _with_prefix(prefix, cid)) for s, cid in zip(sources, clip_ids)]
     found: list[SourceFile] = []
     for src in sources:
         p = Path(src)
         if p.is_dir():
-            found += [SourceFile(f, _relative_id(f, p)) for f in sorted(p.rglob("*")) if _is_bvh(f)]
+            base, listed = p, _walk(p)
+            if not listed:
+                raise SettingsError(f"no BVH files in {src}")
         elif p.is_file():
-            found.append(SourceFile(p, p.stem))
+            base, listed = p.parent, [(p, None)]
         elif _GLOB_CHARS & set(str(src)):
             base = _glob_base(str(src))
-            files = sorted(Path(m) for m in glob.glob(str(src), recursive=True))
-            matched = [f for f in files if _is_bvh(f)]
-            if not matched:
+            listed = [(Path(m), None) for m in sorted(glob.glob(str(src), recursive=True))]
+            listed = [(f, None) for f, _ in listed if _is_bvh_name(f.name) and f.is_file()]
+            if not listed:
                 raise SettingsError(f"no BVH files match {src!r}")
-            found += [SourceFile(f, _relative_id(f, base)) for f in matched]
         else:
             raise SettingsError(f"source not found: {src}")
-    return found
+        own = _with_prefix(prefix, (base.resolve().name or "root") if source_names else "")
+        found += [SourceFile(f, _with_prefix(own, _relative_id(f, base)), why) for f, why in listed]
+    return _check_ids(found)
+
+
+def _check_ids(found: list[SourceFile]) -> list[SourceFile]:
+    """Drop a file listed twice under one id; refuse two different files under one id."""
+    by_id: dict[str, SourceFile] = {}
+    out = []
+    for f in found:
+        first = by_id.setdefault(f.clip_id, f)
+        if first is not f:
+            if first.path.resolve() == f.path.resolve():
+                continue
+            raise ClipIdClashError(f.clip_id, first.path, f.path)
+        out.append(f)
+    if all(f.problem for f in out):
+        raise SettingsError("nothing to pack: " + "; ".join(f"{f.path}: {f.problem}" for f in out))
+    return out
