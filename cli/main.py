@@ -1,43 +1,52 @@
 """``mocap-archive``: the command line over :mod:`mocap_archive.archive`.
 
-Only parses arguments, picks the device and calls the public API. Messages and progress go
-to stderr, results to stdout (``--json`` for machine-readable output). Exit codes: 0 ok,
-1 some clips or files failed (or the archive is damaged), 2 usage errors.
+Only parses and checks arguments, picks the device and calls the public API. Messages and
+progress go to stderr, results to stdout (``--json`` for machine-readable output). Exit codes:
+0 ok, 1 some clips or files failed (or the archive is damaged, or the system refused: disk
+full, permissions), 2 usage errors. No traceback reaches a user: every error is one line, and
+``--debug`` (or ``MOCAP_ARCHIVE_DEBUG=1``) shows the traceback of an unexpected one.
 
 Subcommands register themselves with :func:`command`; adding one is a ``configure(parser)``
-function plus a decorated ``run(args) -> int``.
+function plus a decorated ``run(args) -> int``. Each ``run`` imports what it calls, so ``ls``,
+``query`` and ``info`` never load Warp; commands that run kernels call :func:`warp_device`
+before they write anything.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import secrets
 import sys
 import tempfile
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
-from typing import Any, TextIO
-
-import numpy as np
+from typing import IO, TYPE_CHECKING, Any
 
 from mocap_archive import __version__
-from mocap_archive.archive import Archive, PackProgress, PackReport, append, pack
-from mocap_archive.archive.demo import run_demo
-from mocap_archive.bvh import write_bvh
-from mocap_archive.codec import CodecSettings
-from mocap_archive.codec.settings import METRICS, PREDICTORS, REPRESENTATIONS
+from mocap_archive.codec.entropy import coder_names
+from mocap_archive.codec.settings import METRICS, PREDICTORS, REPRESENTATIONS, CodecSettings
 from mocap_archive.errors import ArchiveExistsError, ClipNotFoundError, MocapArchiveError, SettingsError
 
-__all__ = ["main", "build_parser", "command"]
+if TYPE_CHECKING:
+    from mocap_archive.archive import PackProgress, PackReport
 
-EXIT_OK, EXIT_FAILURES, EXIT_USAGE = 0, 1, 2
+__all__ = ["main", "build_parser", "command", "warp_device", "output_path", "write_atomically", "frame_range"]
+
+EXIT_OK, EXIT_FAILURES, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
 DEVICES = ("auto", "cuda", "cpu", "numpy")
+DEBUG_ENV = "MOCAP_ARCHIVE_DEBUG"
 #: misuse, reported with exit code 2 (fix the command); other library errors give 1
 _USAGE_ERRORS = (SettingsError, ArchiveExistsError, ClipNotFoundError, FileNotFoundError)
 _SUMMARY_COLUMNS = ["clip_id", "frames", "fps", "joints", "duration", "coded_bytes", "bvh_bytes", "max_error"]
+#: metres per unit, for --units and the unit suffixes of --error-bound / --shell-distance
+UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001, "in": 0.0254, "ft": 0.3048}
+ACL_SHELL_DISTANCE_M = 0.03  # ACL's default shell distance, 3 cm
 
 
 @dataclass(frozen=True)
@@ -83,7 +92,35 @@ def _print_json(data: Any) -> None:
     sys.stdout.write("\n")
 
 
-def _cell(value: Any) -> str:
+def _bytes(n: float) -> str:
+    """Decimal units, as the pack summary's MB: 850 B, 10.6 KB, 433.8 KB, 1.33 MB."""
+    for unit, size in (("GB", 1e9), ("MB", 1e6), ("KB", 1e3)):
+        if abs(n) >= size:
+            return f"{n / size:.{2 if unit != 'KB' else 1}f} {unit}"
+    return f"{int(n)} B"
+
+
+def _trimmed(value: float, decimals: int) -> str:
+    text = f"{value:.{decimals}f}"
+    return text.rstrip("0").rstrip(".") if "." in text else text
+
+
+#: how a column is shown in text tables, by name; --json keeps the raw numbers
+_FORMATS: dict[str, Callable[[Any], str]] = {
+    **dict.fromkeys(("coded_bytes", "bvh_bytes", "acl_raw_bytes", "shard_bytes", "length", "bytes"), _bytes),
+    **dict.fromkeys(("max_error", "max_position_error", "mean_position_error", "error_bound", "bound"),
+                    lambda v: f"{v:.3g}"),
+    **dict.fromkeys(("duration", "duration_s"), lambda v: f"{v:.2f} s"),
+    **dict.fromkeys(("vs_bvh", "vs_acl_raw", "ratio_vs_bvh", "ratio_vs_acl_raw"), lambda v: f"{v:.1f}x"),
+    "fps": lambda v: _trimmed(v, 2),  # 120.0000480000192 -> 120, 29.97 stays
+    "frame_time": lambda v: f"{v:.6g} s",
+}
+_ERROR_NOTE = "errors are in the files' length unit"
+
+
+def _cell(column: str, value: Any) -> str:
+    if isinstance(value, (int, float)) and not isinstance(value, bool) and column in _FORMATS:
+        return _FORMATS[column](value)
     if isinstance(value, float):
         return f"{value:.6g}"
     if isinstance(value, datetime):
@@ -94,40 +131,47 @@ def _cell(value: Any) -> str:
 
 
 def _print_table(rows: Sequence[dict[str, Any]], columns: Sequence[str]) -> None:
-    """Aligned text columns on stdout; numbers right-aligned."""
-    cells = [[_cell(r[c]) for c in columns] for r in rows]
+    """Aligned text columns on stdout, numbers with units and right-aligned."""
+    cells = [[_cell(c, r[c]) for c in columns] for r in rows]
     widths = [max([len(c)] + [len(row[i]) for row in cells]) for i, c in enumerate(columns)]
     numeric = [bool(rows) and all(isinstance(r[c], (int, float)) for r in rows) for c in columns]
     for line in [list(columns)] + cells:
         sys.stdout.write("  ".join(v.rjust(w) if num else v.ljust(w) for v, w, num in zip(line, widths, numeric)).rstrip() + "\n")
 
 
-class _ProgressBar:
-    """A ``\\r`` bar on a terminal; otherwise a plain line every few seconds (logs stay readable)."""
+class _Progress:
+    """One ``\\r`` status line on a terminal, redrawn per file; nothing when stderr is not a
+    terminal (logs and pipes get the result lines only)."""
 
-    def __init__(self, *, every_s: float = 5.0) -> None:
-        self.stream: TextIO = sys.stderr
-        self.tty = self.stream.isatty()
-        self.every_s = every_s
-        self.start = self.last = time.monotonic()
+    def __init__(self, label: str) -> None:
+        self.label = label
+        self.stream: IO[str] = sys.stderr
+        self.on = self.stream.isatty()
+        self.start = time.monotonic()
+        self.width = 0
 
-    def __call__(self, p: PackProgress) -> None:
-        now = time.monotonic()
+    def show(self, text: str) -> None:
+        if not self.on:
+            return
+        line = f"{self.label}: {text}, {time.monotonic() - self.start:.0f}s"
+        self.stream.write("\r" + line.ljust(self.width))
+        self.stream.flush()
+        self.width = len(line)
+
+    def close(self) -> None:
+        if self.on and self.width:
+            self.stream.write("\n")
+            self.width = 0
+
+    def pack(self, p: PackProgress) -> None:
+        """``on_progress`` of pack / append: files read, then encoded, batch by batch."""
         frac = p.bytes_done / p.bytes_total if p.bytes_total else 1.0
-        text = (
-            f"{p.files_done}/{p.files_total} files, {p.bytes_done / 1e6:.1f}/{p.bytes_total / 1e6:.1f} MB, "
-            f"{p.clips_packed} packed, {p.failed} failed, {now - self.start:.0f}s"
+        bar = "#" * round(frac * 20)
+        read = max(p.files_read, p.files_done)
+        self.show(
+            f"[{bar.ljust(20, '.')}] {read}/{p.files_total} files read, {p.files_done} done: "
+            f"{p.clips_packed} packed, {p.failed} failed"
         )
-        if self.tty:
-            width = 30
-            filled = int(round(frac * width))
-            self.stream.write(f"\r[{'#' * filled}{'.' * (width - filled)}] {frac:4.0%} {text}")
-            if p.files_done == p.files_total:
-                self.stream.write("\n")
-            self.stream.flush()
-        elif now - self.last >= self.every_s or p.files_done == p.files_total:
-            self.stream.write(f"pack: {frac:.0%} {text}\n")
-            self.last = now
 
 
 def _report_pack(report: PackReport, as_json: bool) -> int:
@@ -141,13 +185,54 @@ def _report_pack(report: PackReport, as_json: bool) -> int:
     t = report.totals()
     _message(
         f"{report.archive}: {t['clips']} clips packed, {len(report.duplicates)} duplicates, "
-        f"{len(report.failed)} failed in {report.seconds:.1f}s; {t['bvh_bytes'] / 1e6:.2f} MB BVH -> "
-        f"{t['coded_bytes'] / 1e6:.3f} MB ({t['ratio_vs_bvh']:.1f}x), max error {t['max_error']:.4g}"
+        f"{len(report.failed)} failed in {report.seconds:.1f}s; {_bytes(t['bvh_bytes'])} BVH -> "
+        f"{_bytes(t['coded_bytes'])} ({t['ratio_vs_bvh']:.1f}x), max error {t['max_error']:.3g} "
+        "(in the files' length unit)"
     )
     return EXIT_OK if report.ok else EXIT_FAILURES
 
 
-# ---- pack / append --------------------------------------------------------------------------
+# ---- devices --------------------------------------------------------------------------------
+
+#: what Warp's native library prints on stderr when a machine has no NVIDIA driver
+_NO_DRIVER_NOTICE = "Could not find or load the NVIDIA CUDA driver"
+
+
+@contextmanager
+def _native_stderr_filtered(drop: str) -> Iterator[None]:
+    """Capture file descriptor 2 (C code's stderr, which ``sys.stderr`` cannot redirect) and
+    pass on every line but those containing ``drop``."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile() as captured:
+        os.dup2(captured.fileno(), 2)
+        try:
+            yield
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            captured.seek(0)
+            kept = [ln for ln in captured.read().decode(errors="replace").splitlines(True) if drop not in ln]
+            sys.stderr.write("".join(kept))
+
+
+def warp_device(name: str) -> str | None:
+    """The kernel device for ``--device NAME``, checked before anything is written: None for
+    the numpy path, else "cuda" or "cpu" (``auto``: cuda when Warp sees a GPU). Warp's notice
+    about a missing NVIDIA driver is shown only when ``cuda`` was asked for."""
+    import mocap_archive.kernels  # noqa: F401  (configures Warp: quiet, warnings only)
+    import warp as wp
+
+    if name == "cuda":
+        wp.init()
+        if wp.get_cuda_device_count() == 0:
+            raise SettingsError("--device cuda: no CUDA device (Warp found no NVIDIA GPU or driver); use --device cpu")
+        return "cuda"
+    with _native_stderr_filtered(_NO_DRIVER_NOTICE):  # the numpy path still runs a few CPU kernels
+        wp.init()
+    if name == "numpy":
+        return None
+    return "cuda" if name == "auto" and wp.get_cuda_device_count() > 0 else "cpu"
 
 
 def _device_arg(p: argparse.ArgumentParser) -> None:
@@ -156,45 +241,147 @@ def _device_arg(p: argparse.ArgumentParser) -> None:
                         "the default), or the numpy reference path")
 
 
-def _device(name: str) -> str | None:
-    """The encoder's device argument: None for the numpy reference path."""
-    if name == "numpy":
-        return None
-    if name == "auto":
-        import warp as wp
-
-        return "cuda" if wp.get_cuda_device_count() > 0 else "cpu"
-    return name
+# ---- codec options --------------------------------------------------------------------------
 
 
-def _codec_args(p: argparse.ArgumentParser) -> None:
-    """Codec options shared by the commands that encode."""
-    defaults = CodecSettings()
-    p.add_argument("--error-bound", type=float, default=defaults.error_bound, metavar="EPS",
-                   help=f"largest world-space error, in the files' length unit (default {defaults.error_bound})")
-    p.add_argument("--metric", choices=METRICS, default=defaults.metric)
-    p.add_argument("--representation", choices=REPRESENTATIONS, default=defaults.representation)
-    p.add_argument("--predictor", choices=PREDICTORS, default=defaults.predictor, metavar="NAME",
-                   help=f"one of {', '.join(PREDICTORS)} (default {defaults.predictor})")
-    _device_arg(p)
+@dataclass(frozen=True)
+class _Length:
+    """A length as typed: a number, with a unit suffix or in the files' own unit (None)."""
+
+    value: float
+    unit: str | None
+    text: str
+
+    def __str__(self) -> str:
+        return self.text
+
+
+def _length(text: str) -> _Length:
+    """``0.01`` (the files' unit) or ``3cm``, ``0.5 mm``, ``1in``: a positive length."""
+    raw = text.strip()
+    unit = next((u for u in sorted(UNITS, key=len, reverse=True) if raw.lower().endswith(u)), None)
+    number = raw[: -len(unit)].strip() if unit else raw
+    try:
+        value = float(number)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected a positive number, optionally with a unit ({', '.join(UNITS)}), got {text!r}"
+        ) from None
+    if not (0 < value < float("inf")):
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text!r}")
+    return _Length(value, unit, text)
+
+
+def _in_file_units(length: _Length, units: str | None, flag: str) -> float:
+    if length.unit is None:
+        return length.value
+    if units is None:
+        raise SettingsError(f"{flag} {length}: a unit needs --units (the length unit of the BVH files)")
+    return length.value * UNITS[length.unit] / UNITS[units]
+
+
+def _codec_args(p: argparse.ArgumentParser, *, defaults: bool = True) -> None:
+    """Codec options shared by the commands that encode; ``defaults=False`` (append) leaves
+    unset options None, so only options the user typed are compared with the archive's."""
+    d = CodecSettings()
+
+    def default(value: Any) -> Any:
+        return value if defaults else None
+
+    p.add_argument("--units", choices=list(UNITS), default=None,
+                   help="the BVH files' length unit, when known (BVH does not record it): lets "
+                        "--error-bound and --shell-distance take a unit, as in 0.5mm or 3cm")
+    p.add_argument("--error-bound", type=_length, default=default(_Length(d.error_bound, None, str(d.error_bound))),
+                   metavar="EPS",
+                   help=f"largest world-space error of any joint or End Site (or shell vertex) in any frame, "
+                        f"in the files' length unit, or with a unit and --units (default {d.error_bound})")
+    p.add_argument("--metric", choices=METRICS, default=default(d.metric),
+                   help="what the bound holds on: 'position' of every joint and End Site (default), or "
+                        "'shell', ACL's error on virtual vertices --shell-distance out along each joint's "
+                        "axes, which bounds twist too")
+    p.add_argument("--shell-distance", type=_length, default=None, metavar="DIST",
+                   help="with --metric shell: how far out the shell vertices sit, in the files' unit or with "
+                        "a unit and --units (default: ACL's 3cm when --units is given, else "
+                        f"{d.shell_distance:g} file units)")
+    p.add_argument("--representation", choices=REPRESENTATIONS, default=default(d.representation),
+                   help="how rotations are coded: 'local' rotation vectors relative to the decoded parent, "
+                        "'two-angle' (the paper's link direction plus twist), or 'auto' (both, keeping the "
+                        "smaller per clip; the default)")
+    p.add_argument("--predictor", choices=PREDICTORS, default=default(d.predictor), metavar="NAME",
+                   help=f"temporal predictor, one of {', '.join(PREDICTORS)} (default {d.predictor}: the "
+                        "cheapest of last/linear/damped per stream; ik and ik-velocity need two-angle)")
+    p.add_argument("--coder", choices=coder_names(), default=default(d.coder),
+                   help=f"entropy coder of the residual streams (default {d.coder}; rans needs "
+                        "pip install 'mocap-archive[rans]')")
+
+
+def _codec_values(args: argparse.Namespace) -> dict[str, Any]:
+    """The codec options typed (or defaulted), as CodecSettings fields."""
+    values: dict[str, Any] = {}
+    if args.error_bound is not None:
+        values["error_bound"] = _in_file_units(args.error_bound, args.units, "--error-bound")
+    if args.shell_distance is not None:
+        values["shell_distance"] = _in_file_units(args.shell_distance, args.units, "--shell-distance")
+    elif args.units is not None and (args.metric == "shell"):
+        values["shell_distance"] = ACL_SHELL_DISTANCE_M / UNITS[args.units]
+    for name in ("metric", "representation", "predictor", "coder"):
+        if getattr(args, name) is not None:
+            values[name] = getattr(args, name)
+    return values
 
 
 def _codec_settings(args: argparse.Namespace) -> CodecSettings:
-    return CodecSettings(
-        error_bound=args.error_bound, metric=args.metric, representation=args.representation, predictor=args.predictor
+    values = _codec_values(args)
+    if values.get("predictor", "").startswith("ik") and values.get("representation") == "local":
+        raise SettingsError(f"--predictor {values['predictor']} works on --representation two-angle (or auto)")
+    return CodecSettings(**values)
+
+
+def _settings_line(codec: dict[str, Any]) -> str:
+    shell = f" at {codec['shell_distance']:g} file units" if codec.get("metric") == "shell" else ""
+    return (
+        f"error bound {codec['error_bound']:g} file units, metric {codec['metric']}{shell}, "
+        f"representation {codec['representation']}, predictor {codec['predictor']}, coder {codec['coder']}"
     )
+
+
+def _naming_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--prefix", default="", metavar="NAME",
+                   help="start every clip id with NAME/ (e.g. --prefix cmu: 01/01_01 becomes cmu/01/01_01), "
+                        "so libraries from several sources can share one archive")
+    p.add_argument("--source-names", action="store_true",
+                   help="start each clip id with its source folder's name: 'pack col/a col/b' gives a/take "
+                        "and b/take instead of two clashing 'take' ids")
+
+
+def _discover_errors(run: Callable[[], int]) -> int:
+    """Word a clip id clash with this command's flags."""
+    from mocap_archive.archive.sources import ClipIdClashError
+
+    try:
+        return run()
+    except ClipIdClashError as exc:
+        raise SettingsError(
+            f"clip id {exc.clip_id!r} would name both {exc.first} and {exc.second}; "
+            "use --source-names or --prefix NAME (or pack the sources one by one with different --prefix)"
+        ) from None
+
+
+# ---- pack / append --------------------------------------------------------------------------
 
 
 def _pack_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("sources", nargs="+", metavar="SOURCE", help="BVH files, folders (recursive) or globs")
     p.add_argument("-o", "--output", required=True, metavar="ARCHIVE", help="archive folder to create")
     _codec_args(p)
+    _device_arg(p)
+    _naming_args(p)
     p.add_argument("--shard-size", type=float, default=256, metavar="MB", help="shard file size (default 256)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing archive")
     p.add_argument("--ray", metavar="ADDRESS",
                    help="pack on a Ray cluster: 'auto' (the one this node is in), 'local' (start one here) or "
                         "ray://HOST:10001; GPU actors encode with Warp on cuda, CPU actors with numpy, unless "
-                        "--device cpu/cuda (needs pip install 'mocap-archive[ray]')")
+                        "--device says otherwise (needs pip install 'mocap-archive[ray]')")
     p.add_argument("--workers", type=int, metavar="N",
                    help="with --ray: encode workers (default one per GPU, else one per CPU)")
     p.add_argument("--json", action="store_true", help="print the pack report as JSON on stdout")
@@ -207,57 +394,92 @@ def _pack(args: argparse.Namespace) -> int:
         raise SettingsError("--shard-size must be positive")
     if args.workers is not None and not args.ray:
         raise SettingsError("--workers needs --ray ADDRESS (a local pack runs in this process)")
-    if args.ray:
+    out = Path(args.output)
+    if (out / "manifest.json").exists() and not args.overwrite:
+        raise ArchiveExistsError(f"{out} is an archive already; add --overwrite to replace it")
+    common = dict(settings=settings, shard_bytes=int(args.shard_size * (1 << 20)), overwrite=args.overwrite,
+                  prefix=args.prefix, source_names=args.source_names)
+    progress = _Progress("pack")
+    if args.ray:  # the cluster's devices, not this machine's, run the kernels
         from mocap_archive.archive.distributed import pack_distributed
 
-        report = pack_distributed(
-            args.sources,
-            args.output,
-            address=args.ray,
-            settings=settings,
-            workers=args.workers,
-            device="auto" if args.device in ("auto", "numpy") else args.device,
-            shard_bytes=int(args.shard_size * (1 << 20)),
-            overwrite=args.overwrite,
-            on_progress=_ProgressBar(),
-        )
-        return _report_pack(report, args.json)
-    report = pack(
-        args.sources,
-        args.output,
-        settings=settings,
-        device=_device(args.device),
-        shard_bytes=int(args.shard_size * (1 << 20)),
-        overwrite=args.overwrite,
-        on_progress=_ProgressBar(),
-    )
+        device = None if args.device == "numpy" else args.device
+
+        def run() -> PackReport:
+            return pack_distributed(args.sources, out, address=args.ray, workers=args.workers, device=device,
+                                    on_progress=progress.pack, **common)
+    else:
+        from mocap_archive.archive import pack
+
+        local = warp_device(args.device)
+
+        def run() -> PackReport:
+            return pack(args.sources, out, device=local, on_progress=progress.pack, **common)
+
+    try:
+        report = _discover_errors(run)
+    finally:
+        progress.close()
     return _report_pack(report, args.json)
 
 
 def _append_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("archive", metavar="ARCHIVE")
     p.add_argument("sources", nargs="+", metavar="SOURCE", help="BVH files, folders (recursive) or globs")
+    _codec_args(p, defaults=False)
     _device_arg(p)
-    p.add_argument("--json", action="store_true")
+    _naming_args(p)
+    p.add_argument("--json", action="store_true", help="print the append report as JSON on stdout")
 
 
-@command("append", "add BVH files to an archive (new shards; committed data untouched)", _append_args)
+@command("append", "add BVH files to an archive, coded with the archive's own settings "
+                   "(new shards; committed data untouched)", _append_args)
 def _append(args: argparse.Namespace) -> int:
-    report = append(args.archive, args.sources, device=_device(args.device), on_progress=_ProgressBar())
+    from mocap_archive.archive import append
+    from mocap_archive.archive.layout import read_manifest
+
+    codec = read_manifest(Path(args.archive)).codec
+    typed = _codec_values(args)
+    differ = [k for k, v in typed.items() if codec.get(k) != v]
+    if differ:
+        flags = ", ".join(f"--{k.replace('_', '-')} {typed[k]}" for k in differ)
+        raise SettingsError(
+            f"append codes with the archive's settings ({_settings_line(codec)}); {flags} differs: "
+            "pack a new archive to change them"
+        )
+    device = warp_device(args.device)
+    _message(f"append: coding with the archive's settings: {_settings_line(codec)}")
+    progress = _Progress("append")
+    try:
+        report = _discover_errors(lambda: append(args.archive, args.sources, device=device, prefix=args.prefix,
+                                                 source_names=args.source_names, on_progress=progress.pack))
+    finally:
+        progress.close()
     return _report_pack(report, args.json)
 
 
 # ---- query / ls / info ----------------------------------------------------------------------
 
 
+def _columns_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--columns", metavar="A,B",
+                   help="comma-separated index columns to show (default: "
+                        f"{','.join(_SUMMARY_COLUMNS)}; every column with --json); 'info ARCHIVE CLIP' "
+                        "lists them all")
+
+
 def _query_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("archive", metavar="ARCHIVE")
-    p.add_argument("--where", metavar="EXPR", help="e.g. \"frames > 1000 and fps == 120\" or \"clip_id LIKE 'cmu/%%'\"")
-    p.add_argument("--columns", metavar="A,B", help="columns to show (default: a summary; all with --json)")
+    p.add_argument("--where", metavar="EXPR",
+                   help="a filter over index columns, e.g. \"frames > 1000 and fps >= 100\" or "
+                        "\"clip_id LIKE 'cmu/%%'\"")
+    _columns_arg(p)
     p.add_argument("--json", action="store_true", help="rows as a JSON array on stdout")
 
 
 def _query_rows(args: argparse.Namespace, where: str | None) -> int:
+    from mocap_archive.archive.reader import Archive
+
     archive = Archive.open(args.archive)
     columns = [c.strip() for c in args.columns.split(",") if c.strip()] if args.columns else None
     if columns is None and not args.json:
@@ -267,7 +489,8 @@ def _query_rows(args: argparse.Namespace, where: str | None) -> int:
         _print_json(table.to_pylist())
     else:
         _print_table(table.to_pylist(), table.column_names)
-        _message(f"{table.num_rows} of {len(archive)} clips")
+        note = f"; {_ERROR_NOTE}" if any("error" in c for c in table.column_names) else ""
+        _message(f"{table.num_rows} of {len(archive)} clips{note}")
     return EXIT_OK
 
 
@@ -278,8 +501,8 @@ def _query(args: argparse.Namespace) -> int:
 
 def _ls_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("archive", metavar="ARCHIVE")
-    p.add_argument("--columns", metavar="A,B")
-    p.add_argument("--json", action="store_true")
+    _columns_arg(p)
+    p.add_argument("--json", action="store_true", help="rows as a JSON array on stdout")
 
 
 @command("ls", "list all clips (query without --where)", _ls_args)
@@ -289,58 +512,117 @@ def _ls(args: argparse.Namespace) -> int:
 
 def _info_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("archive", metavar="ARCHIVE")
-    p.add_argument("clip_id", nargs="?", metavar="CLIP_ID")
-    p.add_argument("--json", action="store_true")
+    p.add_argument("clip_id", nargs="?", metavar="CLIP_ID", help="one clip's index row (default: the archive)")
+    p.add_argument("--json", action="store_true", help="the summary as a JSON object on stdout")
 
 
 @command("info", "summary of the archive, or of one clip", _info_args)
 def _info(args: argparse.Namespace) -> int:
+    from mocap_archive.archive.reader import Archive
+
     info = Archive.open(args.archive).info(args.clip_id)
     if args.json:
         _print_json(info)
     else:
         width = max(map(len, info))
         for key, value in info.items():
-            print(f"{key.ljust(width)}  {json.dumps(value) if isinstance(value, (dict, list)) else _cell(value)}")
+            shown = json.dumps(value) if isinstance(value, (dict, list)) else _cell(key, value)
+            print(f"{key.ljust(width)}  {shown}")
+        _message(_ERROR_NOTE)
     return EXIT_OK
 
 
 # ---- get / verify ---------------------------------------------------------------------------
 
 
-def _frame_range(text: str) -> slice:
-    """``A:B`` (either side may be empty) as a slice of frames."""
+def frame_range(text: str) -> tuple[int | None, int | None]:
+    """``A:B`` as typed (either side may be empty, negatives count from the end)."""
+    start, sep, stop = text.partition(":")
     try:
-        start, stop = text.split(":")
-        return slice(int(start) if start else None, int(stop) if stop else None)
+        if not sep:
+            raise ValueError
+        return (int(start) if start.strip() else None, int(stop) if stop.strip() else None)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected A:B (frame numbers), got {text!r}") from None
+        raise argparse.ArgumentTypeError(
+            f"expected A:B (frame numbers, B excluded; -100: is the last 100), got {text!r}"
+        ) from None
+
+
+def _frames_of(wanted: tuple[int | None, int | None] | None, frames: int, clip_id: str) -> slice | None:
+    """The frames ``--frames`` selects of a clip of ``frames`` frames, refusing an empty pick."""
+    if wanted is None:
+        return None
+    start, stop, _ = slice(*wanted).indices(frames)
+    if stop <= start:
+        shown = f"{'' if wanted[0] is None else wanted[0]}:{'' if wanted[1] is None else wanted[1]}"
+        raise SettingsError(f"--frames {shown} selects no frames of {clip_id!r}, which has {frames} (0:{frames})")
+    return slice(start, stop)
+
+
+def output_path(text: str, overwrite: bool, suffixes: Sequence[str]) -> Path | None:
+    """Check ``-o`` before any work: None for ``-`` (stdout); else a path whose ending (any
+    case) is one of ``suffixes``, in an existing folder, not a folder itself, and new unless
+    ``overwrite`` (a symlink, dangling or not, counts as existing and is replaced, not followed)."""
+    if text == "-":
+        return None
+    out = Path(text)
+    if out.is_dir():
+        raise SettingsError(f"-o {text} is a folder; give a file name, such as {out / ('clip' + suffixes[0])}")
+    if out.suffix.lower() not in suffixes:
+        raise SettingsError(f"-o {text}: the name must end in {' or '.join(suffixes)} (or be - for stdout)")
+    parent = out.parent
+    if not parent.is_dir():
+        raise SettingsError(f"-o {text}: the folder {parent} does not exist")
+    if os.path.lexists(out) and not overwrite:
+        raise ArchiveExistsError(f"{out} exists; add --overwrite to replace it")
+    return out
+
+
+def write_atomically(out: Path, write: Callable[[IO[bytes]], None]) -> None:
+    """``write`` into a temporary file beside ``out``, then rename it over ``out``: a failed or
+    interrupted write never leaves half a file, and a symlink at ``out`` is replaced itself."""
+    tmp = out.with_name(f".{out.name}.{secrets.token_hex(4)}.tmp")
+    try:
+        with open(tmp, "xb") as f:
+            write(f)
+        os.replace(tmp, out)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def _get_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("archive", metavar="ARCHIVE")
     p.add_argument("clip_id", metavar="CLIP_ID")
-    p.add_argument("-o", "--output", required=True, metavar="OUT", help="OUT.bvh, or OUT.npz for arrays")
-    p.add_argument("--frames", type=_frame_range, metavar="A:B", help="only frames [A, B)")
+    p.add_argument("-o", "--output", required=True, metavar="OUT",
+                   help="OUT.bvh, OUT.npz for numpy arrays, or - for BVH on stdout")
+    p.add_argument("--frames", type=frame_range, metavar="A:B",
+                   help="only frames A to B-1, counted from 0; negative counts from the end (--frames -100: "
+                        "is the last 100); an empty range is an error")
     p.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
 
 
 @command("get", "decode one clip to BVH or .npz", _get_args)
 def _get(args: argparse.Namespace) -> int:
-    out = Path(args.output)
-    kind = out.suffix.lower()
-    if kind not in (".bvh", ".npz"):
-        raise SettingsError(f"output must end in .bvh or .npz, got {out.name!r}")
-    if out.exists() and not args.overwrite:
-        raise ArchiveExistsError(f"{out} exists; pass --overwrite to replace it")
+    from mocap_archive.archive.reader import Archive
+    from mocap_archive.bvh import write_bvh
+
+    out = output_path(args.output, args.overwrite, (".bvh", ".npz"))
     archive = Archive.open(args.archive)
-    decoded = archive.decode(args.clip_id, args.frames)
-    if kind == ".bvh":
-        write_bvh(decoded.to_clip(source=args.clip_id), out)
+    frames = _frames_of(args.frames, archive.row(args.clip_id)["frames"], args.clip_id)
+    warp_device("cpu")  # the decoder's kernels run on the CPU
+    decoded = archive.decode(args.clip_id, frames)
+    if out is None:
+        sys.stdout.write(write_bvh(decoded.to_clip(source=args.clip_id), None))
+        sys.stdout.flush()
+    elif out.suffix.lower() == ".bvh":
+        text = write_bvh(decoded.to_clip(source=args.clip_id), None).encode("utf-8")
+        write_atomically(out, lambda f: f.write(text))
     else:
+        import numpy as np
+
         sk = decoded.skeleton
-        np.savez(
-            out,
+        arrays = dict(
             rotations=decoded.rotations,
             translations=decoded.translations,
             world_positions=decoded.world_positions(),
@@ -348,18 +630,24 @@ def _get(args: argparse.Namespace) -> int:
             parents=sk.parents,
             frame_time=np.float64(decoded.frame_time),
         )
-    _message(f"{args.clip_id}: {decoded.num_frames} frames -> {out}")
+        write_atomically(out, lambda f: np.savez(f, **arrays))  # a file object: no '.npz' appended
+    span = "" if frames is None else f" (frames {frames.start}:{frames.stop})"
+    _message(f"{args.clip_id}: {decoded.num_frames} frames{span} -> {'stdout' if out is None else out}")
     return EXIT_OK
 
 
 def _verify_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("archive", metavar="ARCHIVE")
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help="the verify report as JSON on stdout")
 
 
 @command("verify", "check every clip's checksum and decode it", _verify_args)
 def _verify(args: argparse.Namespace) -> int:
-    report = Archive.open(args.archive).verify()
+    from mocap_archive.archive.reader import Archive
+
+    archive = Archive.open(args.archive)
+    warp_device("cpu")
+    report = archive.verify()
     if args.json:
         _print_json(report.to_dict())
     for problem in report.problems:
@@ -382,15 +670,23 @@ def _demo_args(p: argparse.ArgumentParser) -> None:
 def _demo(args: argparse.Namespace) -> int:
     if args.clips < 1:
         raise SettingsError("--clips must be at least 1")
+    warp_device("cpu")
     if args.out:
-        return _run_demo(Path(args.out), args.clips)
+        return _run_demo(Path(args.out), args.clips, kept=True)
     with tempfile.TemporaryDirectory(prefix="mocap-archive-demo-") as tmp:
-        return _run_demo(Path(tmp), args.clips)
+        return _run_demo(Path(tmp), args.clips, kept=False)
 
 
-def _run_demo(out: Path, clips: int) -> int:
-    _message(f"demo: {clips} synthetic clips in {out}")
-    result = run_demo(out, clips=clips, on_progress=_ProgressBar())
+def _run_demo(out: Path, clips: int, *, kept: bool) -> int:
+    from mocap_archive.archive.demo import run_demo
+
+    where = str(out) if kept else "a temporary folder, removed at the end (--out DIR keeps the files)"
+    _message(f"demo: {clips} synthetic clips in {where}")
+    progress = _Progress("demo")
+    try:
+        result = run_demo(out, clips=clips, on_progress=progress.pack)
+    finally:
+        progress.close()
     rows = [
         {
             "clip": c.clip_id,
@@ -419,43 +715,12 @@ def _run_demo(out: Path, clips: int) -> int:
     )
     _print_table(rows, list(rows[0]))
     print(f"\nquery {result.query!r}: {len(result.query_matches)} of {len(result.report.packed)} clips")
+    written = f" -> {result.roundtrip_path}" if kept else ""
     print(
-        f"decoded {result.roundtrip_clip!r} -> {result.roundtrip_path.name}; re-read max world error "
-        f"{result.roundtrip_max_error:.4g} (bound {result.error_bound})"
+        f"decoded {result.roundtrip_clip!r} back to BVH{written}; re-read max world error "
+        f"{result.roundtrip_max_error:.3g} (bound {result.error_bound:g}; {_ERROR_NOTE})"
     )
     return _report_pack(result.report, as_json=False)
-
-
-# ---- entry point ----------------------------------------------------------------------------
-
-
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="mocap-archive", description="Error-bounded, GPU-batched archiver for BVH motion-capture libraries."
-    )
-    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for cmd in _COMMANDS:
-        p = sub.add_parser(cmd.name, help=cmd.help, description=cmd.help)
-        cmd.configure(p)
-        p.set_defaults(run=cmd.run)
-    return parser
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    try:
-        return args.run(args)
-    except _USAGE_ERRORS as exc:
-        _message(f"mocap-archive {args.command}: error: {exc}")
-        return EXIT_USAGE
-    except MocapArchiveError as exc:
-        _message(f"mocap-archive {args.command}: error: {exc}")
-        return EXIT_FAILURES
-
-
-if __name__ == "__main__":
-    sys.exit(main())
 
 
 # ---- bench ----------------------------------------------------------------------------------
@@ -466,7 +731,8 @@ def _bench_args(p: argparse.ArgumentParser) -> None:
                    help="BVH files, folders or globs (default: a synthetic library)")
     p.add_argument("--clips", type=int, default=8, metavar="N", help="synthetic clips when no SOURCE (default 8)")
     _codec_args(p)
-    p.add_argument("--json", action="store_true")
+    _device_arg(p)
+    p.add_argument("--json", action="store_true", help="the results as JSON on stdout")
 
 
 @command("bench", "size, error and speed beside simpler codecs (BVH, BVH+zstd, SPBLF)", _bench_args)
@@ -475,16 +741,27 @@ def _bench(args: argparse.Namespace) -> int:
     from mocap_archive.bench import error_summary, load_clips, run_bench
     from mocap_archive.synthetic import synthetic_library
 
-    if args.sources:
-        clips, texts, skipped = load_clips([s.path for s in discover(args.sources)])
-    else:
-        clips, texts, skipped = synthetic_library(args.clips, seed=0), None, []
-    for line in skipped:
-        _message(f"skipped {line}")
-    if not clips:
-        _message("bench: no clip could be read")
-        return EXIT_FAILURES
-    report = run_bench(clips, texts, settings=_codec_settings(args), device=_device(args.device))
+    settings = _codec_settings(args)
+    device = warp_device(args.device)
+    progress = _Progress("bench")
+    try:
+        if args.sources:
+            found = discover(args.sources)
+            skipped = [f"{s.path}: {s.problem}" for s in found if s.problem]
+            paths = [s.path for s in found if not s.problem]
+            clips, texts, unread = load_clips(paths, lambda i, n: progress.show(f"reading {i}/{n} files"))
+            skipped += unread
+        else:
+            clips, texts, skipped = synthetic_library(args.clips, seed=0), None, []
+        for line in skipped:
+            _message(f"skipped {line}")
+        if not clips:
+            _message("bench: no clip could be read")
+            return EXIT_FAILURES
+        report = run_bench(clips, texts, settings=settings, device=device,
+                           on_stage=lambda name: progress.show(f"{name} on {len(clips)} clips"))
+    finally:
+        progress.close()
     report.skipped = skipped
     if args.json:
         _print_json({"clips": report.clips, "frames": report.frames, "bvh_bytes": report.bvh_bytes,
@@ -494,3 +771,75 @@ def _bench(args: argparse.Namespace) -> int:
         _print_table(rows, list(rows[0]))
         _message(error_summary(report))
     return EXIT_FAILURES if skipped else EXIT_OK
+
+
+# ---- entry point ----------------------------------------------------------------------------
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="mocap-archive", description="Error-bounded, GPU-batched archiver for BVH motion-capture libraries."
+    )
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    debug_help = f"show the traceback of an unexpected error (or set {DEBUG_ENV}=1)"
+    parser.add_argument("--debug", action="store_true", help=debug_help)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for cmd in _COMMANDS:
+        p = sub.add_parser(cmd.name, help=cmd.help, description=cmd.help)
+        cmd.configure(p)
+        p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help=debug_help)
+        p.set_defaults(run=cmd.run)
+    return parser
+
+
+def _join_dash_values(argv: list[str]) -> list[str]:
+    """``--frames -100:`` as ``--frames=-100:``: argparse takes a value that starts with '-'
+    (and is no plain number) for an option."""
+    out: list[str] = []
+    for arg in argv:
+        if out and out[-1] == "--frames" and arg.startswith("-") and arg != "-":
+            out[-1] = f"--frames={arg}"
+        else:
+            out.append(arg)
+    return out
+
+
+def _os_error_text(exc: OSError) -> str:
+    """``/path: No space left on device`` rather than ``[Errno 28] ...``."""
+    if exc.filename is not None and exc.strerror:
+        return f"{exc.filename}: {exc.strerror}"
+    return exc.strerror or str(exc)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(_join_dash_values(list(sys.argv[1:] if argv is None else argv)))
+    debug = args.debug or os.environ.get(DEBUG_ENV, "") not in ("", "0")
+    where = f"mocap-archive {args.command}"
+    try:
+        return args.run(args)
+    except _USAGE_ERRORS as exc:
+        plain_os = isinstance(exc, OSError) and not isinstance(exc, MocapArchiveError)
+        _message(f"{where}: error: {_os_error_text(exc) if plain_os else exc}")
+        return EXIT_USAGE
+    except MocapArchiveError as exc:
+        _message(f"{where}: error: {exc}")
+        return EXIT_FAILURES
+    except OSError as exc:  # a full disk, a permission, a vanished file: the system's words, one line
+        if isinstance(exc, BrokenPipeError):  # stdout closed early (get -o - | head): not an error of ours
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+            return EXIT_FAILURES
+        _message(f"{where}: error: {_os_error_text(exc)}")
+        return EXIT_FAILURES
+    except KeyboardInterrupt:
+        _message(f"{where}: interrupted")
+        return EXIT_INTERRUPTED
+    except Exception as exc:  # noqa: BLE001 - the last resort: a bug of ours, said in one line
+        if debug:
+            raise
+        _message(f"{where}: internal error: {type(exc).__name__}: {exc} "
+                 f"(rerun with --debug or {DEBUG_ENV}=1 for the traceback, and please report it)")
+        return EXIT_FAILURES
+
+
+if __name__ == "__main__":
+    sys.exit(main())

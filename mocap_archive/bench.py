@@ -12,6 +12,7 @@ Backs ``mocap-archive bench``; the deeper studies (RD curves, ACL, throughput pe
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -64,10 +65,15 @@ class BenchReport:
         ]
 
 
-def load_clips(paths: list[Path]) -> tuple[list[Clip], list[bytes], list[str]]:
-    """Read the files; a bad one is reported in the third list and left out."""
+def load_clips(
+    paths: list[Path], on_file: Callable[[int, int], None] | None = None
+) -> tuple[list[Clip], list[bytes], list[str]]:
+    """Read the files; a bad one is reported in the third list and left out. ``on_file`` gets
+    (files read, files) after each one."""
     clips, texts, skipped = [], [], []
-    for p in paths:
+    for i, p in enumerate(paths, 1):
+        if on_file is not None:
+            on_file(i, len(paths))
         try:
             data = p.read_bytes()
             clips.append(read_bvh(data, name=str(p)))
@@ -106,9 +112,16 @@ def _run_ours(name: str, clips, settings: CodecSettings, device: str | None) -> 
 
 
 def run_bench(
-    clips: list[Clip], texts: list[bytes] | None = None, *, settings: CodecSettings, device: str | None = None
+    clips: list[Clip],
+    texts: list[bytes] | None = None,
+    *,
+    settings: CodecSettings,
+    device: str | None = None,
+    on_stage: Callable[[str], None] | None = None,
 ) -> BenchReport:
-    """Compare the codecs on ``clips``; ``texts`` are their BVH bytes (written if not given)."""
+    """Compare the codecs on ``clips``; ``texts`` are their BVH bytes (written if not given).
+    ``on_stage`` is told the name of each codec before it runs (the encoders take seconds)."""
+    stage = on_stage or (lambda name: None)
     if texts is None:
         texts = [write_bvh(c, None).encode() for c in clips]
     report = BenchReport(
@@ -119,12 +132,15 @@ def run_bench(
         error_bound=settings.error_bound,
     )
     report.results.append(CodecResult("bvh", report.bvh_bytes, 0.0, None, None))
+    stage("bvh+zstd19")
     zc = zstandard.ZstdCompressor(level=19)
     t0 = time.perf_counter()
     packed = sum(len(zc.compress(t)) for t in texts)
     report.results.append(CodecResult("bvh+zstd19", packed, time.perf_counter() - t0, None, None))
     spblf = settings.with_(representation="two-angle", predictor="last")
+    stage("spblf")
     report.results.append(_run_ours("spblf", clips, spblf, device))
+    stage("ours")
     report.results.append(_run_ours("ours", clips, settings, device))
     return report
 

@@ -31,6 +31,7 @@ __all__ = [
     "CODER_IDS",
     "DEFAULT_CODER",
     "get_coder",
+    "coder_names",
     "coder_from_id",
     "encode",
     "decode",
@@ -409,6 +410,11 @@ class RansStreamCoder:
 # ---------------------------------------------------------------------------- registry, shorthands
 
 _CODERS: dict[str, type] = {"zstd": ZstdStreamCoder, "rans": RansStreamCoder}
+
+
+def coder_names() -> tuple[str, ...]:
+    """The registered coder names, for ``CodecSettings.coder`` and the CLI's ``--coder``."""
+    return tuple(_CODERS)
 
 
 def get_coder(name: str = DEFAULT_CODER, **opts: Any) -> StreamCoder:
