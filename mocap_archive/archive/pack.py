@@ -302,13 +302,14 @@ class _Packer:
     ) -> PackReport:
         start = time.perf_counter()
         sizes = [_size(f.path) for f in files]
+        total = sum(sizes)
         done = done_bytes = 0
 
         def progress(read: int) -> None:
             if on_progress is not None:
                 report = self.report
                 on_progress(
-                    PackProgress(done, len(files), done_bytes, sum(sizes), len(report.packed), len(report.failed), read)
+                    PackProgress(done, len(files), done_bytes, total, len(report.packed), len(report.failed), read)
                 )
 
         with ShardWriter(self.root, self.generation, shard_bytes=shard_bytes) as shards:
