@@ -26,7 +26,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
-from typing import IO, TYPE_CHECKING, Any
+from typing import IO, TYPE_CHECKING, Any, TypeVar
 
 from mocap_archive import __version__
 from mocap_archive.codec.entropy import coder_names
@@ -47,6 +47,7 @@ _SUMMARY_COLUMNS = ["clip_id", "frames", "fps", "joints", "duration", "coded_byt
 #: metres per unit, for --units and the unit suffixes of --error-bound / --shell-distance
 UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001, "in": 0.0254, "ft": 0.3048}
 ACL_SHELL_DISTANCE_M = 0.03  # ACL's default shell distance, 3 cm
+_T = TypeVar("_T")
 
 
 @dataclass(frozen=True)
@@ -331,10 +332,11 @@ def _codec_values(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def _codec_settings(args: argparse.Namespace) -> CodecSettings:
-    values = _codec_values(args)
-    if values.get("predictor", "").startswith("ik") and values.get("representation") == "local":
-        raise SettingsError(f"--predictor {values['predictor']} works on --representation two-angle (or auto)")
-    return CodecSettings(**values)
+    settings = CodecSettings(**_codec_values(args))
+    if settings.metric == "shell" and args.units is None and args.shell_distance is None:
+        _message(f"note: shell vertices sit {settings.shell_distance:g} file units out; give --units "
+                 "(for ACL's 3 cm) or --shell-distance")
+    return settings
 
 
 def _settings_line(codec: dict[str, Any]) -> str:
@@ -354,7 +356,7 @@ def _naming_args(p: argparse.ArgumentParser) -> None:
                         "and b/take instead of two clashing 'take' ids")
 
 
-def _discover_errors(run: Callable[[], int]) -> int:
+def _discover_errors(run: Callable[[], _T]) -> _T:
     """Word a clip id clash with this command's flags."""
     from mocap_archive.archive.sources import ClipIdClashError
 
