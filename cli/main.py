@@ -26,7 +26,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
-from typing import IO, TYPE_CHECKING, Any, TypeVar
+from typing import IO, TYPE_CHECKING, Any
 
 from mocap_archive import __version__
 from mocap_archive.codec.entropy import coder_names
@@ -47,7 +47,6 @@ _SUMMARY_COLUMNS = ["clip_id", "frames", "fps", "joints", "duration", "coded_byt
 #: metres per unit, for --units and the unit suffixes of --error-bound / --shell-distance
 UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001, "in": 0.0254, "ft": 0.3048}
 ACL_SHELL_DISTANCE_M = 0.03  # ACL's default shell distance, 3 cm
-_T = TypeVar("_T")
 
 
 @dataclass(frozen=True)
@@ -183,6 +182,8 @@ def _report_pack(report: PackReport, as_json: bool) -> int:
     for f in report.failed:
         where = f"{f.source_path}:{f.line}" if f.line is not None else f.source_path
         _message(f"failed: {where}: {f.reason} ({f.error})")
+    if any(f.error == "ClipIdCollision" for f in report.failed):
+        _message("hint: --source-names or --prefix NAME give clips from different sources different ids")
     t = report.totals()
     _message(
         f"{report.archive}: {t['clips']} clips packed, {len(report.duplicates)} duplicates, "
@@ -356,19 +357,6 @@ def _naming_args(p: argparse.ArgumentParser) -> None:
                         "and b/take instead of two clashing 'take' ids")
 
 
-def _discover_errors(run: Callable[[], _T]) -> _T:
-    """Word a clip id clash with this command's flags."""
-    from mocap_archive.archive.sources import ClipIdClashError
-
-    try:
-        return run()
-    except ClipIdClashError as exc:
-        raise SettingsError(
-            f"clip id {exc.clip_id!r} would name both {exc.first} and {exc.second}; "
-            "use --source-names or --prefix NAME (or pack the sources one by one with different --prefix)"
-        ) from None
-
-
 # ---- pack / append --------------------------------------------------------------------------
 
 
@@ -419,7 +407,7 @@ def _pack(args: argparse.Namespace) -> int:
             return pack(args.sources, out, device=local, on_progress=progress.pack, **common)
 
     try:
-        report = _discover_errors(run)
+        report = run()
     finally:
         progress.close()
     return _report_pack(report, args.json)
@@ -453,8 +441,8 @@ def _append(args: argparse.Namespace) -> int:
     _message(f"append: coding with the archive's settings: {_settings_line(codec)}")
     progress = _Progress("append")
     try:
-        report = _discover_errors(lambda: append(args.archive, args.sources, device=device, prefix=args.prefix,
-                                                 source_names=args.source_names, on_progress=progress.pack))
+        report = append(args.archive, args.sources, device=device, prefix=args.prefix,
+                        source_names=args.source_names, on_progress=progress.pack)
     finally:
         progress.close()
     return _report_pack(report, args.json)

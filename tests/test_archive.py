@@ -226,7 +226,9 @@ def test_progress_and_explicit_ids(library: Path, tmp_path: Path) -> None:
     seen = []
     report = pack(files, tmp_path / "a", clip_ids=["x/1", "x/2", "x/3"], batch_samples=1, on_progress=seen.append)
     assert [c.clip_id for c in report.packed] == ["x/1", "x/2", "x/3"]
-    assert [p.files_done for p in seen] == [1, 2, 3] and seen[-1].bytes_done == seen[-1].bytes_total
+    # each file is reported once read, and again once its batch (here one file) is encoded
+    assert [(p.files_read, p.files_done) for p in seen] == [(1, 0), (1, 1), (2, 1), (2, 2), (3, 2), (3, 3)]
+    assert seen[-1].bytes_done == seen[-1].bytes_total
 
 
 @pytest.mark.realdata

@@ -210,8 +210,9 @@ def test_clip_ids_from_several_sources(tmp_path: Path) -> None:
         write_bvh(synthetic_library(1, seed=seed, seconds=(0.5, 0.6))[0], tmp_path / "col" / name / "take.bvh")
     a, b = str(tmp_path / "col" / "a"), str(tmp_path / "col" / "b")
     proc = cli("pack", a, b, "-o", str(tmp_path / "x.mca"))
-    assert proc.returncode == 2 and not (tmp_path / "x.mca").exists()
-    one_error_line(proc, "'take'", "--source-names", "--prefix")
+    assert proc.returncode == 1  # the second take.bvh fails; the message says how to name them apart
+    assert f"failed: {b}/take.bvh: clip id 'take' is taken" in proc.stderr
+    assert "--source-names or --prefix" in proc.stderr
     proc = cli("pack", a, b, "-o", str(tmp_path / "y.mca"), "--source-names", "--json")
     assert proc.returncode == 0, proc.stderr
     assert sorted(c["clip_id"] for c in json.loads(proc.stdout)["packed"]) == ["a/take", "b/take"]

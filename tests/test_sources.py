@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from mocap_archive.archive.sources import ClipIdClashError, discover
+from mocap_archive.archive.sources import discover
 from mocap_archive.errors import SettingsError
 
 
@@ -31,9 +31,7 @@ def test_ids_come_from_paths_with_prefixes(tmp_path: Path) -> None:
     assert ids(discover([a, b], source_names=True)) == ["a/take", "a/x/Walk", "b/take"]
     assert ids(discover([a / "take.bvh", b / "take.bvh"], source_names=True, prefix="p")) == ["p/a/take", "p/b/take"]
     assert ids(discover([a, a / "take.bvh"])) == ["take", "x/Walk"]  # one file twice under one id: once
-    with pytest.raises(ClipIdClashError) as info:
-        discover([a, b])
-    assert info.value.clip_id == "take" and {info.value.first, info.value.second} == {a / "take.bvh", b / "take.bvh"}
+    assert ids(discover([a, b])) == ["take", "x/Walk", "take"]  # two files: the packer decides
 
 
 def test_nothing_to_pack_is_an_error(tmp_path: Path) -> None:

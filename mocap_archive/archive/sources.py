@@ -6,7 +6,8 @@ found under a folder gets its path relative to that folder without the extension
 folder; a single file gets its stem. Explicit ids can be given for single files. Libraries from
 several sources live in one archive under a ``prefix`` (``"cmu/01/01_01"``), or with
 ``source_names`` under each source folder's own name (``col/a`` and ``col/b`` give ``a/take``
-and ``b/take``).
+and ``b/take``); otherwise two files under one id are left to the packer, which keeps the
+first and packs the second only if its bytes are the same (a duplicate).
 
 Nothing is skipped without a word: a folder that cannot be listed, a symlink loop or a broken
 link comes back as a :class:`SourceFile` with a ``problem``, which packers count as a failed
@@ -23,7 +24,7 @@ from pathlib import Path, PurePath
 
 from mocap_archive.errors import SettingsError
 
-__all__ = ["SourceFile", "ClipIdClashError", "discover"]
+__all__ = ["SourceFile", "discover"]
 
 _GLOB_CHARS = set("*?[")
 
@@ -35,17 +36,6 @@ class SourceFile:
     path: Path
     clip_id: str
     problem: str | None = None
-
-
-class ClipIdClashError(SettingsError):
-    """Two different files would get the same clip id."""
-
-    def __init__(self, clip_id: str, first: Path, second: Path) -> None:
-        self.clip_id, self.first, self.second = clip_id, first, second
-        super().__init__(
-            f"clip id {clip_id!r} would name both {first} and {second}; give the sources "
-            "different prefixes, or ids that start with each source folder's name"
-        )
 
 
 def _is_bvh_name(name: str) -> bool:
@@ -120,8 +110,8 @@ def discover(
 
     ``prefix`` goes before every id (``prefix/id``); ``source_names`` puts each source folder's
     own name (a glob's leading folder, a file's parent) before its ids. Raises
-    :class:`SettingsError` for a source that does not exist or holds no BVH file, and
-    :class:`ClipIdClashError` when two different files would share an id.
+    :class:`SettingsError` for a source that does not exist or holds no BVH file, or when
+    every file found is a problem (nothing to pack).
     """
     if isinstance(sources, (str, Path)):
         sources = [sources]
@@ -153,16 +143,15 @@ def discover(
 
 
 def _check_ids(found: list[SourceFile]) -> list[SourceFile]:
-    """Drop a file listed twice under one id; refuse two different files under one id."""
-    by_id: dict[str, SourceFile] = {}
+    """Drop a file listed again under the same id (``pack dir dir/x.bvh``); refuse a list of
+    problems only."""
+    seen: set[tuple[str, Path]] = set()
     out = []
     for f in found:
-        first = by_id.setdefault(f.clip_id, f)
-        if first is not f:
-            if first.path.resolve() == f.path.resolve():
-                continue
-            raise ClipIdClashError(f.clip_id, first.path, f.path)
-        out.append(f)
+        key = (f.clip_id, f.path.resolve())
+        if key not in seen:
+            seen.add(key)
+            out.append(f)
     if all(f.problem for f in out):
         raise SettingsError("nothing to pack: " + "; ".join(f"{f.path}: {f.problem}" for f in out))
     return out
