@@ -384,6 +384,8 @@ def _pack(args: argparse.Namespace) -> int:
         raise SettingsError("--shard-size must be positive")
     if args.workers is not None and not args.ray:
         raise SettingsError("--workers needs --ray ADDRESS (a local pack runs in this process)")
+    if args.workers is not None and args.workers < 1:
+        raise SettingsError(f"--workers must be at least 1, got {args.workers}")
     out = Path(args.output)
     if (out / "manifest.json").exists() and not args.overwrite:
         raise ArchiveExistsError(f"{out} is an archive already; add --overwrite to replace it")
