@@ -13,16 +13,20 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import pyarrow as pa
 import pyarrow.parquet as pq
 
 from mocap_archive.bvh import hierarchy_text
 from mocap_archive.clip import Clip
-from mocap_archive.codec import CodecSettings, EncodedClip
+from mocap_archive.codec import CodecSettings
 from mocap_archive.codec.format import REPRESENTATION_IDS, unpack_container
 from mocap_archive.errors import CorruptArchiveError
 from mocap_archive.skeleton import Skeleton
+
+if TYPE_CHECKING:
+    from mocap_archive.codec import EncodedClip
 
 __all__ = [
     "CLIP_SCHEMA",
@@ -171,7 +175,10 @@ def read_table(path: Path, schema: pa.Schema, checksum: str | None = None) -> pa
     if checksum is not None and file_checksum(data) != checksum:
         raise CorruptArchiveError(f"{path}: index table is damaged (checksum mismatch)")
     try:
-        table = pq.read_table(pa.BufferReader(data))
+        # ParquetFile.read without threads starts no Arrow worker thread (pq.read_table starts
+        # two, even with use_threads=False): a worker still alive when a short command exits
+        # aborted 1 run in ~60 with "terminate called without an active exception" (rc 134)
+        table = pq.ParquetFile(pa.BufferReader(data)).read(use_threads=False)
         table.validate(full=True)  # e.g. invalid UTF-8 in a string column, found now, not later
         missing = [n for n in schema.names if n not in table.column_names]
     except Exception as exc:  # noqa: BLE001 - whatever pyarrow raises on damaged bytes
