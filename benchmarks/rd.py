@@ -38,10 +38,7 @@ from mocap_archive.bvh import read_bvh  # noqa: E402
 from mocap_archive.codec import CodecSettings, Encoder  # noqa: E402
 from mocap_archive.codec.chains import motion_chains  # noqa: E402
 from mocap_archive.codec.entropy import per_stream_entropy_bits  # noqa: E402
-from mocap_archive.codec.steps import allocate_steps  # noqa: E402
-from mocap_archive.kernels.fk import fk_numpy  # noqa: E402
-from mocap_archive.codec.reconstruct import reconstruct  # noqa: E402
-from mocap_archive.metrics import position_errors  # noqa: E402
+from mocap_archive.codec.stages import analyse, code, plan, predict, search_gains  # noqa: E402
 
 PREDICTORS = {"local": ["last", "linear", "damped", "auto"],
               "two-angle": ["last", "linear", "damped", "auto", "ik", "ik-velocity"]}
@@ -52,7 +49,7 @@ SPBLF, IKBP = ("two-angle", "last"), ("two-angle", "ik")
 def limb_chains(clip) -> list[tuple[int, int, int, int]]:
     """(root, child, grandchild, end effector) joints of the two-angle layout's motion chains of
     at least three links, the trunk (the chain holding a skeleton root) left out."""
-    layout = Encoder(CodecSettings(representation="two-angle"))._choose_layout(clip)
+    layout = plan(analyse([clip]), CodecSettings(), "two-angle").layouts[0].layout
     roots = set(int(r) for r in clip.skeleton.roots)
     out = []
     for ch in motion_chains(layout):
@@ -64,18 +61,16 @@ def limb_chains(clip) -> list[tuple[int, int, int, int]]:
 def code_all_predictors(clip, rep: str, eps: float, predictors: list[str]):
     """One grid search, then every predictor on the same integers: {predictor: (EncodedClip,
     regular residual streams)}."""
-    enc0 = Encoder(CodecSettings(error_bound=eps, representation=rep, predictor="last"))
-    a = enc0._analyse(clip)
-    gain, steps, q, err = enc0._search_gain(a, allocate_steps(enc0._coefficients(a), eps), eps)
-    values = q * steps[a.layout.stream_groups()][None, :]
-    gpos, _ = fk_numpy(clip.skeleton.parents, *reconstruct(a.layout, values, a.fixed, a.poles))
-    pos_err = position_errors(a.true_pos, gpos)
+    settings = CodecSettings(error_bound=eps, representation=rep, predictor="last")
+    quantized = search_gains(plan(analyse([clip]), settings, rep), settings)
+    streams = quantized.plan.layouts[0].layout.num_streams
     out = {}
     for p in predictors:
-        enc = Encoder(enc0.settings.with_(predictor=p))
-        pred_ids, residuals, chain_header = enc._predict(a, steps, q)
-        coded = enc._pack(a, steps, pred_ids, q, residuals, gain, err, pos_err, chain_header)
-        out[p] = (coded, residuals[:, : a.layout.num_streams], enc)
+        enc = Encoder(settings.with_(predictor=p))
+        predicted = predict(quantized, enc.settings)
+        coded = code(predicted, enc.coder, eps)[0]
+        _, residuals = predicted.clip_streams(0, predicted.host_residuals()[0])
+        out[p] = (coded, np.stack(residuals[:streams], axis=1) if streams else np.zeros((clip.num_frames - 1, 0), np.int64), enc)
     return out
 
 

@@ -191,17 +191,12 @@ def stage_encode(clips, counts, backends, settings, numpy_max, clock) -> list[di
 
 def stage_entropy(clips, settings) -> dict:
     """zstd coder on the residual streams the encoder produced (MB counted as int16 values)."""
-    enc = Encoder(settings.with_(representation="local"))
-    coder = get_coder(settings.coder, **({"level": settings.zstd_level} if settings.coder == "zstd" else {}))
-    streams_all = []
-    for c in clips:
-        a = enc._analyse(c)
-        from mocap_archive.codec.steps import allocate_steps
+    from mocap_archive.codec.stages import analyse, plan, predict, search_gains
 
-        steps = allocate_steps(enc._coefficients(a), settings.error_bound)
-        q = enc._quantize(a, steps)
-        _, residuals, _ = enc._predict(a, steps, q)
-        streams_all.append([residuals[:, i] for i in range(residuals.shape[1])])
+    coder = get_coder(settings.coder, **({"level": settings.zstd_level} if settings.coder == "zstd" else {}))
+    s = settings.with_(gain_search=False)
+    predicted = predict(search_gains(plan(analyse(clips), s, "local"), s), s)
+    streams_all = [predicted.clip_streams(c, block)[1] for c, block in enumerate(predicted.host_residuals())]
     values = sum(s.size for st in streams_all for s in st)
     coded = [coder.encode(st) for st in streams_all]
     t_enc = min(_timed(lambda: [coder.encode(st) for st in streams_all]) for _ in range(2))

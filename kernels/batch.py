@@ -25,7 +25,7 @@ import warp as wp
 if TYPE_CHECKING:
     from mocap_archive.clip import Clip
 
-__all__ = ["ClipBatch", "DeviceClipBatch", "warp_types"]
+__all__ = ["ClipBatch", "DeviceClipBatch", "warp_types", "starts"]
 
 _INT32_MAX = np.iinfo(np.int32).max
 
@@ -41,11 +41,13 @@ def warp_types(dtype: type | np.dtype) -> tuple[type, type]:
         raise TypeError(f"dtype must be float32 or float64, got {np.dtype(dtype)}") from None
 
 
-def _starts(counts: Sequence[int], what: str) -> np.ndarray:
-    starts = np.concatenate([[0], np.cumsum(np.asarray(counts, dtype=np.int64))])
-    if starts[-1] > _INT32_MAX:
-        raise ValueError(f"batch too large: {starts[-1]} {what} exceed int32 indexing; split it")
-    return starts.astype(np.int32)
+def starts(counts: Sequence[int], what: str) -> np.ndarray:
+    """int32 ``(n + 1,)`` start offsets of consecutive blocks of ``counts`` items; refuses a
+    batch whose last offset would not fit the kernels' int32 indexing."""
+    out = np.concatenate([[0], np.cumsum(np.asarray(counts, dtype=np.int64))])
+    if out[-1] > _INT32_MAX:
+        raise ValueError(f"batch too large: {out[-1]} {what} exceed int32 indexing; split it")
+    return out.astype(np.int32)
 
 
 @dataclass(frozen=True, eq=False)
@@ -93,11 +95,11 @@ class ClipBatch:
                 )
         frames = [np.shape(r)[0] for r in lrot_list]
         joints = [len(p) for p in parents_list]
-        frame_start = _starts(frames, "frames")
-        sample_start = _starts([f * j for f, j in zip(frames, joints)], "samples")
+        frame_start = starts(frames, "frames")
+        sample_start = starts([f * j for f, j in zip(frames, joints)], "samples")
         return cls(
             parents=np.concatenate(parents_list or [np.zeros(0, np.int32)]),
-            joint_start=_starts(joints, "joints"),
+            joint_start=starts(joints, "joints"),
             frame_start=frame_start,
             sample_start=sample_start,
             frame_clip=np.repeat(np.arange(len(frames), dtype=np.int32), frames),

@@ -1,7 +1,9 @@
 """Forward kinematics: local transforms to world positions and rotations.
 
 ``fk_numpy`` is the float64 reference; the batched Warp kernel (``fk``) evaluates many clips
-with different skeletons and lengths in one launch over flat arrays (see ``kernels.batch``).
+with different skeletons and lengths in one launch over flat arrays (see ``kernels.batch``),
+with the reference's own quaternion expressions (:mod:`mocap_archive.kernels.quat`), so a
+float64 CPU run reproduces it bit for bit.
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ import numpy as np
 import warp as wp
 
 from mocap_archive.kernels.batch import ClipBatch, DeviceClipBatch, warp_types
+from mocap_archive.kernels import quat
 from mocap_archive.rotations import quat_mul, quat_rotate
 
 __all__ = ["fk_numpy", "fk_kernel", "fk", "fk_batch"]
@@ -57,8 +60,8 @@ def fk_frame(
             gpos[i] = lpos[i]
         else:
             parent_rot = grot[sample_base + p]
-            grot[i] = parent_rot * lrot[i]
-            gpos[i] = gpos[sample_base + p] + wp.quat_rotate(parent_rot, lpos[i])
+            grot[i] = quat.quat_mul(parent_rot, lrot[i])
+            gpos[i] = gpos[sample_base + p] + quat.quat_rotate(parent_rot, lpos[i])
 
 
 @wp.kernel

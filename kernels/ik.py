@@ -24,14 +24,15 @@ float64 is astronomically rare. ``DAMPING`` is a format constant: changing it ch
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import warp as wp
 
-from mocap_archive.codec.chains import ChainTable
+from mocap_archive.kernels.ids import IK, IK_VELOCITY
 
 __all__ = [
-    "IK",
-    "IK_VELOCITY",
+    "ChainTable",
     "DAMPING",
     "chain_fk_numpy",
     "chain_jacobian_numpy",
@@ -43,8 +44,30 @@ __all__ = [
     "ik_integrate",
 ]
 
-IK, IK_VELOCITY = 3, 4  # = codec.format.PREDICTOR_IDS["ik"], ["ik-velocity"]
 DAMPING = 1e-4  # format constant
+
+
+@dataclass
+class ChainTable:
+    """Geometry of a clip's chains (``codec.chains`` builds it), padded to ``N`` links (pads
+    have zero length and no columns). ``C`` chains; angles in radians, lengths in file units.
+    """
+
+    theta_col: np.ndarray  # int64 (C, N): stream index of each link's THETA, -1 on pads
+    phi_col: np.ndarray  # int64 (C, N)
+    length: np.ndarray  # float64 (C, N): L_k, 0 on pads
+    axes: np.ndarray  # float64 (C, N, 3, 3): pole frame (x, y, z) rows of each link
+    step: np.ndarray  # float64 (C, N): the link's "dir" step (THETA and PHI share it), 1 on pads
+    link_count: np.ndarray  # int64 (C,)
+
+    @property
+    def num_chains(self) -> int:
+        return int(self.theta_col.shape[0])
+
+    def columns(self, c: int) -> np.ndarray:
+        """THETA and PHI stream indices of chain ``c`` (int64, 2 n)."""
+        n = int(self.link_count[c])
+        return np.concatenate([self.theta_col[c, :n], self.phi_col[c, :n]])
 
 
 # ---- numpy reference --------------------------------------------------------------------

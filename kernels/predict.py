@@ -2,7 +2,7 @@
 
 Values are quantized onto an absolute grid first, so every prediction is made from decoded
 integers and encoder and decoder agree bit for bit on any device. Predictor ids are format
-constants (see ``codec.format.PREDICTOR_IDS``):
+constants (see :mod:`mocap_archive.kernels.ids`):
 
 - 0 ``last``   (SPBLF, the paper's baseline): ``q[n-1]``
 - 1 ``linear``: ``2 q[n-1] - q[n-2]``
@@ -25,10 +25,9 @@ from collections.abc import Sequence
 import numpy as np
 import warp as wp
 
+from mocap_archive.kernels.ids import DAMPED, LAST, LINEAR, TEMPORAL_PREDICTORS
+
 __all__ = [
-    "LAST",
-    "LINEAR",
-    "DAMPED",
     "residuals_numpy",
     "integrate_numpy",
     "residual_cost",
@@ -41,8 +40,6 @@ __all__ = [
     "integrate_streams",
 ]
 
-LAST, LINEAR, DAMPED = 0, 1, 2
-TEMPORAL_PREDICTORS = (LAST, LINEAR, DAMPED)
 
 
 def residuals_numpy(q: np.ndarray, predictor: int) -> np.ndarray:

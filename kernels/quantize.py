@@ -44,10 +44,30 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 import warp as wp
+
+from mocap_archive.kernels.geometry import (
+    continuous_rotvec,
+    continuous_rotvec_numpy,
+    direction_reference,
+    direction_rotation,
+    direction_rotation_numpy,
+    rotvec_to_quat,
+    spherical_to_unit,
+    spherical_to_unit_numpy,
+    wrapped_twist,
+    wrapped_twist_numpy,
+)
+from mocap_archive.kernels.batch import starts
+from mocap_archive.kernels.ids import RotMode
+from mocap_archive.rotations import quat_conj, quat_identity
+from mocap_archive.rotations import quat_mul as quat_mul_numpy
+from mocap_archive.rotations import quat_rotate as quat_rotate_numpy
+from mocap_archive.rotations import rotvec_to_quat as rotvec_to_quat_numpy
 
 __all__ = [
     "NONE",
@@ -55,19 +75,20 @@ __all__ = [
     "LOCAL",
     "DIRECTION",
     "JointTables",
-    "QuantizeClip",
     "QuantizeBatch",
     "QuantizeArrays",
     "DeviceQuantizeBatch",
     "QuantizeOutputs",
     "quantize_kernel",
     "quantize",
+    "quantize_numpy",
+    "keep",
+    "device_bytes",
 ]
 
-#: rotation modes, equal to ``codec.layout.RotMode`` (format constants)
-NONE, FIXED, LOCAL, DIRECTION = 0, 1, 2, 3
+#: rotation modes as plain ints, for kernel code (:class:`~mocap_archive.kernels.ids.RotMode`)
+NONE, FIXED, LOCAL, DIRECTION = (int(m) for m in RotMode)
 
-_INT32_MAX = np.iinfo(np.int32).max
 TWO_PI = wp.constant(wp.float64(2.0 * math.pi))
 
 
@@ -97,54 +118,26 @@ class JointTables:
     rest_axis: np.ndarray
 
 
-@dataclass(frozen=True, eq=False)
-class QuantizeClip(JointTables):
-    """One clip's inputs to :func:`quantize` (numpy, float64; J joints, S streams, F frames):
-    its :class:`JointTables` plus
-
-    Attributes:
-        cont: ``(F, S)`` continuous stream values; TWIST columns hold the unwrapped true twist.
-        true_pos: ``(F, J, 3)``, true_rot ``(F, J, 4)``: the clip's true world transforms.
-    """
-
-    cont: np.ndarray
-    true_pos: np.ndarray
-    true_rot: np.ndarray
-
-    @property
-    def num_frames(self) -> int:
-        return int(self.cont.shape[0])
-
-    @property
-    def num_joints(self) -> int:
-        return len(self.parents)
-
-    @property
-    def num_streams(self) -> int:
-        return int(self.cont.shape[1])
-
-    def device_bytes(self) -> int:
-        """Device memory this clip takes in a batch (inputs, outputs and the residual buffer)."""
-        f, j, s = self.num_frames, self.num_joints, self.num_streams
-        return f * (j * (24 + 32) * 2 + s * 8 * 3 + 8 * 4 + 4) + j * 200 + s * 24
-
-
-def _starts(counts: Sequence[int], what: str) -> np.ndarray:
-    starts = np.concatenate([[0], np.cumsum(np.asarray(counts, dtype=np.int64))])
-    if starts[-1] > _INT32_MAX:
-        raise ValueError(f"batch too large: {starts[-1]} {what} exceed int32 indexing; split it")
-    return starts.astype(np.int32)
-
-
-def _cat(parts: list[np.ndarray], tail: tuple[int, ...], dtype) -> np.ndarray:
+def _cat(parts: Sequence[np.ndarray], tail: tuple[int, ...], dtype) -> np.ndarray:
     if not parts:
         return np.zeros((0,) + tail, dtype=dtype)
     return np.concatenate([np.reshape(p, (-1,) + tail) for p in parts]).astype(dtype, copy=False)
 
 
+#: per-joint fields of :class:`JointTables`, with their trailing shapes and dtypes
+_TABLE_FIELDS = {
+    "parents": ((), np.int32), "rot_mode": ((), np.int32), "rot_col": ((), np.int32),
+    "trans_col": ((3,), np.int32), "fixed_rot": ((4,), np.float64), "base_trans": ((3,), np.float64),
+    "pole_frame": ((3, 3), np.float64), "rest_axis": ((3,), np.float64),
+}
+
+
 @dataclass(frozen=True, eq=False)
 class QuantizeBatch:
-    """Host-side packed batch of :class:`QuantizeClip`; see the module docstring for the layout."""
+    """A packed batch (see the module docstring for the layout): per-clip offsets and the
+    per-joint :class:`JointTables` of all clips as numpy arrays; ``cont`` ``(total_values,)``,
+    ``true_pos`` / ``true_rot`` ``(total_samples, 3 / 4)`` as numpy arrays (the numpy twin) or
+    as Warp arrays already on the device that :meth:`to_device` targets."""
 
     frame_clip: np.ndarray
     frame_start: np.ndarray
@@ -160,51 +153,42 @@ class QuantizeBatch:
     base_trans: np.ndarray
     pole_frame: np.ndarray
     rest_axis: np.ndarray
-    cont: np.ndarray
-    true_pos: np.ndarray
-    true_rot: np.ndarray
+    cont: Any
+    true_pos: Any
+    true_rot: Any
 
     @classmethod
-    def from_clips(cls, clips: Sequence[QuantizeClip]) -> "QuantizeBatch":
-        for c, k in enumerate(clips):
-            j, s, f = k.num_joints, k.num_streams, k.num_frames
-            shapes = {
-                "rot_mode": (k.rot_mode, (j,)), "rot_col": (k.rot_col, (j,)), "trans_col": (k.trans_col, (j, 3)),
-                "fixed_rot": (k.fixed_rot, (j, 4)), "base_trans": (k.base_trans, (j, 3)),
-                "pole_frame": (k.pole_frame, (j, 3, 3)), "rest_axis": (k.rest_axis, (j, 3)),
-                "true_pos": (k.true_pos, (f, j, 3)), "true_rot": (k.true_rot, (f, j, 4)),
-            }
-            for name, (arr, shape) in shapes.items():
-                if np.shape(arr) != shape:
-                    raise ValueError(f"clip {c}: {name} has shape {np.shape(arr)}, expected {shape}")
-            if np.any(k.parents >= np.arange(j)) or np.any(k.parents < -1):
-                raise ValueError(f"clip {c}: parents must be topological local indices (-1 for roots)")
-            coded = (k.rot_mode == LOCAL) | (k.rot_mode == DIRECTION)
-            rot_cols = np.asarray(k.rot_col)[coded]
-            if np.any(rot_cols < 0) or np.any(rot_cols + 2 >= s) or np.any(np.asarray(k.trans_col) >= s):
+    def from_tables(
+        cls, tables: Sequence[JointTables], frames: Sequence[int], streams: Sequence[int], cont: Any,
+        true_pos: Any, true_rot: Any,
+    ) -> "QuantizeBatch":
+        """Pack per-clip tables; ``frames`` and ``streams`` give each clip's F and S."""
+        for c, (t, s) in enumerate(zip(tables, streams)):
+            j = len(t.parents)
+            for name, (tail, _) in _TABLE_FIELDS.items():
+                if np.shape(getattr(t, name)) != (j,) + tail:
+                    raise ValueError(f"clip {c}: {name} has shape {np.shape(getattr(t, name))}, expected {(j,) + tail}")
+            coded = (t.rot_mode == LOCAL) | (t.rot_mode == DIRECTION)
+            rot_cols = np.asarray(t.rot_col)[coded]
+            if np.any(rot_cols < 0) or np.any(rot_cols + 2 >= s) or np.any(np.asarray(t.trans_col) >= s):
                 raise ValueError(f"clip {c}: stream columns out of range for {s} streams")
-        frames = [k.num_frames for k in clips]
-        joints = [k.num_joints for k in clips]
-        streams = [k.num_streams for k in clips]
-        return cls(
-            frame_clip=np.repeat(np.arange(len(clips), dtype=np.int32), frames),
-            frame_start=_starts(frames, "frames"),
-            joint_start=_starts(joints, "joints"),
-            sample_start=_starts([f * j for f, j in zip(frames, joints)], "samples"),
-            stream_start=_starts(streams, "streams"),
-            value_start=_starts([f * s for f, s in zip(frames, streams)], "stream values"),
-            parents=_cat([k.parents for k in clips], (), np.int32),
-            rot_mode=_cat([k.rot_mode for k in clips], (), np.int32),
-            rot_col=_cat([k.rot_col for k in clips], (), np.int32),
-            trans_col=_cat([k.trans_col for k in clips], (3,), np.int32),
-            fixed_rot=_cat([k.fixed_rot for k in clips], (4,), np.float64),
-            base_trans=_cat([k.base_trans for k in clips], (3,), np.float64),
-            pole_frame=_cat([k.pole_frame for k in clips], (3, 3), np.float64),
-            rest_axis=_cat([k.rest_axis for k in clips], (3,), np.float64),
-            cont=_cat([k.cont for k in clips], (), np.float64),
-            true_pos=_cat([k.true_pos for k in clips], (3,), np.float64),
-            true_rot=_cat([k.true_rot for k in clips], (4,), np.float64),
+        joints = [len(t.parents) for t in tables]
+        out = cls(
+            frame_clip=np.repeat(np.arange(len(frames), dtype=np.int32), frames),
+            frame_start=starts(frames, "frames"),
+            joint_start=starts(joints, "joints"),
+            sample_start=starts([f * j for f, j in zip(frames, joints)], "samples"),
+            stream_start=starts(streams, "streams"),
+            value_start=starts([f * s for f, s in zip(frames, streams)], "stream values"),
+            **{name: _cat([getattr(t, name) for t in tables], tail, dtype) for name, (tail, dtype) in _TABLE_FIELDS.items()},
+            cont=cont,
+            true_pos=true_pos,
+            true_rot=true_rot,
         )
+        for name, rows in (("cont", out.num_values), ("true_pos", out.num_samples), ("true_rot", out.num_samples)):
+            if len(getattr(out, name)) != rows:
+                raise ValueError(f"{name} has {len(getattr(out, name))} rows, expected {rows}")
+        return out
 
     @property
     def num_clips(self) -> int:
@@ -213,6 +197,10 @@ class QuantizeBatch:
     @property
     def num_frames(self) -> int:
         return int(self.frame_start[-1])
+
+    @property
+    def num_samples(self) -> int:
+        return int(self.sample_start[-1])
 
     @property
     def num_streams(self) -> int:
@@ -230,23 +218,31 @@ class QuantizeBatch:
             for s, e, f, n in zip(self.value_start[:-1], self.value_start[1:], frames, streams)
         ]
 
+    def with_cont(self, cont: Any) -> "QuantizeBatch":
+        return replace(self, cont=cont)
+
     def to_device(self, device: wp.DeviceLike) -> "DeviceQuantizeBatch":
+        """Upload the tables (and any numpy per-frame array) to ``device``."""
         a = QuantizeArrays()
         for name in ("frame_clip", "frame_start", "joint_start", "sample_start", "stream_start",
-                     "value_start", "parents", "rot_mode", "rot_col"):
+                     "value_start", "parents", "rot_mode", "rot_col", "trans_col"):
             setattr(a, name, wp.array(getattr(self, name), dtype=wp.int32, device=device))
-        a.trans_col = wp.array(self.trans_col, dtype=wp.int32, device=device)
-        a.fixed_rot = wp.array(self.fixed_rot, dtype=wp.quatd, device=device)
-        a.base_trans = wp.array(self.base_trans, dtype=wp.vec3d, device=device)
-        a.pole_frame = wp.array(self.pole_frame, dtype=wp.mat33d, device=device)
-        a.rest_axis = wp.array(self.rest_axis, dtype=wp.vec3d, device=device)
-        a.cont = wp.array(self.cont, dtype=wp.float64, device=device)
-        a.true_pos = wp.array(self.true_pos, dtype=wp.vec3d, device=device)
-        a.true_rot = wp.array(self.true_rot, dtype=wp.quatd, device=device)
+        for name, dtype in (("fixed_rot", wp.quatd), ("base_trans", wp.vec3d), ("pole_frame", wp.mat33d),
+                            ("rest_axis", wp.vec3d), ("cont", wp.float64), ("true_pos", wp.vec3d),
+                            ("true_rot", wp.quatd)):
+            value = getattr(self, name)
+            setattr(a, name, value if isinstance(value, wp.array) else wp.array(value, dtype=dtype, device=device))
         return DeviceQuantizeBatch(
-            a, wp.get_device(device), self.num_clips, self.num_frames, int(self.sample_start[-1]),
+            a, wp.get_device(device), self.num_clips, self.num_frames, self.num_samples,
             self.num_streams, self.num_values,
         )
+
+
+def device_bytes(frames: int, joints: int, channels: int, streams: int) -> int:
+    """Device memory one clip takes through the encoder's stages: its channel values, true and
+    decoded transforms (analysis and trial), its streams' values, integers (trial and best) and
+    residuals, and the per-frame errors."""
+    return frames * (joints * 168 + channels * 8 + streams * 32 + 40) + joints * 256 + streams * 32
 
 
 @wp.struct
@@ -318,94 +314,12 @@ class QuantizeOutputs:
         )
 
 
-# ---- geometry: twins of codec.twoangle and rotations.rotvec_to_quat ----------------------
-
-
-@wp.func
-def least_aligned_axis(v: wp.vec3d) -> wp.vec3d:
-    """Unit coordinate axis of the smallest ``|v_i|`` (first on ties, as ``np.argmin``)."""
-    ax = wp.abs(v[0])
-    ay = wp.abs(v[1])
-    az = wp.abs(v[2])
-    zero = wp.float64(0.0)
-    one = wp.float64(1.0)
-    if ax <= ay and ax <= az:
-        return wp.vec3d(one, zero, zero)
-    if ay <= az:
-        return wp.vec3d(zero, one, zero)
-    return wp.vec3d(zero, zero, one)
-
-
-@wp.func
-def swing_quat(a: wp.vec3d, b: wp.vec3d) -> wp.quatd:
-    """Minimal rotation taking unit ``a`` onto unit ``b`` (``twoangle.swing_quat``)."""
-    dot = wp.dot(a, b)
-    if dot < wp.float64(-1.0 + 1e-12):
-        perp = wp.normalize(wp.cross(a, least_aligned_axis(a)))
-        return wp.normalize(wp.quatd(perp[0], perp[1], perp[2], wp.float64(0.0)))
-    axis = wp.cross(a, b)
-    return wp.normalize(wp.quatd(axis[0], axis[1], axis[2], wp.float64(1.0) + dot))
-
-
-@wp.func
-def direction_reference(parent_rot: wp.quatd, rest_axis: wp.vec3d, u: wp.vec3d) -> wp.quatd:
-    """``Swing(P rest_axis -> u) * P``: the twist-zero world rotation of a DIRECTION joint."""
-    return swing_quat(wp.quat_rotate(parent_rot, rest_axis), u) * parent_rot
-
-
-@wp.func
-def wrapped_twist(reference: wp.quatd, rest_axis: wp.vec3d, u: wp.vec3d, world_rot: wp.quatd) -> wp.float64:
-    """``twoangle.twist_angle`` for one frame, before unwrapping: in ``(-pi, pi]``."""
-    true_axis = wp.quat_rotate(world_rot, rest_axis)
-    aligned = swing_quat(true_axis, u) * world_rot
-    d = aligned * wp.quat_inverse(reference)
-    return wp.float64(2.0) * wp.atan2(d[0] * u[0] + d[1] * u[1] + d[2] * u[2], d[3])
-
-
-@wp.func
-def direction_rotation(reference: wp.quatd, u: wp.vec3d, twist: wp.float64) -> wp.quatd:
-    """``Rot(u, twist) * reference`` (``twoangle.direction_rotation``)."""
-    half = wp.float64(0.5) * twist
-    s = wp.sin(half)
-    return wp.quatd(u[0] * s, u[1] * s, u[2] * s, wp.cos(half)) * reference
-
-
-@wp.func
-def spherical_to_unit(theta: wp.float64, phi: wp.float64, frame: wp.mat33d) -> wp.vec3d:
-    """Unit vector of polar ``theta`` and azimuth ``phi`` in the pole frame (rows x, y, z)."""
-    st = wp.sin(theta)
-    return (st * wp.cos(phi)) * frame[0] + (st * wp.sin(phi)) * frame[1] + wp.cos(theta) * frame[2]
-
-
-@wp.func
-def rotvec_to_quat(r: wp.vec3d) -> wp.quatd:
-    angle = wp.length(r)
-    half = wp.float64(0.5) * angle
-    k = wp.float64(0.0)
-    if angle < wp.float64(1e-12):
-        k = wp.float64(0.5) - angle * angle / wp.float64(48.0)
-    else:
-        k = wp.sin(half) / angle
-    return wp.quatd(r[0] * k, r[1] * k, r[2] * k, wp.cos(half))
-
-
-@wp.func
-def continuous_rotvec(q: wp.quatd) -> wp.vec3d:
-    """Rotation vector with angle 2 atan2(|v|, w) in [0, 2 pi): no flip at half a turn."""
-    v = wp.vec3d(q[0], q[1], q[2])
-    s = wp.length(v)
-    scale = wp.float64(2.0)
-    if s >= wp.float64(1e-12):
-        scale = wp.float64(2.0) * wp.atan2(s, q[3]) / s
-    return v * scale
+# ---- the kernel ---------------------------------------------------------------------------
 
 
 @wp.func
 def grid_value(q: wp.array(dtype=wp.int64), step: wp.array(dtype=wp.float64), value: int, stream: int) -> wp.float64:
     return wp.float64(q[value]) * step[stream]
-
-
-# ---- the kernel ---------------------------------------------------------------------------
 
 
 @wp.kernel
@@ -559,3 +473,142 @@ def quantize(
         device=dev,
     )
     return out
+
+
+def quantize_numpy(
+    batch: QuantizeBatch, step: np.ndarray, active: np.ndarray | None = None, shell_distance: float = 0.0,
+    out: QuantizeOutputs | None = None,
+) -> QuantizeOutputs:
+    """The numpy twin of :func:`quantize` on a :class:`QuantizeBatch` of numpy arrays: the
+    kernel's walk, one depth level of a clip's joints at a time. Outputs are numpy arrays in
+    a :class:`QuantizeOutputs` (``gpos``/``grot`` ``(S, 3)``/``(S, 4)``); inactive clips keep
+    the rows ``out`` had."""
+    active = np.ones(batch.num_clips, bool) if active is None else np.asarray(active, bool)
+    if out is None:
+        out = QuantizeOutputs(
+            q=np.zeros(batch.num_values, np.int64), gpos=np.zeros((batch.num_samples, 3)),
+            grot=np.zeros((batch.num_samples, 4)), frame_err=np.zeros(batch.num_frames),
+            frame_pos_max=np.zeros(batch.num_frames), frame_pos_sum=np.zeros(batch.num_frames),
+            clip_err=np.zeros(batch.num_clips),
+        )
+    else:
+        out.clip_err[:] = 0.0
+    q_blocks = batch.split_values(out.q)
+    for c in np.flatnonzero(active):
+        j0, j1 = batch.joint_start[c], batch.joint_start[c + 1]
+        s0, s1 = batch.sample_start[c], batch.sample_start[c + 1]
+        f0, f1 = batch.frame_start[c], batch.frame_start[c + 1]
+        errs = _quantize_clip_numpy(
+            batch, c, step[batch.stream_start[c] : batch.stream_start[c + 1]], shell_distance, q_blocks[c],
+            out.gpos[s0:s1].reshape(f1 - f0, j1 - j0, 3), out.grot[s0:s1].reshape(f1 - f0, j1 - j0, 4),
+        )
+        out.frame_err[f0:f1], out.frame_pos_max[f0:f1], out.frame_pos_sum[f0:f1] = errs
+        out.clip_err[c] = errs[0].max(initial=0.0)
+    return out
+
+
+@wp.kernel
+def keep_kernel(
+    b: QuantizeArrays,
+    ok: wp.array(dtype=wp.int32),
+    q: wp.array(dtype=wp.int64),
+    frame_pos_max: wp.array(dtype=wp.float64),
+    frame_pos_sum: wp.array(dtype=wp.float64),
+    # outputs
+    best_q: wp.array(dtype=wp.int64),
+    best_pos_max: wp.array(dtype=wp.float64),
+    best_pos_sum: wp.array(dtype=wp.float64),
+):
+    """One thread per frame: copy the frame's integers and position errors of ``ok`` clips."""
+    t = wp.tid()
+    c = b.frame_clip[t]
+    if ok[c] == 0:
+        return
+    streams = b.stream_start[c + 1] - b.stream_start[c]
+    vb = b.value_start[c] + (t - b.frame_start[c]) * streams
+    for s in range(streams):
+        best_q[vb + s] = q[vb + s]
+    best_pos_max[t] = frame_pos_max[t]
+    best_pos_sum[t] = frame_pos_sum[t]
+
+
+def keep(batch: QuantizeBatch | DeviceQuantizeBatch, out: QuantizeOutputs, ok: np.ndarray, best: QuantizeOutputs) -> None:
+    """Copy ``q``, ``frame_pos_max`` and ``frame_pos_sum`` of the clips flagged in ``ok``
+    from ``out`` to ``best`` (numpy arrays for a :class:`QuantizeBatch`, else on its device)."""
+    if isinstance(batch, QuantizeBatch):
+        for c in np.flatnonzero(ok):
+            v0, v1 = batch.value_start[c], batch.value_start[c + 1]
+            f0, f1 = batch.frame_start[c], batch.frame_start[c + 1]
+            best.q[v0:v1] = out.q[v0:v1]
+            best.frame_pos_max[f0:f1] = out.frame_pos_max[f0:f1]
+            best.frame_pos_sum[f0:f1] = out.frame_pos_sum[f0:f1]
+        return
+    wp.launch(
+        keep_kernel,
+        dim=batch.num_frames,
+        inputs=[batch.arrays, wp.array(np.asarray(ok, np.int32), dtype=wp.int32, device=batch.device), out.q,
+                out.frame_pos_max, out.frame_pos_sum],
+        outputs=[best.q, best.frame_pos_max, best.frame_pos_sum],
+        device=batch.device,
+    )
+
+
+def _quantize_clip_numpy(batch: QuantizeBatch, c: int, step: np.ndarray, shell_distance: float,
+                         q: np.ndarray, gpos: np.ndarray, grot: np.ndarray) -> tuple[np.ndarray, ...]:
+    """One clip of :func:`quantize_numpy`: fills ``q (F, S)``, ``gpos``, ``grot`` in place and
+    returns the per-frame (bounded error, max and summed position error)."""
+    j0, j1 = batch.joint_start[c], batch.joint_start[c + 1]
+    frames, joints = gpos.shape[0], j1 - j0
+    s0, s1 = batch.sample_start[c], batch.sample_start[c + 1]
+    cont = batch.split_values(batch.cont)[c]
+    true_pos = batch.true_pos[s0:s1].reshape(frames, joints, 3)
+    true_rot = batch.true_rot[s0:s1].reshape(frames, joints, 4)
+    t = {name: getattr(batch, name)[j0:j1] for name in _TABLE_FIELDS}
+    q[:] = np.rint(cont / step[None, :])
+    parents = t["parents"]
+    depth = np.zeros(joints, np.int64)
+    for j in range(joints):
+        depth[j] = depth[parents[j]] + 1 if parents[j] >= 0 else 0
+    for level in range(int(depth.max(initial=-1)) + 1):
+        at = np.flatnonzero(depth == level)
+        p = parents[at]
+        root = p < 0
+        parent_rot = np.where(root[:, None], quat_identity((len(at),)), grot[:, np.maximum(p, 0)])
+        parent_pos = np.where(root[:, None], 0.0, gpos[:, np.maximum(p, 0)])
+        mode, col = t["rot_mode"][at], t["rot_col"][at]
+        lrot = np.broadcast_to(np.where((mode == FIXED)[:, None], t["fixed_rot"][at], quat_identity((len(at),))),
+                               (frames, len(at), 4)).copy()
+        local = np.flatnonzero(mode == LOCAL)
+        if len(local):
+            cols = col[local, None] + np.arange(3)
+            true_local = rotvec_to_quat_numpy(cont[:, cols])
+            target = quat_mul_numpy(quat_conj(parent_rot[:, local]), true_rot[:, at[local]])
+            target = np.where((np.sum(target * true_local, axis=-1) < 0)[..., None], -target, target)
+            q[:, cols] = np.rint(continuous_rotvec_numpy(target) / step[cols])
+            lrot[:, local] = rotvec_to_quat_numpy(q[:, cols] * step[cols])
+        world = np.where(root[None, :, None], lrot, quat_mul_numpy(parent_rot, lrot))
+        direction = np.flatnonzero(mode == DIRECTION)
+        if len(direction):
+            d = col[direction]
+            frame = t["pole_frame"][at[direction]]
+            u = spherical_to_unit_numpy(q[:, d] * step[d], q[:, d + 1] * step[d + 1], frame[:, 0], frame[:, 1], frame[:, 2])
+            rest = t["rest_axis"][at[direction]]
+            prot = parent_rot[:, direction]
+            tw = wrapped_twist_numpy(prot, rest, u, true_rot[:, at[direction]])
+            tw = tw + 2.0 * math.pi * np.rint((cont[:, d + 2] - tw) / (2.0 * math.pi))
+            q[:, d + 2] = np.rint(tw / step[d + 2])
+            world[:, direction] = direction_rotation_numpy(prot, rest, u, q[:, d + 2] * step[d + 2])
+        lpos = np.broadcast_to(t["base_trans"][at], (frames, len(at), 3)).copy()
+        jj, axes = np.nonzero(t["trans_col"][at] >= 0)
+        lpos[:, jj, axes] = q[:, t["trans_col"][at][jj, axes]] * step[t["trans_col"][at][jj, axes]]
+        pos = np.where(root[None, :, None], lpos, parent_pos + quat_rotate_numpy(parent_rot, lpos))
+        grot[:, at], gpos[:, at] = world, pos
+    d = np.linalg.norm(gpos - true_pos, axis=-1)
+    if shell_distance > 0:
+        axes = np.eye(3) * shell_distance
+        dv = (gpos[..., None, :] + quat_rotate_numpy(grot[..., None, :], axes)) - (
+            true_pos[..., None, :] + quat_rotate_numpy(true_rot[..., None, :], axes))
+        err = np.linalg.norm(dv, axis=-1).max(axis=(1, 2), initial=0.0)
+    else:
+        err = d.max(axis=1, initial=0.0)
+    return err, d.max(axis=1, initial=0.0), d.sum(axis=1)

@@ -34,3 +34,21 @@ def warp_cpu():
     wp.config.quiet = True
     wp.init()
     return "cpu"
+
+
+def _cuda_count() -> int:
+    import warp as wp
+
+    wp.config.quiet = True
+    wp.init()
+    return wp.get_cuda_device_count()
+
+
+@pytest.fixture(scope="session", params=["cpu", "cuda"])
+def device(request) -> str:
+    """Each Warp device a kernel test runs on: the CPU always, CUDA too when Warp sees a GPU."""
+    if request.param == "cuda" and _cuda_count() == 0:
+        pytest.skip("no CUDA device")
+    if request.param == "cpu":
+        _cuda_count()  # initialises Warp quietly
+    return request.param

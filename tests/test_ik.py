@@ -7,26 +7,28 @@ import pytest
 
 from mocap_archive.codec import CodecSettings, decode, encode
 from mocap_archive.codec.chains import chain_table, decoded_poles, motion_chains
-from mocap_archive.codec.encoder import Encoder
-from mocap_archive.codec.steps import allocate_steps
+from mocap_archive.codec.stages import analyse, plan
 from mocap_archive.kernels import ik
-from mocap_archive.kernels.predict import choose_predictors_numpy, residual_cost, residuals_numpy
+from mocap_archive.kernels.predict import residual_cost, residuals_numpy
+from mocap_archive.kernels.quantize import quantize_numpy
 from mocap_archive.metrics import position_errors
 from mocap_archive.synthetic import humanoid_skeleton, synthetic_humanoid
 
 
 def _setup(clip, eps=0.01, s_ee=None):
-    enc = Encoder(CodecSettings(error_bound=eps, representation="two-angle"))
-    a = enc._analyse(clip)
-    steps = allocate_steps(enc._coefficients(a), eps)
-    q = enc._quantize(a, steps)
-    chains = motion_chains(a.layout)
-    table = chain_table(a.layout, chains, decoded_poles(a.poles), steps)
+    """The two-angle layout of ``clip``, its integers at the gain-1 steps, chain table,
+    end-effector integers and step, and its continuous stream values."""
+    p = plan(analyse([clip]), CodecSettings(error_bound=eps), "two-angle")
+    layout = p.layouts[0].layout
+    q = quantize_numpy(p.batch, p.base_steps[p.stream_group]).q.reshape(clip.num_frames, -1)
+    chains = motion_chains(layout)
+    table = chain_table(layout, chains, decoded_poles(p.poles[0]), p.base_steps)
     s_ee = eps if s_ee is None else s_ee
     tip = [c.end_effector for c in chains]
     base = [c.base for c in chains]
-    ee = np.rint((a.true_pos[:, tip] - a.true_pos[:, base]) / s_ee).astype(np.int64)
-    return a, q, table, ee, s_ee
+    true_pos = p.analysis.gpos.reshape(clip.num_frames, -1, 3)
+    ee = np.rint((true_pos[:, tip] - true_pos[:, base]) / s_ee).astype(np.int64)
+    return layout, q, table, ee, s_ee, p.batch.cont.reshape(clip.num_frames, -1)
 
 
 @pytest.fixture(scope="module")
@@ -35,9 +37,9 @@ def walk():
 
 
 def test_humanoid_has_the_papers_five_chains(walk):
-    a, *_ = _setup(walk)
+    layout, *_ = _setup(walk)
     sk = walk.skeleton
-    got = {tuple(sk.names[j] for j in c.joints): sk.names[c.end_effector] for c in motion_chains(a.layout)}
+    got = {tuple(sk.names[j] for j in c.joints): sk.names[c.end_effector] for c in motion_chains(layout)}
     legs = [(s + "UpLeg", s + "Leg", s + "Foot", s + "ToeBase") for s in ("Left", "Right")]
     arms = [(s + "Shoulder", s + "Arm", s + "ForeArm", s + "Hand") for s in ("Left", "Right")]
     expected = {
@@ -53,9 +55,9 @@ def test_humanoid_has_the_papers_five_chains(walk):
 
 
 def test_chain_geometry_matches_world_positions(walk):
-    a, q, table, ee, s_ee = _setup(walk)
-    theta = a.continuous[:, np.maximum(table.theta_col, 0)]
-    phi = a.continuous[:, np.maximum(table.phi_col, 0)]
+    _, q, table, ee, s_ee, cont = _setup(walk)
+    theta = cont[:, np.maximum(table.theta_col, 0)]
+    phi = cont[:, np.maximum(table.phi_col, 0)]
     f = ik.chain_fk_numpy(theta, phi, table.length, table.axes)
     assert np.abs(f - ee * s_ee).max() <= 0.5 * s_ee * np.sqrt(3) + 1e-4
 
@@ -91,7 +93,7 @@ def test_ik_step_reaches_a_near_target():
 
 @pytest.mark.parametrize("modes", [[3] * 5, [4] * 5, [3, 4, 0, 4, 3]])
 def test_warp_kernels_match_numpy_exactly(walk, warp_cpu, modes):
-    _, q, table, ee, s_ee = _setup(walk)
+    _, q, table, ee, s_ee, _ = _setup(walk)
     r_np = ik.ik_residuals_numpy(q, table, ee, s_ee, modes)
     r_wp = ik.ik_residuals(q, table, ee, s_ee, modes, device=warp_cpu)
     assert np.array_equal(r_np, r_wp)
@@ -128,32 +130,19 @@ def test_auto_stays_temporal_and_ik_is_opt_in(walk):
         assert position_errors(walk.world()[0], decoded.world_positions()).max <= 0.01
 
 
-class _OldEncoder(Encoder):
-    """The encoder's prediction before IK existed: temporal only, no chain header."""
-
-    def _predict(self, a, steps, q):
-        if self.settings.predictor == "auto":
-            ids, r = choose_predictors_numpy(q)
-        else:
-            from mocap_archive.codec.format import PREDICTOR_IDS
-
-            pid = PREDICTOR_IDS[self.settings.predictor]
-            ids, r = np.full(q.shape[1], pid, np.uint8), residuals_numpy(q, pid)
-        return ids, r, b""
-
-
 @pytest.mark.parametrize("representation", ["local", "two-angle"])
 @pytest.mark.parametrize("predictor", ["last", "linear", "damped", "auto"])
-def test_non_ik_clips_are_coded_as_before(walk, representation, predictor):
+def test_non_ik_clips_ignore_the_ik_settings(walk, representation, predictor):
+    """Without an IK predictor no chain header or end-effector stream is written."""
     s = CodecSettings(representation=representation, predictor=predictor, ik_ee_step=64.0)
     new = encode(walk, s)
     assert "ik" not in new.predictors and "ik-velocity" not in new.predictors
-    assert new.data == _OldEncoder(s).encode(walk).data
+    assert new.data == encode(walk, s.with_(ik_ee_step=1.0)).data
 
 
 def test_free_end_effector_beats_last_on_a_smooth_chain(warp_cpu):
     clip = synthetic_humanoid(seed=11, frames=200, fps=120.0, noise=0.0)
-    _, q, table, ee, s_ee = _setup(clip, eps=0.01, s_ee=1e-9)
+    _, q, table, ee, s_ee, _ = _setup(clip, eps=0.01, s_ee=1e-9)
     last = residuals_numpy(q, 0)
     for mode in (ik.IK, ik.IK_VELOCITY):
         r = ik.ik_residuals_numpy(q, table, ee, s_ee, np.full(table.num_chains, mode))

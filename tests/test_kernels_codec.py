@@ -1,8 +1,10 @@
-"""Codec kernels on the Warp CPU device against the numpy encoder path, and the batched encoder.
+"""The encoder's stages and kernels: every Warp stage against its numpy twin, and the
+batched encoder's bytes.
 
-- ``kernels.quantize``: q and per-frame errors of one trial vs ``Encoder._error`` (+ FK);
+- ``kernels.quantize``: q and per-frame errors of one trial vs ``quantize_numpy``;
 - ``kernels.predict``: predictor choice, residuals and integration vs the numpy functions;
-- ``codec.batch.encode_batch_device``: bytes decode with the numpy decoder within the bound.
+- ``Encoder.encode_batch``: the same bytes on numpy and on a Warp device, decoding within
+  the bound.
 """
 
 from __future__ import annotations
@@ -12,10 +14,10 @@ import pytest
 
 from mocap_archive.clip import Clip
 from mocap_archive.codec import CodecSettings, Encoder, decode
-from mocap_archive.codec.batch import encode_batch_device, quantize_clip
-from mocap_archive.codec.format import decode_step, encode_step
+from mocap_archive.codec.encoder import _groups
 from mocap_archive.codec.layout import RotMode, TransMode
-from mocap_archive.codec.steps import allocate_steps
+from mocap_archive.codec.stages import analyse, plan
+from mocap_archive.codec.format import decode_step, encode_step
 from mocap_archive.errors import MocapArchiveError
 from mocap_archive.kernels.fk import fk_numpy
 from mocap_archive.kernels.predict import (
@@ -26,7 +28,7 @@ from mocap_archive.kernels.predict import (
     integrate_numpy,
     residuals_numpy,
 )
-from mocap_archive.kernels.quantize import QuantizeBatch, quantize
+from mocap_archive.kernels.quantize import quantize, quantize_numpy
 from mocap_archive.metrics import shell_vertices
 from mocap_archive.skeleton import POSITION_CHANNELS, Skeleton
 from mocap_archive.synthetic import humanoid_skeleton, synthetic_humanoid
@@ -80,11 +82,8 @@ def clips() -> list[Clip]:
 
 
 def test_fixture_covers_the_modes(clips):
-    layouts = [
-        Encoder(CodecSettings(representation=rep))._choose_layout(c)
-        for rep in ("local", "two-angle")
-        for c in clips
-    ]
+    a = analyse(clips)
+    layouts = [cl.layout for rep in ("local", "two-angle") for cl in plan(a, CodecSettings(), rep).layouts]
     rot = np.concatenate([lay.rot_mode for lay in layouts])
     trans = np.concatenate([lay.trans_mode for lay in layouts])
     assert set(rot.tolist()) == {RotMode.NONE, RotMode.FIXED, RotMode.LOCAL, RotMode.DIRECTION}
@@ -95,57 +94,59 @@ def test_fixture_covers_the_modes(clips):
 # ---- kernels.quantize ---------------------------------------------------------------------
 
 
-def numpy_trial(enc: Encoder, a, steps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The numpy reference: q and per-frame max error of the bounded points."""
-    q, _ = enc._error(a, steps)
-    lrot, ltrans = enc._last_lrot
-    gpos, grot = fk_numpy(a.clip.skeleton.parents, lrot, ltrans)
-    pts = shell_vertices(gpos, grot, enc.settings.shell_distance) if enc.settings.metric == "shell" else gpos
-    d = np.linalg.norm((pts - a.truth).reshape(len(q), -1, 3), axis=-1)
-    return q, d.max(axis=1)
+def trial_steps(p, gains) -> np.ndarray:
+    """Per-stream steps of one trial with a gain per clip."""
+    codes = encode_step(p.base_steps * np.asarray(gains)[p.group_clip()])
+    return decode_step(codes)[p.stream_group]
 
 
 @pytest.mark.parametrize("representation,metric", SETTINGS)
-def test_quantize_kernel_matches_numpy(warp_cpu, clips, representation, metric):
+def test_quantize_kernel_matches_numpy(device, clips, representation, metric):
     import warp as wp
 
-    enc = Encoder(CodecSettings(representation=representation, metric=metric))
-    analyses = [enc._analyse(c) for c in clips]
-    gains = [1.0, 2.5, 7.0, 3.3, 12.0]
-    steps = [
-        decode_step(encode_step(allocate_steps(enc._coefficients(a), enc.settings.error_bound) * g))
-        for a, g in zip(analyses, gains)
-    ]
-    host = QuantizeBatch.from_clips([quantize_clip(a) for a in analyses])
-    batch = host.to_device(warp_cpu)
-    stream_steps = np.concatenate([s[a.layout.stream_groups()] for s, a in zip(steps, analyses)])
-    shell = enc.settings.shell_distance if metric == "shell" else 0.0
-    out = quantize(batch, wp.array(stream_steps, dtype=wp.float64, device=warp_cpu), shell_distance=shell)
-    q_dev = host.split_values(out.q.numpy())
-    frame_err = out.frame_err.numpy()
-    clip_err = out.clip_err.numpy()
-    for c, (a, s) in enumerate(zip(analyses, steps)):
-        q_ref, err_ref = numpy_trial(enc, a, s)
-        np.testing.assert_array_equal(q_dev[c], q_ref)
-        f0, f1 = host.frame_start[c], host.frame_start[c + 1]
-        np.testing.assert_allclose(frame_err[f0:f1], err_ref, rtol=0, atol=ERR_TOL)
-        assert abs(clip_err[c] - err_ref.max()) <= ERR_TOL
+    settings = CodecSettings(representation=representation, metric=metric)
+    ref = plan(analyse(clips), settings, representation)
+    dev = plan(analyse(clips, device), settings, representation)
+    np.testing.assert_allclose(dev.device_batch.arrays.cont.numpy(), ref.batch.cont, rtol=0, atol=1e-12)
+    steps = trial_steps(ref, [1.0, 2.5, 7.0, 3.3, 12.0])
+    shell = settings.shell_distance if metric == "shell" else 0.0
+    want = quantize_numpy(ref.batch, steps, shell_distance=shell)
+    got = quantize(dev.device_batch, wp.array(steps, dtype=wp.float64, device=device), shell_distance=shell)
+    np.testing.assert_array_equal(got.q.numpy(), want.q)
+    np.testing.assert_allclose(got.frame_err.numpy(), want.frame_err, rtol=0, atol=ERR_TOL)
+    np.testing.assert_allclose(got.clip_err.numpy(), want.clip_err, rtol=0, atol=ERR_TOL)
+    np.testing.assert_allclose(got.frame_pos_sum.numpy(), want.frame_pos_sum, rtol=0, atol=ERR_TOL)
+
+
+def test_quantize_numpy_measures_the_decoded_clip(clips):
+    """The numpy twin's error is the error of what the decoder reconstructs from its integers."""
+    settings = CodecSettings(representation="two-angle", metric="shell")
+    p = plan(analyse(clips), settings, "two-angle")
+    steps = trial_steps(p, [3.0] * len(clips))
+    out = quantize_numpy(p.batch, steps, shell_distance=settings.shell_distance)
+    from mocap_archive.codec.reconstruct import reconstruct
+
+    for c, (clip, q) in enumerate(zip(clips, p.batch.split_values(out.q))):
+        s0, s1 = p.batch.stream_start[c], p.batch.stream_start[c + 1]
+        lrot, ltrans = reconstruct(p.layouts[c].layout, q * steps[s0:s1], p.fixed[c], p.poles[c])
+        gpos, grot = fk_numpy(clip.skeleton.parents, lrot, ltrans)
+        tpos, trot = clip.world()
+        d = shell_vertices(gpos, grot, settings.shell_distance) - shell_vertices(tpos, trot, settings.shell_distance)
+        assert abs(np.linalg.norm(d, axis=-1).max(initial=0.0) - out.clip_err[c]) <= ERR_TOL
 
 
 def test_quantize_skips_inactive_clips(warp_cpu, clips):
     import warp as wp
 
-    enc = Encoder(CodecSettings(representation="two-angle"))
-    analyses = [enc._analyse(c) for c in clips[:2]]
-    host = QuantizeBatch.from_clips([quantize_clip(a) for a in analyses])
-    batch = host.to_device(warp_cpu)
-    steps = wp.array(np.full(host.num_streams, 0.01), dtype=wp.float64, device=warp_cpu)
+    p = plan(analyse(clips[:2], warp_cpu), CodecSettings(), "two-angle")
+    batch = p.device_batch
+    steps = wp.array(np.full(batch.num_streams, 0.01), dtype=wp.float64, device=warp_cpu)
     active = wp.array(np.array([0, 1], np.int32), dtype=wp.int32, device=warp_cpu)
     out = quantize(batch, steps, active)
     assert out.clip_err.numpy()[0] == 0.0 and out.clip_err.numpy()[1] > 0.0
-    assert not np.any(host.split_values(out.q.numpy())[0])
+    assert not np.any(p.batch.split_values(out.q.numpy())[0])
     with pytest.raises(ValueError, match="step"):
-        quantize(batch, wp.zeros(host.num_streams + 1, dtype=wp.float64, device=warp_cpu))
+        quantize(batch, wp.zeros(batch.num_streams + 1, dtype=wp.float64, device=warp_cpu))
 
 
 # ---- kernels.predict ----------------------------------------------------------------------
@@ -242,54 +243,53 @@ def test_stride_one_layout(warp_cpu):
     np.testing.assert_array_equal(integrate(r, ids, layout).numpy(), flat)
 
 
-# ---- codec.batch ----------------------------------------------------------------------------
+# ---- the batched encoder --------------------------------------------------------------------
 
 
 def decoded_error(enc: Encoder, clip: Clip, data: bytes) -> float:
+    """Max error of the bounded metric between ``clip`` and its decoded bytes (numpy decoder)."""
     dec = decode(data, clip.skeleton)
     gpos, grot = fk_numpy(clip.skeleton.parents, dec.rotations, dec.translations)
     tpos, trot = clip.world()
-    if enc.settings.metric == "shell":
-        d = enc.settings.shell_distance
-        gpos, tpos = shell_vertices(gpos, grot, d), shell_vertices(tpos, trot, d)
+    s = enc.settings
+    if s.metric == "shell":
+        gpos, tpos = shell_vertices(gpos, grot, s.shell_distance), shell_vertices(tpos, trot, s.shell_distance)
     return float(np.linalg.norm((gpos - tpos).reshape(clip.num_frames, -1, 3), axis=-1).max())
 
 
 @pytest.mark.parametrize("representation,metric", SETTINGS)
-def test_encode_batch_device_decodes_within_bound(warp_cpu, clips, representation, metric):
+def test_device_encoder_gives_the_numpy_bytes(device, clips, representation, metric):
     enc = Encoder(CodecSettings(representation=representation, metric=metric))
     eps = enc.settings.error_bound
-    got = encode_batch_device(enc, clips, warp_cpu)
+    got = enc.encode_batch(clips, device)
+    ref = enc.encode_batch(clips)
     assert len(got) == len(clips)
-    for clip, res in zip(clips, got):
+    for clip, res, want in zip(clips, got, ref):
         assert not isinstance(res, Exception), res
         assert res.frames == clip.num_frames and res.joints == clip.skeleton.num_joints
         assert res.max_error <= eps
         assert decoded_error(enc, clip, res.data) <= eps
-    # the numpy path on one clip: same gain, same bytes (both run the same float64 math)
-    ref = enc.encode(clips[0])
-    assert got[0].gain == ref.gain
-    assert abs(got[0].max_error - ref.max_error) <= ERR_TOL
-    assert abs(got[0].max_position_error - ref.max_position_error) <= ERR_TOL
-    assert abs(got[0].mean_position_error - ref.mean_position_error) <= ERR_TOL
-    assert got[0].data == ref.data
+        assert res.data == want.data
+        assert res.gain == want.gain
+        assert abs(res.max_error - want.max_error) <= ERR_TOL
+        assert abs(res.mean_position_error - want.mean_position_error) <= ERR_TOL
 
 
 def test_bad_clip_yields_error_entry(warp_cpu, clips):
     enc = Encoder(CodecSettings(representation="two-angle"))
     empty = Clip(clips[0].skeleton, np.zeros((0, clips[0].skeleton.num_channels)), 1 / 60, source="empty")
     batch = [clips[0], empty, clips[2]]
-    got = encode_batch_device(enc, batch, warp_cpu, max_frames=50)  # also splits into launch groups
-    assert isinstance(got[1], MocapArchiveError) and "empty" in str(got[1])
+    got = enc.encode_batch(batch, warp_cpu, max_frames=50)  # also splits into groups
+    assert isinstance(got[1], MocapArchiveError) and "no frames" in str(got[1])
     for clip, res in zip((clips[0], clips[2]), (got[0], got[2])):
         assert not isinstance(res, Exception), res
         assert decoded_error(enc, clip, res.data) <= enc.settings.error_bound
 
 
-def test_launch_groups_and_options_do_not_change_results(warp_cpu, clips):
+def test_groups_and_options_do_not_change_results(warp_cpu, clips):
     enc = Encoder(CodecSettings(predictor="damped", gain_search=False))
-    whole = encode_batch_device(enc, clips, warp_cpu)
-    split = encode_batch_device(enc, clips, warp_cpu, max_frames=1, max_bytes=1)
+    whole = enc.encode_batch(clips, warp_cpu)
+    split = enc.encode_batch(clips, warp_cpu, max_frames=1, max_bytes=1)
     assert [r.data for r in whole] == [r.data for r in split]
     assert all(r.gain == 1.0 and set(r.predictors) <= {"damped"} for r in whole)
     assert whole[1].data == enc.encode(clips[1]).data
@@ -297,27 +297,25 @@ def test_launch_groups_and_options_do_not_change_results(warp_cpu, clips):
 
 def test_auto_representation_keeps_the_smaller(warp_cpu, clips):
     enc = Encoder(CodecSettings(representation="auto"))
-    got = encode_batch_device(enc, clips[:2], warp_cpu)
+    got = enc.encode_batch(clips[:2], warp_cpu)
     for clip, res in zip(clips[:2], got):
         sizes = [
-            len(encode_batch_device(Encoder(enc.settings.with_(representation=rep)), [clip], warp_cpu)[0].data)
+            len(Encoder(enc.settings.with_(representation=rep)).encode_batch([clip], warp_cpu)[0].data)
             for rep in ("local", "two-angle")
         ]
         assert res.size == min(sizes)
         assert decoded_error(enc, clip, res.data) <= enc.settings.error_bound
 
 
-def test_frame_chunks_bound_the_clips_analysed_at_once():
-    """Clips are analysed a chunk at a time: consecutive, every clip once, at most max_frames
-    frames a chunk unless one clip alone is longer, and no chunk closed early."""
-    from types import SimpleNamespace
-
-    from mocap_archive.codec.batch import _frame_chunks
-
+def test_groups_bound_the_clips_encoded_at_once():
+    """Clips are encoded a group at a time: consecutive, every clip once, at most max_frames
+    frames a group unless one clip alone is longer, and no group closed early."""
     lengths = [30, 30, 50, 200, 10, 10, 10, 90]
-    chunks = _frame_chunks([SimpleNamespace(num_frames=n) for n in lengths], 100)
-    assert [i for c in chunks for i in c] == list(range(len(lengths)))
-    for c in chunks:
+    sk = humanoid_skeleton()
+    clips = [Clip(sk, np.zeros((n, sk.num_channels)), 1 / 30) for n in lengths]
+    groups = _groups(clips, 100, 1 << 40)
+    assert [i for c in groups for i in c] == list(range(len(lengths)))
+    for c in groups:
         assert len(c) == 1 or sum(lengths[i] for i in c) <= 100
-    for c, nxt in zip(chunks, chunks[1:]):  # each chunk is as full as the next clip allows
+    for c, nxt in zip(groups, groups[1:]):  # each group is as full as the next clip allows
         assert sum(lengths[i] for i in c) + lengths[nxt[0]] > 100

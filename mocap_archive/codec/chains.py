@@ -19,7 +19,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from mocap_archive.codec.layout import Layout, RotMode, StreamKind, TransMode
-from mocap_archive.codec.twoangle import pole_frame_axes
+from mocap_archive.kernels.geometry import pole_frame_axes
+from mocap_archive.kernels.ik import ChainTable
 
 __all__ = ["Chain", "ChainTable", "motion_chains", "chain_table", "decoded_poles"]
 
@@ -81,31 +82,6 @@ def decoded_poles(poles: np.ndarray) -> np.ndarray:
     return np.where(n > 0, p / np.where(n > 0, n, 1.0), 0.0)
 
 
-@dataclass
-class ChainTable:
-    """Geometry of a clip's chains, padded to ``N`` links (pads have zero length and no columns).
-
-    Shapes: ``C`` chains of at most ``N`` links. Angles in radians, lengths in file units.
-    """
-
-    chains: list[Chain]
-    theta_col: np.ndarray  # int64 (C, N): stream index of each link's THETA, -1 on pads
-    phi_col: np.ndarray  # int64 (C, N)
-    length: np.ndarray  # float64 (C, N): L_k, 0 on pads
-    axes: np.ndarray  # float64 (C, N, 3, 3): pole frame (x, y, z) rows of each link
-    step: np.ndarray  # float64 (C, N): the link's "dir" step (THETA and PHI share it), 1 on pads
-    link_count: np.ndarray  # int64 (C,)
-
-    @property
-    def num_chains(self) -> int:
-        return len(self.chains)
-
-    def columns(self, c: int) -> np.ndarray:
-        """THETA and PHI stream indices of chain ``c`` (int64, 2 n)."""
-        n = int(self.link_count[c])
-        return np.concatenate([self.theta_col[c, :n], self.phi_col[c, :n]])
-
-
 def chain_table(layout: Layout, chains: list[Chain], poles: np.ndarray, steps: np.ndarray) -> ChainTable:
     """Padded chain geometry for the IK kernels.
 
@@ -131,4 +107,4 @@ def chain_table(layout: Layout, chains: list[Chain], poles: np.ndarray, steps: n
             axes[c, k] = np.stack(pole_frame_axes(poles[j]))
             step[c, k] = steps[layout.streams[theta_col[c, k]].group]
     counts = np.array([len(c.joints) for c in chains], np.int64)
-    return ChainTable(chains, theta_col, phi_col, length, axes, step, counts)
+    return ChainTable(theta_col, phi_col, length, axes, step, counts)

@@ -23,6 +23,7 @@ import numpy as np
 import zstandard
 
 from mocap_archive.errors import CorruptClipError, FormatVersionError
+from mocap_archive.kernels.ids import PREDICTOR_IDS, REPRESENTATION_IDS
 
 __all__ = [
     "MAGIC",
@@ -44,9 +45,6 @@ _FIXED = struct.Struct("<4sBBBBIII")
 _CHECK = 8
 _MAX_HEADER_BYTES = 1 << 28  # far above any real header (a few bytes per stream)
 
-#: format constants: never renumber, only append
-REPRESENTATION_IDS = {"local": 0, "two-angle": 1}
-PREDICTOR_IDS = {"last": 0, "linear": 1, "damped": 2, "ik": 3, "ik-velocity": 4}
 
 _contexts = threading.local()  # zstd contexts are not thread-safe: one pair per thread
 

@@ -8,40 +8,17 @@ streams before translation streams.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from enum import IntEnum
 from functools import cached_property
 
 import numpy as np
 
+from mocap_archive.kernels.ids import RotMode, StreamKind, TransMode
 from mocap_archive.skeleton import Skeleton
 
 __all__ = ["RotMode", "TransMode", "StreamKind", "Stream", "Layout", "axis_children"]
 
 #: links shorter than this (file units) carry no direction: twist/share bones of some rigs.
 MIN_LINK = 1e-5
-
-
-class RotMode(IntEnum):
-    """How a joint's rotation is coded. Values are format constants: never renumber."""
-
-    NONE = 0  # no rotation channels: identity
-    FIXED = 1  # constant over the clip: channel values stored exactly
-    LOCAL = 2  # rotation vector of the local rotation, 3 streams sharing one step
-    DIRECTION = 3  # two-angle: spherical direction of the axis link (2 streams) + twist (1)
-
-
-class TransMode(IntEnum):
-    NONE = 0  # no position channels: the OFFSET
-    FIXED = 1  # constant: channel values stored exactly
-    CODED = 2  # one stream per position channel, sharing one step
-
-
-class StreamKind(IntEnum):
-    ROTVEC = 0
-    THETA = 1  # polar angle of the axis direction in the joint's pole frame
-    PHI = 2  # azimuth: periodic
-    TWIST = 3  # periodic
-    TRANS = 4
 
 
 @dataclass(frozen=True)

@@ -1,10 +1,6 @@
-"""Decoded stream values to local rotations and translations (the decoder's geometry).
-
-The encoder runs the same walk inside its verification loop, passing a ``fill`` hook that
-quantizes each coded joint against the decoded parent just before it is used (a LOCAL joint's
-rotation relative to the decoded parent world rotation, a DIRECTION joint's twist), so world
-rotation errors do not accumulate down the tree, and what the encoder measures is exactly what
-a decoder will produce.
+"""Decoded stream values to local rotations and translations: the numpy reference of the
+decoder's geometry (``kernels.reconstruct`` is its Warp twin, and ``kernels.quantize`` runs the
+same walk inside the encoder's verification).
 
 The walk goes level by level (all joints of one depth at once, their parents being done), so
 its numpy cost grows with the skeleton's depth, not its joint count.
@@ -12,20 +8,14 @@ its numpy cost grows with the skeleton's depth, not its joint count.
 
 from __future__ import annotations
 
-from typing import Callable
-
 import numpy as np
 
 from mocap_archive.codec.layout import Layout, RotMode, StreamKind
-from mocap_archive.codec.twoangle import direction_rotation, pole_frame_axes, spherical_to_unit
+from mocap_archive.kernels.geometry import direction_rotation_numpy, pole_frame_axes, spherical_to_unit_numpy
 from mocap_archive.kernels.quantize import JointTables
 from mocap_archive.rotations import euler_to_quat, quat_conj, quat_identity, quat_mul, rotvec_to_quat
 
-__all__ = ["reconstruct", "joint_tables", "Fill"]
-
-#: encoder hook: (joints (K,) of one mode and level, their decoded parent world rotations
-#: (F, K, 4), values (F, S)) -> None; fills those joints' streams in ``values`` in place
-Fill = Callable[[np.ndarray, np.ndarray, np.ndarray], None]
+__all__ = ["reconstruct", "joint_tables"]
 
 
 def reconstruct(
@@ -33,7 +23,6 @@ def reconstruct(
     values: np.ndarray,
     fixed: np.ndarray,
     poles: np.ndarray,
-    fill: Fill | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Local rotations ``(F, J, 4)`` and translations ``(F, J, 3)`` from decoded values.
 
@@ -42,7 +31,6 @@ def reconstruct(
         values: float64 ``(F, S)``, stream values on their grids (integers times steps).
         fixed: exact channel values of FIXED joints, in ``layout.fixed_columns()`` order.
         poles: float64 ``(J, 3)`` unit pole vectors of DIRECTION joints (other rows unused).
-        fill: encoder-only hook, see :data:`Fill`.
     """
     sk = layout.skeleton
     frames = values.shape[0]
@@ -51,8 +39,7 @@ def reconstruct(
     col = layout.columns
     mode = layout.rot_mode
     lrot[:] = _fixed_rotations(layout, fixed)[None, :]  # identity except FIXED joints
-    needs_world = fill is not None or np.any(mode == RotMode.DIRECTION)
-    if not needs_world:  # the decoder's common case: every rotation is local already
+    if not np.any(mode == RotMode.DIRECTION):  # the decoder's common case: every rotation is local already
         local = np.flatnonzero(mode == RotMode.LOCAL)
         lrot[:, local] = rotvec_to_quat(values[:, _rotvec_columns(layout, local)])
         return lrot, _translations(layout, values, fixed)
@@ -63,19 +50,16 @@ def reconstruct(
         at = sk.depth == level
         local = np.flatnonzero(at & (mode == RotMode.LOCAL))
         if len(local):
-            if fill is not None:
-                fill(local, grot[:, parents[local]], values)
             lrot[:, local] = rotvec_to_quat(values[:, _rotvec_columns(layout, local)])
         direction = np.flatnonzero(at & (mode == RotMode.DIRECTION))
         if len(direction):
             parent_rot = grot[:, parents[direction]]
-            if fill is not None:
-                fill(direction, parent_rot, values)
             x, y, z = pole_frame_axes(poles[direction])
             theta = values[:, [col[(j, StreamKind.THETA, 0)] for j in direction]]
             phi = values[:, [col[(j, StreamKind.PHI, 0)] for j in direction]]
             twist = values[:, [col[(j, StreamKind.TWIST, 0)] for j in direction]]
-            world = direction_rotation(parent_rot, layout.rest_axis[direction], spherical_to_unit(theta, phi, x, y, z), twist)
+            u = spherical_to_unit_numpy(theta, phi, x, y, z)
+            world = direction_rotation_numpy(parent_rot, layout.rest_axis[direction], u, twist)
             lrot[:, direction] = quat_mul(quat_conj(parent_rot), world)
         joints = np.flatnonzero(at)
         grot[:, joints] = quat_mul(grot[:, parents[joints]], lrot[:, joints])

@@ -11,71 +11,140 @@ component, which gives the per-group factors:
 - translation with k coded components: ``sqrt(k) / 2 * s``.
 
 LOCAL and DIRECTION joints are coded against the decoded parent, so their world rotation error
-is their own quantization error and does not accumulate; FIXED joints inherit their parent's. Each point then gives
-each group touching it an equal share of eps (optimal for a single chain); a group takes the
-smallest share it is offered.
+is their own quantization error and does not accumulate; FIXED joints inherit their parent's.
+Each point then gives each group touching it an equal share of eps (optimal for a single
+chain); a group takes the smallest share it is offered.
+
+The coefficients are linear in the clips' link lengths, so each layout's structure is derived
+once (:func:`bound_terms`, cached with the layout) and a whole batch of clips is then allocated
+with a few vectorised numpy passes (:func:`allocate_steps`), with no loop over clips or joints.
 """
 
 from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
 from mocap_archive.codec.layout import Layout, RotMode, TransMode
 
-__all__ = ["bound_coefficients", "allocate_steps"]
+__all__ = ["BoundTerms", "bound_terms", "allocate_steps"]
 
 _ROTVEC = np.sqrt(3.0) / 2.0
 _DIRECTION = np.sqrt(2.0) / 2.0
 _TWIST = 0.5
 
 
-def bound_coefficients(
-    layout: Layout, link_length: np.ndarray, shell_distance: float | None
-) -> np.ndarray:
-    """(P, G) matrix: point p's error is at most ``coeffs[p] @ steps``.
+@dataclass(frozen=True, eq=False)
+class BoundTerms:
+    """The bound of one layout as sparse terms: the coefficient of (point, group) pair ``i`` is
+    ``sum of weight[t] * length[joint[t]]`` over the terms ``t`` with ``pair[t] == i``, where
+    ``length`` is the clip's link lengths with a 1 appended (``joint == -1``: a constant term,
+    or shell_distance for the shell terms). Terms are in path order, root first, so the sums
+    add in the order of the tree walk.
 
-    Args:
-        link_length: float64 (J,), the largest length of each joint's link to its parent over
-            the clip (translation channels included).
-        shell_distance: None for joint positions (P = J); otherwise the points are the shell
-            vertices, one per joint standing for its three (P = J).
+    Attributes:
+        pair_point, pair_group: int64 ``(N,)``: the point (joint) and group of every pair,
+            sorted by group.
+        pair, joint: int64 ``(T,)``; weight, shell: float64 ``(T,)`` (shell terms carry their
+            weight in ``shell`` and 0 in ``weight``).
+        num_groups: the layout's step groups.
     """
+
+    pair_point: np.ndarray
+    pair_group: np.ndarray
+    pair: np.ndarray
+    joint: np.ndarray
+    weight: np.ndarray
+    shell: np.ndarray
+    num_groups: int
+
+
+def bound_terms(layout: Layout) -> BoundTerms:
+    """The :class:`BoundTerms` of ``layout`` (a walk over its joints; cache it with the layout)."""
     sk = layout.skeleton
-    num_groups = len(layout.groups)
     group_of = {g: i for i, g in enumerate(layout.groups)}
-    world = np.zeros((sk.num_joints, num_groups))  # world rotation error, all links
-    world_axis = np.zeros((sk.num_joints, num_groups))  # ... for the axis link only
-    pos = np.zeros((sk.num_joints, num_groups))
+    world: list[dict[int, float]] = []  # world rotation error of each joint, all its links
+    world_axis: list[dict[int, float]] = []  # ... of its axis link only
+    path: list[list[tuple[int, int, float]]] = []  # (group, link joint or -1, weight), root first
     for j in range(sk.num_joints):
-        p = sk.parents[j]
+        p = int(sk.parents[j])
         mode = layout.rot_mode[j]
-        base = world[p] if p >= 0 else np.zeros(num_groups)
         if mode == RotMode.DIRECTION:
-            world_axis[j, group_of[(j, "dir")]] = _DIRECTION
-            world[j] = world_axis[j]
-            world[j, group_of[(j, "twist")]] = _TWIST
+            world_axis.append({group_of[(j, "dir")]: _DIRECTION})
+            world.append({group_of[(j, "dir")]: _DIRECTION, group_of[(j, "twist")]: _TWIST})
         elif mode == RotMode.LOCAL:  # coded against the decoded parent: no accumulation
-            world[j, group_of[(j, "rot")]] = _ROTVEC
-            world_axis[j] = world[j]
+            world.append({group_of[(j, "rot")]: _ROTVEC})
+            world_axis.append(world[j])
         else:  # FIXED / NONE: exact local rotation, the parent's world error carries over
-            world[j] = base
-            world_axis[j] = world[j]
+            world.append(world[p] if p >= 0 else {})
+            world_axis.append(world[j])
+        terms = list(path[p]) if p >= 0 else []
         if p >= 0:
             lever = world_axis[p] if layout.axis_child[p] == j else world[p]
-            pos[j] = pos[p] + link_length[j] * lever
+            terms += [(g, j, w) for g, w in lever.items()]
         if layout.trans_mode[j] == TransMode.CODED:
-            pos[j, group_of[(j, "trans")]] += np.sqrt(len(sk.position_axes(j))) / 2.0
-    if shell_distance is None:
-        return pos
-    return pos + shell_distance * world
+            terms.append((group_of[(j, "trans")], -1, np.sqrt(len(sk.position_axes(j))) / 2.0))
+        path.append(terms)
+    pairs: dict[tuple[int, int], int] = {}
+    rows: list[tuple[int, int, float, float]] = []  # (pair, joint, weight, shell weight)
+    for point, terms in enumerate(path):
+        for g, k, w in terms:
+            rows.append((pairs.setdefault((g, point), len(pairs)), k, w, 0.0))
+        for g, w in world[point].items():  # shell vertices sit on the joint's axes
+            rows.append((pairs.setdefault((g, point), len(pairs)), -1, 0.0, w))
+    keys = sorted(pairs, key=lambda gp: (gp[0], gp[1]))
+    renumber = np.empty(len(keys), np.int64)
+    renumber[[pairs[k] for k in keys]] = np.arange(len(keys))
+    cols = list(zip(*rows)) if rows else [(), (), (), ()]
+    return BoundTerms(
+        pair_point=np.array([p for _, p in keys], np.int64),
+        pair_group=np.array([g for g, _ in keys], np.int64),
+        pair=renumber[np.array(cols[0], np.int64)] if rows else np.zeros(0, np.int64),
+        joint=np.array(cols[1], np.int64),
+        weight=np.array(cols[2], np.float64),
+        shell=np.array(cols[3], np.float64),
+        num_groups=len(layout.groups),
+    )
 
 
-def allocate_steps(coeffs: np.ndarray, eps: float) -> np.ndarray:
-    """Step per group such that ``coeffs @ steps <= eps`` for every point (equal shares)."""
-    touching = coeffs > 0
-    shares = touching.sum(axis=1, keepdims=True)
-    with np.errstate(divide="ignore"):
-        offered = np.where(touching, eps / (np.maximum(shares, 1) * coeffs), np.inf)
-    steps = offered.min(axis=0)
-    # a group that touches no point (zero-length links only) still needs a finite step
-    return np.where(np.isfinite(steps), steps, eps)
+def allocate_steps(
+    terms: Sequence[BoundTerms], link_length: Sequence[np.ndarray], eps: float, shell_distance: float | None
+) -> np.ndarray:
+    """Steps of every group of a batch of clips (clip after clip), such that each point's
+    bound ``sum_g c[p, g] s_g <= eps`` holds with equal shares.
+
+    Args:
+        terms: each clip's :class:`BoundTerms`.
+        link_length: each clip's largest link length per joint ``(J_c,)`` (translation
+            channels included).
+        shell_distance: None bounds joint positions; otherwise the shell vertices at that distance.
+    """
+    n_pairs = np.array([len(t.pair_point) for t in terms], np.int64)
+    pair_base = np.concatenate([[0], np.cumsum(n_pairs)])[:-1]
+    joints = np.array([len(x) for x in link_length], np.int64)
+    groups = np.array([t.num_groups for t in terms], np.int64)
+    length = np.concatenate([np.append(np.asarray(x, np.float64), 1.0) for x in link_length] or [np.zeros(0)])
+    length_base = np.concatenate([[0], np.cumsum(joints + 1)])[:-1]
+    point_base = np.concatenate([[0], np.cumsum(joints)])[:-1]
+    group_base = np.concatenate([[0], np.cumsum(groups)])[:-1]
+    steps = np.full(int(groups.sum()), float(eps))
+    if not n_pairs.sum():
+        return steps  # a group that touches no point (zero-length links only) still needs a step
+    n_terms = np.array([len(t.pair) for t in terms], np.int64)
+    pair = np.concatenate([t.pair for t in terms]) + np.repeat(pair_base, n_terms)
+    link = np.concatenate([np.where(t.joint >= 0, t.joint, j) for t, j in zip(terms, joints)]) + np.repeat(length_base, n_terms)
+    weight = np.concatenate([t.weight for t in terms])
+    if shell_distance is not None:
+        weight = weight + float(shell_distance) * np.concatenate([t.shell for t in terms])
+    coeff = np.bincount(pair, weights=weight * length[link], minlength=int(n_pairs.sum()))
+    point = np.concatenate([t.pair_point for t in terms]) + np.repeat(point_base, n_pairs)
+    group = np.concatenate([t.pair_group for t in terms]) + np.repeat(group_base, n_pairs)
+    touching = coeff > 0
+    shares = np.bincount(point[touching], minlength=int(joints.sum()))
+    offered = eps / (shares[point[touching]] * coeff[touching])
+    g = group[touching]  # sorted: groups are sorted within each clip and clips follow each other
+    first = np.flatnonzero(np.concatenate([[True], g[1:] != g[:-1]]))
+    steps[g[first]] = np.minimum.reduceat(offered, first)
+    return steps

@@ -1,0 +1,203 @@
+"""Geometry of the paper's two-angle form, made invertible, and rotation-vector maps: each Warp
+function beside its numpy twin (``*_numpy``), so kernels and references share one definition.
+
+A DIRECTION joint's world rotation is coded as the spherical angles (theta, phi) of its axis
+link's world direction ``u`` in a per-joint pole frame, plus a twist about ``u``. The twist is
+measured against a reference built from the *decoded* parent rotation ``P``: the minimal swing
+that takes ``P * rest_axis`` onto ``u``, applied after ``P``. So the decoded world rotation is
+``R = Rot(u, twist) * Swing(P * rest_axis -> u) * P``, and its error is at most the direction
+error plus the twist error, whatever the parent's error was (closed loop down the tree).
+
+The pole of each joint's frame is the direction its link visits least, so phi stays defined
+(sin theta far from 0) and theta far from the poles for typical motion.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+from mocap_archive.rotations import quat_conj, quat_mul, quat_normalize, quat_rotate
+
+__all__ = [
+    "least_aligned_axis",
+    "swing_quat",
+    "direction_reference",
+    "wrapped_twist",
+    "direction_rotation",
+    "spherical_to_unit",
+    "rotvec_to_quat",
+    "continuous_rotvec",
+    "pole_frame_axes",
+    "pole_from_moments",
+    "swing_quat_numpy",
+    "direction_reference_numpy",
+    "wrapped_twist_numpy",
+    "direction_rotation_numpy",
+    "spherical_to_unit_numpy",
+    "continuous_rotvec_numpy",
+]
+
+# ---- Warp functions -----------------------------------------------------------------------
+
+
+@wp.func
+def least_aligned_axis(v: wp.vec3d) -> wp.vec3d:
+    """Unit coordinate axis of the smallest ``|v_i|`` (first on ties, as ``np.argmin``)."""
+    ax = wp.abs(v[0])
+    ay = wp.abs(v[1])
+    az = wp.abs(v[2])
+    zero = wp.float64(0.0)
+    one = wp.float64(1.0)
+    if ax <= ay and ax <= az:
+        return wp.vec3d(one, zero, zero)
+    if ay <= az:
+        return wp.vec3d(zero, one, zero)
+    return wp.vec3d(zero, zero, one)
+
+
+@wp.func
+def swing_quat(a: wp.vec3d, b: wp.vec3d) -> wp.quatd:
+    """Minimal rotation taking unit ``a`` onto unit ``b`` (:func:`swing_quat_numpy`)."""
+    dot = wp.dot(a, b)
+    if dot < wp.float64(-1.0 + 1e-12):
+        perp = wp.normalize(wp.cross(a, least_aligned_axis(a)))
+        return wp.normalize(wp.quatd(perp[0], perp[1], perp[2], wp.float64(0.0)))
+    axis = wp.cross(a, b)
+    return wp.normalize(wp.quatd(axis[0], axis[1], axis[2], wp.float64(1.0) + dot))
+
+
+@wp.func
+def direction_reference(parent_rot: wp.quatd, rest_axis: wp.vec3d, u: wp.vec3d) -> wp.quatd:
+    """``Swing(P rest_axis -> u) * P``: the twist-zero world rotation of a DIRECTION joint."""
+    return swing_quat(wp.quat_rotate(parent_rot, rest_axis), u) * parent_rot
+
+
+@wp.func
+def wrapped_twist(reference: wp.quatd, rest_axis: wp.vec3d, u: wp.vec3d, world_rot: wp.quatd) -> wp.float64:
+    """The twist bringing ``reference`` closest to ``world_rot`` (:func:`wrapped_twist_numpy`), in ``(-pi, pi]``."""
+    true_axis = wp.quat_rotate(world_rot, rest_axis)
+    aligned = swing_quat(true_axis, u) * world_rot
+    d = aligned * wp.quat_inverse(reference)
+    return wp.float64(2.0) * wp.atan2(d[0] * u[0] + d[1] * u[1] + d[2] * u[2], d[3])
+
+
+@wp.func
+def direction_rotation(reference: wp.quatd, u: wp.vec3d, twist: wp.float64) -> wp.quatd:
+    """``Rot(u, twist) * reference`` (:func:`direction_rotation_numpy`)."""
+    half = wp.float64(0.5) * twist
+    s = wp.sin(half)
+    return wp.quatd(u[0] * s, u[1] * s, u[2] * s, wp.cos(half)) * reference
+
+
+@wp.func
+def spherical_to_unit(theta: wp.float64, phi: wp.float64, frame: wp.mat33d) -> wp.vec3d:
+    """Unit vector of polar ``theta`` and azimuth ``phi`` in the pole frame (rows x, y, z)."""
+    st = wp.sin(theta)
+    return (st * wp.cos(phi)) * frame[0] + (st * wp.sin(phi)) * frame[1] + wp.cos(theta) * frame[2]
+
+
+@wp.func
+def rotvec_to_quat(r: wp.vec3d) -> wp.quatd:
+    """``rotations.rotvec_to_quat``."""
+    angle = wp.length(r)
+    half = wp.float64(0.5) * angle
+    k = wp.float64(0.0)
+    if angle < wp.float64(1e-12):
+        k = wp.float64(0.5) - angle * angle / wp.float64(48.0)
+    else:
+        k = wp.sin(half) / angle
+    return wp.quatd(r[0] * k, r[1] * k, r[2] * k, wp.cos(half))
+
+
+@wp.func
+def continuous_rotvec(q: wp.quatd) -> wp.vec3d:
+    """Rotation vector with angle 2 atan2(|v|, w) in [0, 2 pi): no flip at half a turn
+    (:func:`continuous_rotvec_numpy`)."""
+    v = wp.vec3d(q[0], q[1], q[2])
+    s = wp.length(v)
+    scale = wp.float64(2.0)
+    if s >= wp.float64(1e-12):
+        scale = wp.float64(2.0) * wp.atan2(s, q[3]) / s
+    return v * scale
+
+
+# ---- numpy twins ----------------------------------------------------------------------------
+
+
+def least_aligned_axis_numpy(v: np.ndarray) -> np.ndarray:
+    e = np.zeros(v.shape)
+    idx = np.argmin(np.abs(v), axis=-1)
+    np.put_along_axis(e, idx[..., None], 1.0, axis=-1)
+    return e
+
+
+def pole_frame_axes(pole: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Orthonormal (x, y, z) with z along ``pole`` ``[..., 3]``, derived deterministically."""
+    z = pole / np.linalg.norm(pole, axis=-1, keepdims=True)
+    x = np.cross(z, least_aligned_axis_numpy(z))
+    x /= np.linalg.norm(x, axis=-1, keepdims=True)
+    return x, np.cross(z, x), z
+
+
+def pole_from_moments(moments: np.ndarray) -> np.ndarray:
+    """Unit poles ``(..., 3)`` (float32-exact, as headers store them) least aligned with the
+    directions whose moment matrices ``sum u u^T`` are ``moments (..., 3, 3)``."""
+    _, vecs = np.linalg.eigh(moments)
+    pole = vecs[..., :, 0].astype(np.float32).astype(np.float64)
+    return pole / np.linalg.norm(pole, axis=-1, keepdims=True)
+
+
+def spherical_to_unit_numpy(theta: np.ndarray, phi: np.ndarray, x, y, z) -> np.ndarray:
+    st = np.sin(theta)[..., None]
+    return st * np.cos(phi)[..., None] * x + st * np.sin(phi)[..., None] * y + np.cos(theta)[..., None] * z
+
+
+def swing_quat_numpy(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Minimal rotation taking unit vectors ``a`` onto ``b`` (any fixed axis when opposite)."""
+    dot = np.sum(a * b, axis=-1, keepdims=True)
+    axis = np.cross(a, b)
+    opposite = dot[..., 0] < -1.0 + 1e-12
+    if np.any(opposite):
+        perp = np.cross(a, least_aligned_axis_numpy(a))
+        perp /= np.linalg.norm(perp, axis=-1, keepdims=True)
+        axis = np.where(opposite[..., None], perp, axis)
+        dot = np.where(opposite[..., None], 0.0 * dot - 1.0, dot)
+    q = np.concatenate([axis, 1.0 + dot], axis=-1)
+    q = np.where(opposite[..., None], np.concatenate([axis, np.zeros_like(dot)], -1), q)
+    return quat_normalize(q)
+
+
+def direction_reference_numpy(parent_rot: np.ndarray, rest_axis: np.ndarray, u: np.ndarray) -> np.ndarray:
+    a = quat_rotate(parent_rot, np.broadcast_to(rest_axis, u.shape))
+    return quat_mul(swing_quat_numpy(a, u), parent_rot)
+
+
+def direction_rotation_numpy(
+    parent_rot: np.ndarray, rest_axis: np.ndarray, u: np.ndarray, twist: np.ndarray
+) -> np.ndarray:
+    """World rotation ``Rot(u, twist) * Swing(P rest_axis -> u) * P`` for ``(F,)`` frames."""
+    half = 0.5 * np.asarray(twist)[..., None]
+    about_u = np.concatenate([u * np.sin(half), np.cos(half)], axis=-1)
+    return quat_mul(about_u, direction_reference_numpy(parent_rot, rest_axis, u))
+
+
+def wrapped_twist_numpy(
+    parent_rot: np.ndarray, rest_axis: np.ndarray, u: np.ndarray, world_rot: np.ndarray
+) -> np.ndarray:
+    """The twist (in ``(-pi, pi]``) that brings the reference of direction ``u`` closest to the
+    true ``world_rot``: the true rotation is swung minimally so its axis lies on ``u``, and the
+    remaining rotation about ``u`` is the twist."""
+    true_axis = quat_rotate(world_rot, np.broadcast_to(rest_axis, u.shape))
+    aligned = quat_mul(swing_quat_numpy(true_axis, u), world_rot)
+    d = quat_mul(aligned, quat_conj(direction_reference_numpy(parent_rot, rest_axis, u)))
+    return 2.0 * np.arctan2(np.sum(d[..., :3] * u, axis=-1), d[..., 3])
+
+
+def continuous_rotvec_numpy(q: np.ndarray) -> np.ndarray:
+    """Rotation vectors of quaternions ``(..., 4)``, angle 2 atan2(|v|, w) in [0, 2 pi)."""
+    v = q[..., :3]
+    s = np.linalg.norm(v, axis=-1)
+    angle = 2.0 * np.arctan2(s, q[..., 3])
+    scale = np.where(s < 1e-12, 2.0, angle / np.where(s < 1e-12, 1.0, s))
+    return v * scale[..., None]

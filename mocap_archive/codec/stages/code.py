@@ -1,0 +1,105 @@
+"""Stage 5, coding: residual streams -> entropy-coded payload + header -> container bytes.
+
+Per clip: the header (frame time text, joint modes, FIXED values, step codes, predictor ids,
+first integers, two-angle poles, IK chain data) and the payload (the stream coder's bytes of
+the residual streams, each ``F - 1`` long), sealed in the checksummed container of
+:mod:`mocap_archive.codec.format`. Clips are coded on a thread pool (zstd releases the GIL).
+"""
+
+from __future__ import annotations
+
+import os
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from mocap_archive.codec.entropy import CODER_IDS, StreamCoder
+from mocap_archive.codec.format import ByteWriter, Container, pack_container
+from mocap_archive.codec.layout import RotMode
+from mocap_archive.codec.stages.predict import Predicted
+from mocap_archive.errors import MocapArchiveError
+from mocap_archive.kernels.ids import PREDICTOR_IDS, REPRESENTATION_IDS
+from mocap_archive.metrics import acl_raw_bytes
+
+__all__ = ["EncodedClip", "EncodeError", "code"]
+
+_PREDICTOR_NAMES = {v: k for k, v in PREDICTOR_IDS.items()}
+
+
+class EncodeError(MocapArchiveError):
+    """A clip that cannot be coded (the message does not repeat the clip's source: callers
+    name it)."""
+
+
+@dataclass
+class EncodedClip:
+    """Coded bytes plus what the encoder measured on them."""
+
+    data: bytes
+    frames: int
+    joints: int  # End Sites included
+    max_error: float  # of the bounded metric (positions or shell vertices)
+    max_position_error: float
+    mean_position_error: float  # the paper's E
+    gain: float
+    header_bytes: int
+    payload_bytes: int
+    predictors: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def size(self) -> int:
+        return len(self.data)
+
+    @property
+    def acl_raw_bytes(self) -> int:
+        return acl_raw_bytes(self.joints, self.frames)
+
+
+def code(predicted: Predicted, coder: StreamCoder, error_bound: float) -> list[EncodedClip | EncodeError]:
+    """Stage 5: one :class:`EncodedClip` per clip of the batch, or the :class:`EncodeError`
+    of a clip whose gain search failed."""
+    quantized = predicted.quantized
+    plan = quantized.plan
+    b = plan.batch
+    blocks = predicted.host_residuals()
+    representation = REPRESENTATION_IDS[plan.representation]
+
+    def one(c: int) -> EncodedClip | EncodeError:
+        if quantized.failed[c]:
+            return EncodeError(f"cannot meet error bound {error_bound:g}: its values are too large for steps that fine")
+        clip = plan.analysis.clips[c]
+        layout = plan.layouts[c].layout
+        block = blocks[c]
+        ik = predicted.ik.get(c)
+        ids, streams = predicted.clip_streams(c, block)
+        w = ByteWriter()
+        w.text(clip.frame_time_text)
+        w.array(layout.rot_mode | (layout.trans_mode << 4), "u1")
+        w.array(plan.fixed[c], "<f8")
+        w.array(quantized.codes[plan.group_start[c] : plan.group_start[c + 1]], "<u2")
+        w.array(ids, "u1")
+        w.ints(block[0] if len(block) else np.zeros(layout.num_streams, np.int64))
+        w.array(plan.poles[c][layout.rot_mode == RotMode.DIRECTION], "<f4")
+        header = w.getvalue() + (ik.header if ik is not None else b"")
+        payload = coder.encode(streams)
+        data = pack_container(Container(CODER_IDS[coder.name], representation, clip.num_frames, header, payload))
+        counts = {_PREDICTOR_NAMES[int(i)]: int(n) for i, n in zip(*np.unique(ids, return_counts=True))}
+        return EncodedClip(
+            data=data,
+            frames=clip.num_frames,
+            joints=clip.skeleton.num_joints,
+            max_error=float(quantized.clip_err[c]),
+            max_position_error=float(quantized.pos_max[c]),
+            mean_position_error=float(quantized.pos_mean[c]),
+            gain=float(quantized.gains[c]),
+            header_bytes=len(header),
+            payload_bytes=len(payload),
+            predictors=counts,
+        )
+
+    workers = min(32, os.cpu_count() or 1, b.num_clips)
+    if workers <= 1:
+        return [one(c) for c in range(b.num_clips)]
+    with ThreadPoolExecutor(workers) as pool:
+        return list(pool.map(one, range(b.num_clips)))

@@ -1,0 +1,153 @@
+"""The analysis kernels (``kernels.analyse``) and the step allocation, against their references.
+
+On the CPU the kernels repeat their numpy twins' operations in order, so transforms are
+compared bit for bit there; CUDA may fuse multiply-adds, and Warp's ``atan2`` differs from
+numpy's in the last bit, so stream values are compared to round-off.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mocap_archive.clip import Clip
+from mocap_archive.codec import CodecSettings
+from mocap_archive.codec.format import decode_step, encode_step
+from mocap_archive.codec.layout import Layout
+from mocap_archive.codec.stages import analyse, plan
+from mocap_archive.codec.stages.analyse import skeleton_tables
+from mocap_archive.codec.steps import allocate_steps, bound_terms
+from mocap_archive.kernels import analyse as ka
+from mocap_archive.kernels.fk import fk_numpy
+from mocap_archive.kernels.geometry import pole_frame_axes
+from mocap_archive.synthetic import humanoid_skeleton, synthetic_humanoid
+
+
+def _same(got: np.ndarray, want: np.ndarray, device: str) -> None:
+    if device == "cpu":
+        np.testing.assert_array_equal(got, want)
+    else:
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+
+
+@pytest.fixture(scope="module")
+def clips() -> list[Clip]:
+    six = humanoid_skeleton(rotation_order="ZYX", six_channel=("Spine", "LeftShoulder"))
+    still = synthetic_humanoid(seed=7, frames=12, style="idle")
+    still.motion[:] = still.motion[:1]  # every channel constant
+    return [
+        synthetic_humanoid(seed=1, frames=50, fps=60.0, style="walk"),
+        synthetic_humanoid(seed=2, frames=1, fps=30.0, style="run"),
+        synthetic_humanoid(seed=3, frames=37, fps=120.0, style="run", skeleton=six),
+        still,
+    ]
+
+
+def test_analysis_matches_numpy(device, clips):
+    ref = analyse(clips)
+    got = analyse(clips, device)
+    for name in ("lrot", "ltrans", "gpos", "grot"):
+        _same(getattr(got, name).numpy(), getattr(ref, name), device)
+    for name in ("rot_constant", "pos_constant", "link_length"):
+        _same(getattr(got.scan, name), getattr(ref.scan, name), device)
+    _same(got.moments, ref.moments, device)
+
+
+def test_analysis_is_the_clips_own_kinematics(clips):
+    """The numpy twins give the clips' continuous local rotations and their FK truth."""
+    a = analyse(clips)
+    for c, clip in enumerate(clips):
+        s0, s1 = a.batch.sample_start[c], a.batch.sample_start[c + 1]
+        shape = (clip.num_frames, clip.skeleton.num_joints)
+        np.testing.assert_allclose(a.lrot[s0:s1].reshape(shape + (4,)), clip.local_rotations(), atol=1e-15)
+        gpos, _ = fk_numpy(clip.skeleton.parents, clip.local_rotations(), clip.local_translations())
+        np.testing.assert_allclose(a.gpos[s0:s1].reshape(shape + (3,)), gpos, atol=1e-9)
+        j0, j1 = a.batch.joint_start[c], a.batch.joint_start[c + 1]
+        t = skeleton_tables(clip.skeleton)
+        ptp = np.ptp(clip.motion, axis=0) == 0
+        for j in range(j1 - j0):
+            cols = t.channels["rot_chan"][j][t.channels["rot_chan"][j] >= 0]
+            assert a.scan.rot_constant[j0 + j] == (len(cols) > 0 and bool(ptp[cols].all()))
+    assert a.scan.rot_constant[a.batch.joint_start[3] : a.batch.joint_start[4]][skeleton_tables(clips[3].skeleton).has_rot].all()
+
+
+def test_stream_values_match_numpy(device, clips):
+    for rep in ("local", "two-angle"):
+        ref = plan(analyse(clips), CodecSettings(), rep)
+        got = plan(analyse(clips, device), CodecSettings(), rep)
+        np.testing.assert_allclose(got.device_batch.arrays.cont.numpy(), ref.batch.cont, rtol=0, atol=1e-12)
+        np.testing.assert_array_equal(got.base_steps, ref.base_steps)
+
+
+def test_unwrap_kernel_is_np_unwrap(device):
+    """Adversarial angle sequences, including jumps of exactly +-pi and 2 pi."""
+    import warp as wp
+
+    rng = np.random.default_rng(4)
+    seqs = [
+        np.array([0.0, np.pi, 0.0, -np.pi, np.pi, 2 * np.pi, -3 * np.pi]),
+        rng.uniform(-np.pi, np.pi, 300),
+        np.cumsum(rng.normal(0, 1.5, 200)),
+        np.array([1.0]),
+        np.zeros(0),
+    ]
+    flat = np.concatenate(seqs)
+    starts = np.concatenate([[0], np.cumsum([len(s) for s in seqs])[:-1]])
+    values = wp.array(flat, dtype=wp.float64, device=device)
+    wp.launch(ka.unwrap_kernel, dim=len(seqs), inputs=[values] + [
+        wp.array(np.asarray(x, np.int32), dtype=wp.int32, device=device)
+        for x in (starts, [len(s) for s in seqs], np.ones(len(seqs)))
+    ], device=device)
+    got = values.numpy()
+    for s, seq in zip(starts, seqs):
+        _same(got[s : s + len(seq)], np.unwrap(seq), device)
+
+
+def test_poles_are_least_visited_directions(clips):
+    p = plan(analyse(clips), CodecSettings(), "two-angle")
+    layout = p.layouts[0].layout
+    clip = clips[0]
+    _, grot = clip.world()
+    from mocap_archive.rotations import quat_rotate
+
+    for j in np.flatnonzero(layout.rot_mode == 3):
+        u = quat_rotate(grot[:, j], np.broadcast_to(layout.rest_axis[j], (clip.num_frames, 3)))
+        pole = p.poles[0][j]
+        assert np.isclose(np.linalg.norm(pole), 1.0)
+        # the pole's mean squared alignment is the smallest over a sphere of candidates
+        cand = np.random.default_rng(0).normal(size=(500, 3))
+        cand /= np.linalg.norm(cand, axis=1, keepdims=True)
+        assert np.mean((u @ pole) ** 2) <= np.mean((u @ cand.T) ** 2, axis=0).min() + 1e-6
+        x, y, z = pole_frame_axes(pole)
+        assert np.allclose([x @ y, y @ z, x @ z], 0, atol=1e-12)
+
+
+@pytest.mark.parametrize("metric", ["position", "shell"])
+def test_allocated_steps_meet_the_linear_bound_with_equal_shares(clips, metric):
+    """Brute force over each point's path: its linear bound at the allocated steps is <= eps,
+    and some point is tight for every group (no step could be larger)."""
+    eps, shell = 0.01, (3.0 if metric == "shell" else None)
+    for clip in clips[:3]:
+        for two_angle in (False, True):
+            rot = np.where(skeleton_tables(clip.skeleton).has_rot, 3 if two_angle else 2, 0)
+            rot[skeleton_tables(clip.skeleton).axis_child < 0] = np.minimum(rot[skeleton_tables(clip.skeleton).axis_child < 0], 2)
+            trans = np.where(skeleton_tables(clip.skeleton).has_pos, 2, 0)
+            layout = Layout(clip.skeleton, rot, trans)
+            link = np.linalg.norm(clip.local_translations(), axis=2).max(axis=0)
+            terms = bound_terms(layout)
+            steps = allocate_steps([terms], [link], eps, shell)
+            coeff = np.zeros((clip.skeleton.num_joints, len(layout.groups)))
+            w = terms.weight + (shell or 0.0) * terms.shell
+            np.add.at(coeff, (terms.pair_point[terms.pair], terms.pair_group[terms.pair]),
+                      w * np.append(link, 1.0)[terms.joint])
+            assert (coeff @ steps <= eps * (1 + 1e-12)).all()
+            shares = (coeff > 0).sum(axis=1, keepdims=True)
+            tight = np.isclose(coeff * steps[None, :] * shares, eps, rtol=1e-9) & (coeff > 0)
+            touched = (coeff > 0).any(axis=0)
+            assert tight[:, touched].any(axis=0).all()
+
+
+def test_step_codes_round_trip():
+    """Headers store step codes; the decoder's step must re-encode to the very same code."""
+    codes = np.arange(65536, dtype=np.uint16)
+    np.testing.assert_array_equal(encode_step(decode_step(codes)), codes)
