@@ -118,12 +118,6 @@ class JointTables:
     rest_axis: np.ndarray
 
 
-def _cat(parts: Sequence[np.ndarray], tail: tuple[int, ...], dtype) -> np.ndarray:
-    if not parts:
-        return np.zeros((0,) + tail, dtype=dtype)
-    return np.concatenate([np.reshape(p, (-1,) + tail) for p in parts]).astype(dtype, copy=False)
-
-
 #: per-joint fields of :class:`JointTables`, with their trailing shapes and dtypes
 _TABLE_FIELDS = {
     "parents": ((), np.int32), "rot_mode": ((), np.int32), "rot_col": ((), np.int32),
@@ -159,28 +153,35 @@ class QuantizeBatch:
 
     @classmethod
     def from_tables(
-        cls, tables: Sequence[JointTables], frames: Sequence[int], streams: Sequence[int], cont: Any,
+        cls, tables: JointTables, joints: Sequence[int], frames: Sequence[int], streams: Sequence[int], cont: Any,
         true_pos: Any, true_rot: Any,
     ) -> "QuantizeBatch":
-        """Pack per-clip tables; ``frames`` and ``streams`` give each clip's F and S."""
-        for c, (t, s) in enumerate(zip(tables, streams)):
-            j = len(t.parents)
-            for name, (tail, _) in _TABLE_FIELDS.items():
-                if np.shape(getattr(t, name)) != (j,) + tail:
-                    raise ValueError(f"clip {c}: {name} has shape {np.shape(getattr(t, name))}, expected {(j,) + tail}")
-            coded = (t.rot_mode == LOCAL) | (t.rot_mode == DIRECTION)
-            rot_cols = np.asarray(t.rot_col)[coded]
-            if np.any(rot_cols < 0) or np.any(rot_cols + 2 >= s) or np.any(np.asarray(t.trans_col) >= s):
-                raise ValueError(f"clip {c}: stream columns out of range for {s} streams")
-        joints = [len(t.parents) for t in tables]
+        """Pack a batch from the clips' :class:`JointTables`, concatenated clip after clip;
+        ``joints``, ``frames`` and ``streams`` give each clip's J, F and S."""
+        total = int(np.sum(joints))
+        for name, (tail, _) in _TABLE_FIELDS.items():
+            if np.shape(getattr(tables, name)) != (total,) + tail:
+                raise ValueError(f"{name} has shape {np.shape(getattr(tables, name))}, expected {(total,) + tail}")
+        joint_start = starts(joints, "joints")
+        clip_of = np.repeat(np.arange(len(joints)), joints)
+        coded = (tables.rot_mode == LOCAL) | (tables.rot_mode == DIRECTION)
+        s = np.asarray(streams, np.int64)[clip_of]
+        rot_bad = coded & ((tables.rot_col < 0) | (tables.rot_col + 2 >= s))
+        trans_bad = (tables.trans_col >= s[:, None]).any(axis=1)
+        if np.any(rot_bad | trans_bad):
+            c = int(clip_of[np.flatnonzero(rot_bad | trans_bad)[0]])
+            raise ValueError(f"clip {c}: stream columns out of range for {streams[c]} streams")
+        local = np.arange(total) - joint_start[clip_of]
+        if np.any(tables.parents >= local) or np.any(tables.parents < -1):
+            raise ValueError("parents must be topological clip-local indices (-1 for roots)")
         out = cls(
             frame_clip=np.repeat(np.arange(len(frames), dtype=np.int32), frames),
             frame_start=starts(frames, "frames"),
-            joint_start=starts(joints, "joints"),
+            joint_start=joint_start,
             sample_start=starts([f * j for f, j in zip(frames, joints)], "samples"),
             stream_start=starts(streams, "streams"),
             value_start=starts([f * s for f, s in zip(frames, streams)], "stream values"),
-            **{name: _cat([getattr(t, name) for t in tables], tail, dtype) for name, (tail, dtype) in _TABLE_FIELDS.items()},
+            **{name: np.asarray(getattr(tables, name), dtype) for name, (_, dtype) in _TABLE_FIELDS.items()},
             cont=cont,
             true_pos=true_pos,
             true_rot=true_rot,

@@ -5,18 +5,23 @@ memory and runs each group through the stages of :mod:`mocap_archive.codec.stage
 plan, search_gains, predict, code) on that Warp device, the data staying there from upload to
 residuals; ``device=None`` runs the same stages on their numpy twins, the reference the tests
 compare with. ``Encoder.encode(clip)`` is a batch of one on numpy.
+
+A Warp CPU launch runs on one thread, but releases the GIL: on the CPU the groups are made
+small enough that every core gets one, and run on a thread pool.
 """
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 
 import warp as wp
 
 from mocap_archive.clip import Clip
 from mocap_archive.codec.entropy import get_coder
 from mocap_archive.codec.settings import CodecSettings
-from mocap_archive.codec.stages import EncodedClip, EncodeError, analyse, code, plan, predict, search_gains
+from mocap_archive.codec.stages import EncodedClip, EncodeError, analyse, code, load_kernels, plan, predict, search_gains
 from mocap_archive.errors import MocapArchiveError
 from mocap_archive.kernels.quantize import device_bytes
 
@@ -57,7 +62,8 @@ class Encoder:
             device: a Warp device ("cpu", "cuda", "cuda:1") runs the stages' kernels there;
                 None runs their numpy twins.
             max_frames: frames per group at most.
-            max_bytes: memory per group; default half the free memory of a CUDA device, else 2 GiB.
+            max_bytes: memory of the groups in flight; default half the free memory of a
+                CUDA device, else 2 GiB.
         """
         dev = None if device is None else wp.get_device(device)
         results: list[EncodedClip | MocapArchiveError | None] = [None] * len(clips)
@@ -67,9 +73,22 @@ class Encoder:
                 results[i] = EncodeError("no frames to encode")
             else:
                 todo.append(i)
-        for group in _groups([clips[i] for i in todo], max(1, int(max_frames)), _budget(dev, max_bytes)):
+        workers = 1 if dev is None or dev.is_cuda else max(1, min(os.cpu_count() or 1, len(todo)))
+        frames = sum(clips[i].num_frames for i in todo)
+        per_group = min(max(1, int(max_frames)), -(-frames // workers) if frames else 1)
+        groups = _groups([clips[i] for i in todo], per_group, _budget(dev, max_bytes) // workers)
+
+        def run(group: list[int]) -> None:
             for k, res in zip(group, self._encode_group([clips[todo[k]] for k in group], dev)):
                 results[todo[k]] = res
+
+        if workers <= 1 or len(groups) <= 1:
+            for group in groups:
+                run(group)
+        else:
+            load_kernels(dev)  # compile or load once, before the threads launch
+            with ThreadPoolExecutor(min(workers, len(groups))) as pool:
+                list(pool.map(run, groups))
         return results  # type: ignore[return-value]
 
     def _encode_group(self, clips: list[Clip], device: wp.Device | None) -> list[EncodedClip | EncodeError]:

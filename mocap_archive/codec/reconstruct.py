@@ -8,6 +8,8 @@ its numpy cost grows with the skeleton's depth, not its joint count.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 
 from mocap_archive.codec.layout import Layout, RotMode, StreamKind
@@ -15,7 +17,7 @@ from mocap_archive.kernels.geometry import direction_rotation_numpy, pole_frame_
 from mocap_archive.kernels.quantize import JointTables
 from mocap_archive.rotations import euler_to_quat, quat_conj, quat_identity, quat_mul, rotvec_to_quat
 
-__all__ = ["reconstruct", "joint_tables"]
+__all__ = ["reconstruct", "joint_tables", "batch_joint_tables"]
 
 
 def reconstruct(
@@ -68,11 +70,8 @@ def reconstruct(
 
 def _fixed_rotations(layout: Layout, fixed: np.ndarray) -> np.ndarray:
     """(J, 4) local rotations of FIXED joints from their exact channel values (identity for
-    the others), one Euler conversion per rotation order rather than per joint."""
-    out = quat_identity((layout.skeleton.num_joints,))
-    for order, joints, positions in layout.fixed_rotation_slots:
-        out[joints] = euler_to_quat(fixed[positions], order)
-    return out
+    the others)."""
+    return batch_joint_tables([layout], [fixed], [np.zeros((layout.skeleton.num_joints, 3))]).fixed_rot
 
 
 def _rotvec_columns(layout: Layout, joints: np.ndarray) -> np.ndarray:
@@ -82,10 +81,7 @@ def _rotvec_columns(layout: Layout, joints: np.ndarray) -> np.ndarray:
 
 def _base_translations(layout: Layout, fixed: np.ndarray) -> np.ndarray:
     """(J, 3) offsets with the FIXED position channels in place."""
-    out = np.array(layout.skeleton.offsets, dtype=np.float64)
-    joints, axes, positions = layout.fixed_translation_slots
-    out[joints, axes] = fixed[positions]
-    return out
+    return batch_joint_tables([layout], [fixed], [np.zeros((layout.skeleton.num_joints, 3))]).base_trans
 
 
 def _translations(layout: Layout, values: np.ndarray, fixed: np.ndarray) -> np.ndarray:
@@ -98,18 +94,50 @@ def _translations(layout: Layout, values: np.ndarray, fixed: np.ndarray) -> np.n
 
 def joint_tables(layout: Layout, fixed: np.ndarray, poles: np.ndarray) -> JointTables:
     """The per-joint tables the Warp kernels walk (``kernels.reconstruct``, ``kernels.quantize``)."""
-    fixed = np.asarray(fixed, dtype=np.float64)
-    direction = np.flatnonzero(layout.rot_mode == RotMode.DIRECTION)
-    pole_frame = np.broadcast_to(np.eye(3), (layout.skeleton.num_joints, 3, 3)).copy()
+    return batch_joint_tables([layout], [fixed], [poles])
+
+
+def batch_joint_tables(layouts: Sequence[Layout], fixed: Sequence[np.ndarray], poles: Sequence[np.ndarray]) -> JointTables:
+    """:func:`joint_tables` of many clips, concatenated clip after clip: one Euler conversion
+    per rotation order and one pole-frame computation for the whole batch."""
+    counts = np.array([lay.skeleton.num_joints for lay in layouts], np.int64)
+    joint_base = np.concatenate([[0], np.cumsum(counts)])[:-1]
+    fixed_base = np.concatenate([[0], np.cumsum([len(f) for f in fixed])])[:-1]
+    all_fixed = np.concatenate([np.asarray(f, np.float64) for f in fixed] or [np.zeros(0)])
+    total = int(counts.sum())
+    rot_mode = np.concatenate([lay.rot_mode for lay in layouts] or [np.zeros(0, np.uint8)]).astype(np.int32)
+    direction = np.flatnonzero(rot_mode == RotMode.DIRECTION)
+    pole_frame = np.broadcast_to(np.eye(3), (total, 3, 3)).copy()
     if len(direction):
-        pole_frame[direction] = np.stack(pole_frame_axes(poles[direction]), axis=1)
+        all_poles = np.concatenate([np.asarray(p, np.float64) for p in poles])
+        pole_frame[direction] = np.stack(pole_frame_axes(all_poles[direction]), axis=1)
+    fixed_rot = quat_identity((total,))
+    by_order: dict[str, tuple[list[np.ndarray], list[np.ndarray]]] = {}
+    for lay, jb, fb in zip(layouts, joint_base, fixed_base):
+        for order, joints, positions in lay.fixed_rotation_slots:
+            rows, cols = by_order.setdefault(order, ([], []))
+            rows.append(joints + jb)
+            cols.append(positions + fb)
+    for order, (rows, cols) in by_order.items():
+        fixed_rot[np.concatenate(rows)] = euler_to_quat(all_fixed[np.concatenate(cols)], order)
+    base_trans = np.concatenate([lay.skeleton.offsets for lay in layouts] or [np.zeros((0, 3))]).astype(np.float64)
+    slots = [lay.fixed_translation_slots for lay in layouts]
+    joints = np.concatenate([j + jb for (j, _, _), jb in zip(slots, joint_base)] or [np.zeros(0, np.int64)])
+    axes = np.concatenate([a for _, a, _ in slots] or [np.zeros(0, np.int64)])
+    positions = np.concatenate([p + fb for (_, _, p), fb in zip(slots, fixed_base)] or [np.zeros(0, np.int64)])
+    base_trans[joints, axes] = all_fixed[positions]
+
+    def cat(name: str, dtype, tail=()) -> np.ndarray:
+        parts = [np.asarray(getattr(lay, name) if name != "parents" else lay.skeleton.parents) for lay in layouts]
+        return np.concatenate(parts or [np.zeros((0,) + tail)]).astype(dtype)
+
     return JointTables(
-        parents=np.asarray(layout.skeleton.parents, np.int32),
-        rot_mode=layout.rot_mode.astype(np.int32),
-        rot_col=layout.rot_columns,
-        trans_col=layout.trans_columns,
-        fixed_rot=_fixed_rotations(layout, fixed),
-        base_trans=_base_translations(layout, fixed),
+        parents=cat("parents", np.int32),
+        rot_mode=rot_mode,
+        rot_col=cat("rot_columns", np.int32),
+        trans_col=cat("trans_columns", np.int32, (3,)),
+        fixed_rot=fixed_rot,
+        base_trans=base_trans,
         pole_frame=pole_frame,
-        rest_axis=layout.rest_axis,
+        rest_axis=cat("rest_axis", np.float64, (3,)),
     )

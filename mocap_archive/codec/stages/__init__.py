@@ -5,6 +5,8 @@ verified gain search), :func:`predict` (residual streams) and :func:`code` (cont
 Each runs on a Warp device, or on numpy when the analysis was made with ``device=None``.
 """
 
+import warp as wp
+
 from mocap_archive.codec.stages.analyse import Analysis, analyse
 from mocap_archive.codec.stages.code import EncodedClip, EncodeError, code
 from mocap_archive.codec.stages.plan import Plan, plan
@@ -12,6 +14,14 @@ from mocap_archive.codec.stages.predict import Predicted, predict
 from mocap_archive.codec.stages.search import Quantized, search_gains
 
 __all__ = [
-    "Analysis", "analyse", "Plan", "plan", "Quantized", "search_gains", "Predicted", "predict",
+    "load_kernels", "Analysis", "analyse", "Plan", "plan", "Quantized", "search_gains", "Predicted", "predict",
     "EncodedClip", "EncodeError", "code",
 ]
+
+
+def load_kernels(device: wp.DeviceLike) -> None:
+    """Compile (or load from the cache) every kernel module the stages launch, on ``device``."""
+    from mocap_archive.kernels import analyse as ka, fk, predict as kp, quantize as kq
+
+    for module in (ka, fk, kp, kq):
+        wp.load_module(module, device=device)

@@ -19,7 +19,7 @@ import numpy as np
 import warp as wp
 
 from mocap_archive.codec.layout import Layout, RotMode, TransMode
-from mocap_archive.codec.reconstruct import joint_tables
+from mocap_archive.codec.reconstruct import batch_joint_tables
 from mocap_archive.codec.settings import CodecSettings
 from mocap_archive.codec.stages.analyse import Analysis, skeleton_tables
 from mocap_archive.codec.steps import BoundTerms, allocate_steps, bound_terms
@@ -100,36 +100,41 @@ class Plan:
         return np.repeat(np.arange(self.num_clips), np.diff(self.group_start))
 
 
-def _modes(a: Analysis, c: int, two_angle: bool) -> tuple[np.ndarray, np.ndarray]:
-    j0, j1 = a.batch.joint_start[c], a.batch.joint_start[c + 1]
-    t = skeleton_tables(a.clips[c].skeleton)
-    rot = np.where(t.has_rot, RotMode.LOCAL, RotMode.NONE).astype(np.uint8)
+def _modes(a: Analysis, two_angle: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Rotation and translation modes of every joint of the batch, ``(total_joints,)`` uint8."""
+    tables = [skeleton_tables(c.skeleton) for c in a.clips]
+    has_rot = np.concatenate([t.has_rot for t in tables])
+    has_pos = np.concatenate([t.has_pos for t in tables])
+    rot = np.where(has_rot, RotMode.LOCAL, RotMode.NONE).astype(np.uint8)
     if two_angle:
-        rot[t.has_rot & (t.axis_child >= 0)] = RotMode.DIRECTION
-    rot[t.has_rot & a.scan.rot_constant[j0:j1]] = RotMode.FIXED
-    trans = np.where(t.has_pos, np.where(a.scan.pos_constant[j0:j1], TransMode.FIXED, TransMode.CODED), TransMode.NONE)
+        axis = np.concatenate([t.axis_child for t in tables]) >= 0
+        rot[has_rot & axis] = RotMode.DIRECTION
+    rot[has_rot & a.scan.rot_constant] = RotMode.FIXED
+    trans = np.where(has_pos, np.where(a.scan.pos_constant, TransMode.FIXED, TransMode.CODED), TransMode.NONE)
     return rot, trans.astype(np.uint8)
 
 
 def plan(a: Analysis, settings: CodecSettings, representation: str) -> Plan:
     """Stage 2 of analysis ``a`` in ``representation`` ("local" or "two-angle")."""
-    layouts = [coded_layout(c.skeleton, *_modes(a, i, representation == "two-angle")) for i, c in enumerate(a.clips)]
+    rot, trans = _modes(a, representation == "two-angle")
     joint_base = a.batch.joint_start
-    poles = [np.zeros((c.skeleton.num_joints, 3)) for c in a.clips]
-    direction = [np.flatnonzero(cl.layout.rot_mode == RotMode.DIRECTION) for cl in layouts]
-    rows = np.concatenate([joint_base[c] + d for c, d in enumerate(direction)] or [np.zeros(0, np.int64)]).astype(np.int64)
+    layouts = [
+        coded_layout(clip.skeleton, rot[joint_base[c] : joint_base[c + 1]], trans[joint_base[c] : joint_base[c + 1]])
+        for c, clip in enumerate(a.clips)
+    ]
+    all_poles = np.zeros((a.batch.num_joints, 3))
+    rows = np.flatnonzero(rot == RotMode.DIRECTION)
     if len(rows):
-        chosen = pole_from_moments(a.moments[rows])
-        at = np.concatenate([[0], np.cumsum([len(d) for d in direction])])
-        for c, d in enumerate(direction):
-            poles[c][d] = chosen[at[c] : at[c + 1]]
+        all_poles[rows] = pole_from_moments(a.moments[rows])
+    poles = [all_poles[joint_base[c] : joint_base[c + 1]] for c in range(a.num_clips)]
     fixed = [clip.motion[0, cl.layout.fixed_columns()] for clip, cl in zip(a.clips, layouts)]
-    tables = [joint_tables(cl.layout, f, p) for cl, f, p in zip(layouts, fixed, poles)]
+    tables = batch_joint_tables([cl.layout for cl in layouts], fixed, poles)
     frames = [c.num_frames for c in a.clips]
     streams = [cl.layout.num_streams for cl in layouts]
     num_values = int(np.dot(frames, streams))
     cont: Any = np.zeros(num_values) if a.device is None else wp.empty(num_values, dtype=wp.float64, device=a.device)
-    batch = QuantizeBatch.from_tables(tables, frames, streams, cont, a.gpos, a.grot)
+    joints = np.diff(joint_base)
+    batch = QuantizeBatch.from_tables(tables, joints, frames, streams, cont, a.gpos, a.grot)
     device_batch = None if a.device is None else batch.to_device(a.device)
     kinds = np.concatenate([cl.kinds for cl in layouts] or [np.zeros(0, np.int32)])
     stream_values(batch, a.lrot, a.ltrans, kinds, device_batch)
