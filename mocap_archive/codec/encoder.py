@@ -13,6 +13,7 @@ small enough that every core gets one, and run on a thread pool.
 from __future__ import annotations
 
 import os
+import time
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 
@@ -54,6 +55,7 @@ class Encoder:
         *,
         max_frames: int = DEFAULT_MAX_FRAMES,
         max_bytes: int | None = None,
+        timings: dict[str, float] | None = None,
     ) -> list[EncodedClip | MocapArchiveError]:
         """Encode many clips; a clip that fails yields its error in place of a result, so one
         bad clip never stops a batch.
@@ -64,6 +66,9 @@ class Encoder:
             max_frames: frames per group at most.
             max_bytes: memory of the groups in flight; default half the free memory of a
                 CUDA device, else 2 GiB.
+            timings: when given, seconds per stage are added to it (keys "analyse", "plan",
+                "search", "predict", "code"; the device is synchronised after each stage, and
+                CPU groups on several threads add up their threads' times).
         """
         dev = None if device is None else wp.get_device(device)
         results: list[EncodedClip | MocapArchiveError | None] = [None] * len(clips)
@@ -79,7 +84,7 @@ class Encoder:
         groups = _groups([clips[i] for i in todo], per_group, _budget(dev, max_bytes) // workers)
 
         def run(group: list[int]) -> None:
-            for k, res in zip(group, self._encode_group([clips[todo[k]] for k in group], dev)):
+            for k, res in zip(group, self._encode_group([clips[todo[k]] for k in group], dev, timings)):
                 results[todo[k]] = res
 
         if workers <= 1 or len(groups) <= 1:
@@ -91,14 +96,37 @@ class Encoder:
                 list(pool.map(run, groups))
         return results  # type: ignore[return-value]
 
-    def _encode_group(self, clips: list[Clip], device: wp.Device | None) -> list[EncodedClip | EncodeError]:
+    def _encode_group(
+        self, clips: list[Clip], device: wp.Device | None, timings: dict[str, float] | None = None
+    ) -> list[EncodedClip | EncodeError]:
         s = self.settings
-        a = analyse(clips, device)
+        clock = _StageClock(device, timings)
+        a = clock("analyse", analyse, clips, device)
         best: list[EncodedClip | EncodeError] | None = None
         for rep in ("local", "two-angle") if s.representation == "auto" else (s.representation,):
-            coded = code(predict(search_gains(plan(a, s, rep), s), s), self.coder, s.error_bound)
+            p = clock("plan", plan, a, s, rep)
+            quantized = clock("search", search_gains, p, s)
+            predicted = clock("predict", predict, quantized, s)
+            coded = clock("code", code, predicted, self.coder, s.error_bound)
             best = coded if best is None else [_smaller(x, y) for x, y in zip(best, coded)]
         return best or []
+
+
+class _StageClock:
+    """Runs a stage; with a ``timings`` dict, adds its seconds there (device synchronised)."""
+
+    def __init__(self, device: wp.Device | None, timings: dict[str, float] | None) -> None:
+        self.device, self.timings = device, timings
+
+    def __call__(self, name: str, stage, *args):
+        if self.timings is None:
+            return stage(*args)
+        t = time.perf_counter()
+        out = stage(*args)
+        if self.device is not None:
+            wp.synchronize_device(self.device)
+        self.timings[name] = self.timings.get(name, 0.0) + time.perf_counter() - t
+        return out
 
 
 def _smaller(a: EncodedClip | EncodeError, b: EncodedClip | EncodeError) -> EncodedClip | EncodeError:
