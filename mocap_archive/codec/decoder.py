@@ -132,13 +132,17 @@ class Decoder:
         r.done()
         n = max(c.frames - 1, 0)
         streams = coder.decode(c.payload, [n] * (layout.num_streams + 3 * len(modes)))
-        if c.frames == 0:
-            q = np.zeros((0, layout.num_streams), np.int64)
+        if c.frames == 0 or layout.num_streams == 0:
+            # no streams (every joint constant, e.g. a held pose): the header's frame count is
+            # the only record of the clip's length, so it must not be derived from stream lengths
+            q = np.zeros((c.frames, layout.num_streams), np.int64)
         elif len(modes):
             resid = np.stack(streams, axis=1)
             q = _integrate_ik(layout, ik_chains, modes, pred_ids, first, resid, s_ee, ee_first, steps, poles)
         else:
             q = integrate_streams(first, streams, pred_ids).T
+        if q.shape[0] != c.frames:
+            raise CorruptClipError(f"streams hold {q.shape[0]} frames, the header says {c.frames}")
         if frames is not None:
             q = q[frames]
         return _Integers(layout, q, steps[layout.stream_groups()], fixed, poles, frame_time, frame_time_text)
