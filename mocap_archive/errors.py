@@ -18,6 +18,8 @@ __all__ = [
     "FormatVersionError",
     "ClipNotFoundError",
     "ArchiveExistsError",
+    "InconsistentArchiveError",
+    "ArchiveWriteError",
 ]
 
 
@@ -61,3 +63,13 @@ class ClipNotFoundError(MocapArchiveError, KeyError):
 
 class ArchiveExistsError(MocapArchiveError, FileExistsError):
     """Refusing to overwrite an existing archive (safe default)."""
+
+
+class InconsistentArchiveError(CorruptArchiveError):
+    """The manifest and the index disagree (a shard missing, a count off, a row naming a file
+    the manifest does not list); writers refuse such an archive rather than risk deleting data."""
+
+
+class ArchiveWriteError(MocapArchiveError):
+    """Writing an archive failed (no space left, an I/O error); names the file. The files of
+    that write are removed, so the archive stays in its last committed state."""

@@ -144,11 +144,15 @@ def test_duplicates_and_bad_file_in_batch(library: Path, tmp_path: Path) -> None
     (src / "c.bvh").write_bytes(sorted(library.rglob("*.bvh"))[1].read_bytes())
     report = pack(src, tmp_path / "out")
     assert [c.clip_id for c in report.packed] == ["a", "c"]
-    assert [(d.clip_id, d.duplicate_of) for d in report.duplicates] == [("b", "a")]
+    assert [(d.clip_id, d.duplicate_of, d.alias) for d in report.duplicates] == [("b", "a", True)]
     (fail,) = report.failed
     assert fail.clip_id == "broken" and fail.line == 11 and fail.error == "BVHParseError"
     assert not report.ok
-    assert Archive.open(tmp_path / "out").clip_ids == ["a", "c"]
+    archive = Archive.open(tmp_path / "out")
+    assert archive.clip_ids == ["a", "c", "b"]  # b: an alias of a, stored once
+    assert archive.row("b")["alias_of"] == "a" and archive.row("b")["source_path"] == str(src / "b.BVH")
+    assert len(archive.manifest.shards) == 1 and archive.manifest.shards[0].clips == 2
+    np.testing.assert_array_equal(archive.decode("b").rotations, archive.decode("a").rotations)
 
 
 def test_append_reopen_and_collisions(library: Path, tmp_path: Path) -> None:

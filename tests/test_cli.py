@@ -111,10 +111,11 @@ def test_append_and_verify(archive: Path, src: Path, tmp_path: Path, capsys) -> 
     extra = tmp_path / "extra" / "new.bvh"
     extra.parent.mkdir()
     write_bvh(synthetic_library(1, seed=99, seconds=(1.0, 1.5))[0], extra)
+    archive = Path(shutil.copytree(archive, tmp_path / "copy"))  # the module's archive stays as packed
     code, report = _json(capsys, ["append", str(archive), str(extra), str(sorted(src.rglob("*.bvh"))[0]), "--json"])
     assert code == 0 and [c["clip_id"] for c in report["packed"]] == ["new"] and len(report["duplicates"]) == 1
     code, verified = _json(capsys, ["verify", str(archive), "--json"])
-    assert code == 0 and verified["ok"] and verified["clips_checked"] == 5
+    assert code == 0 and verified["ok"] and verified["clips_checked"] == 6  # 4 + new + the duplicate's alias
 
 
 def test_verify_reports_damage_exit_1(archive: Path, tmp_path: Path, capsys) -> None:

@@ -26,7 +26,7 @@ from mocap_archive.archive.distributed import (
 from mocap_archive.archive.layout import MANIFEST_NAME
 from mocap_archive.bvh import write_bvh
 from mocap_archive.cli.main import main
-from mocap_archive.errors import SettingsError
+from mocap_archive.errors import InconsistentArchiveError, SettingsError
 from mocap_archive.synthetic import synthetic_library
 
 BAD_BVH = "HIERARCHY\nROOT Hips\n{\n\tOFFSET 0 0 0\n\tCHANNELS 3 Xposition Yposition Zposition\n}\nMOTION\nFrames: 2\nFrame Time: 0.01\n1 2 3\n4 oops 6\n"
@@ -78,15 +78,16 @@ def test_same_archive_as_local_pack_even_when_a_worker_crashes(ray_cluster, sour
     )
     assert marker.exists()  # the worker did die once
     assert seen[-1].files_done == seen[-1].files_total == 14 and seen[-1].bytes_done == seen[-1].bytes_total
-    assert (seen[-1].clips_packed, seen[-1].failed) == (10, 2)
+    assert (seen[-1].clips_packed, seen[-1].failed) == (10, 3)
     assert remote.packed == local.packed and len(local.packed) == 10
-    assert remote.duplicates == local.duplicates and len(local.duplicates) == 2
+    assert remote.duplicates == local.duplicates and [(d.clip_id, d.alias) for d in local.duplicates] == [("zz_copy", True)]
     assert remote.failed == local.failed
     assert [(f.clip_id, f.error, f.line) for f in local.failed] == [
-        ("broken", "BVHParseError", 11), (sources[2].stem, "ClipIdCollision", None)
+        ("broken", "BVHParseError", 11), (sources[1].stem, "ClipIdCollision", None), (sources[2].stem, "ClipIdCollision", None)
     ]
+    assert "its bytes are stored as" in local.failed[1].reason  # clip 2's bytes under clip 1's id
     a, b = Archive.open(tmp_path / "local"), Archive.open(tmp_path / "ray")
-    assert a.clip_ids == b.clip_ids and len(set(b.clip_ids)) == 10
+    assert a.clip_ids == b.clip_ids and len(set(b.clip_ids)) == 11 and b.row("zz_copy")["alias_of"]
     assert _table(a) == _table(b)
     assert _table(a, "skeletons") == _table(b, "skeletons")
     for cid in a.clip_ids:
@@ -114,9 +115,21 @@ def test_failed_worker_leaves_the_archive_as_it_was(ray_cluster, sources: list[P
     assert len(archive) == 2 and archive.verify().ok
     referenced = {s.file for s in archive.manifest.shards}
     strays = [p for p in (out / "shards").iterdir() if f"shards/{p.name}" not in referenced]
-    assert strays  # workers did write, but nothing points at it
-    pack(sorted(sources[0].glob("[!bz]*.bvh"))[:1], out, overwrite=True)  # the next commit collects them
-    assert all(f"shards/{p.name}" in {s.file for s in Archive.open(out).manifest.shards} for p in (out / "shards").iterdir())
+    assert strays == []  # the workers' shards of the failed pack were removed before it raised
+
+
+def test_refuses_an_archive_whose_manifest_and_index_disagree(sources: list[Path], tmp_path: Path) -> None:
+    """Checked under the lock before any worker starts (so no cluster is needed to see it)."""
+    pytest.importorskip("ray")
+    out = tmp_path / "a"
+    pack(sorted(sources[0].glob("[!bz]*.bvh"))[:2], out)
+    m = json.loads((out / MANIFEST_NAME).read_text())
+    m["counts"]["frames"] += 1
+    (out / MANIFEST_NAME).write_text(json.dumps(m))
+    before = {p.name: p.read_bytes() for p in (out / "shards").iterdir()}
+    with pytest.raises(InconsistentArchiveError, match="disagree"):
+        pack_distributed(sorted(sources[0].glob("[!bz]*.bvh"))[:3], out, overwrite=True, address="local")
+    assert {p.name: p.read_bytes() for p in (out / "shards").iterdir()} == before
 
 
 def test_cli_ray_option(ray_cluster, sources: list[Path], tmp_path: Path, capsys) -> None:

@@ -16,7 +16,7 @@ The work is spread, the commit is not:
   the end, through the same commit as :func:`pack` (new Parquet files, then the manifest rename).
 
 So a worker that fails for good leaves the archive as it was (the manifest is never switched;
-its shards are unreferenced files, deleted by the next successful commit), and a retried task
+the driver deletes the shards nothing references before it raises), and a retried task
 never duplicates clips: results are kept per batch (a retry replaces, never adds) and rows are
 deduplicated by clip id and sha256 at commit. The archive is the one :func:`pack` makes of the
 same files: the same clip ids, reports (packed, duplicates, failed, in the same order), index
@@ -53,7 +53,7 @@ from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
 
-from mocap_archive.archive.index import CLIP_SCHEMA, SKELETON_SCHEMA, ClipRecord, clip_row, skeleton_row
+from mocap_archive.archive.index import ClipRecord, clip_row, skeleton_row
 from mocap_archive.archive.layout import ShardEntry, now_utc, writer_lock
 from mocap_archive.archive.pack import (
     DEFAULT_BATCH_CLIPS,
@@ -63,13 +63,14 @@ from mocap_archive.archive.pack import (
     PackedClip,
     PackProgress,
     PackReport,
-    _new_generation,
+    _Claims,
     _Packer,
     _prepare_new_archive,
     _size,
 )
 from mocap_archive.archive.shards import DEFAULT_SHARD_BYTES, ShardWriter, checksum
 from mocap_archive.archive.sources import discover
+from mocap_archive.archive.state import State, begin_write
 from mocap_archive.codec import CodecSettings
 from mocap_archive.errors import BVHParseError, MocapArchiveError, SettingsError
 
@@ -333,44 +334,37 @@ def pack_distributed(
         raise SettingsError("shard_bytes, batch_samples, batch_files and read_files must be positive")
     root = Path(out_dir)
     files = discover(sources, clip_ids=clip_ids)
-    _prepare_new_archive(root, overwrite)
-    with writer_lock(root), _connected(ray, address):
-        start = time.perf_counter()
-        plan = _plan(ray.cluster_resources(), workers, use_gpus, device)
-        generation = _new_generation(root)
-        packer = _Packer(
-            root,
-            settings,
-            generation=generation,
-            created_at=now_utc().isoformat(),
-            index=CLIP_SCHEMA.empty_table(),
-            skeletons=SKELETON_SCHEMA.empty_table(),
-        )
-        run = _Run(ray, plan, root, generation, settings, files, shard_bytes, retries, on_progress, _fault)
-        try:
-            run.go(batch_samples, batch_files, read_files)
-        except ray.exceptions.RayError as exc:
-            raise DistributedPackError(f"distributed pack failed, {root} left as it was: {exc}") from None
-        finally:
-            run.stop()
-        run.finish(packer)
-        packer._commit(SimpleNamespace(entries=run.shard_entries))
-        packer.report.seconds = time.perf_counter() - start
+    created = _prepare_new_archive(root, overwrite)
+    with writer_lock(root):
+        committed = begin_write(root, archive_required=False)
+        packer = _Packer(root, settings, start=State.empty(), committed=committed, created=created)
+        with packer.transaction(), _connected(ray, address):
+            start = time.perf_counter()
+            plan = _plan(ray.cluster_resources(), workers, use_gpus, device)
+            run = _Run(ray, plan, root, packer, files, shard_bytes, retries, on_progress, _fault)
+            try:
+                run.go(batch_samples, batch_files, read_files)
+            except ray.exceptions.RayError as exc:
+                raise DistributedPackError(f"distributed pack failed, {root} left as it was: {exc}") from None
+            finally:
+                run.stop()
+            run.finish(packer)
+            packer._commit(SimpleNamespace(entries=run.shard_entries))
+            packer.report.seconds = time.perf_counter() - start
         return packer.report
 
 
 class _Run:
     """The driver's state over one distributed pack."""
 
-    def __init__(self, ray, plan, root, generation, settings, files, shard_bytes, retries, on_progress, fault) -> None:
+    def __init__(self, ray, plan, root, packer: _Packer, files, shard_bytes, retries, on_progress, fault) -> None:
         self.ray = ray
         self.plan = plan
         self.root = root
         self.files = files
         self.on_progress = on_progress
         self.sizes = [_size(f.path) for f in files]
-        self.by_sha: dict[str, str] = {}
-        self.ids: set[str] = set()
+        self.claims: _Claims = packer.claims
         self.skeleton_ids: set[str] = set()
         self.skeleton_rows: list[dict] = []
         self.duplicates: list[DuplicateFile] = []
@@ -387,7 +381,7 @@ class _Run:
             opts["num_gpus"] = 1
         actor_cls = ray.remote(_EncodeWorker).options(**opts)
         self.actors = [
-            actor_cls.remote(str(root), generation, settings.to_dict(), plan.device, k, shard_bytes, fault)
+            actor_cls.remote(str(root), packer.generation, packer.settings.to_dict(), plan.device, k, shard_bytes, fault)
             for k in range(plan.workers)
         ]
         self.in_flight: dict[Any, tuple[int, int]] = {}  # encode future -> (batch, actor)
@@ -443,13 +437,12 @@ class _Run:
             self.read_failed.append((i, FailedFile(path, clip_id, "OSError", meta["io_error"])))
             return False
         sha = meta["sha256"]
-        if sha in self.by_sha:
-            self.duplicates.append(DuplicateFile(path, clip_id, self.by_sha[sha]))
+        outcome = self.claims.decide(path, clip_id, sha)
+        if isinstance(outcome, DuplicateFile):
+            self.duplicates.append(outcome)
             return False
-        if clip_id in self.ids:
-            self.read_failed.append(
-                (i, FailedFile(path, clip_id, "ClipIdCollision", f"clip id {clip_id!r} is taken by another clip (different bytes)"))
-            )
+        if isinstance(outcome, FailedFile):
+            self.read_failed.append((i, outcome))
             return False
         if "failure" in meta:
             error, reason, line = meta["failure"]
@@ -459,8 +452,7 @@ class _Run:
         if sk["skeleton_id"] not in self.skeleton_ids:
             self.skeleton_rows.append(sk)
             self.skeleton_ids.add(sk["skeleton_id"])
-        self.by_sha[sha] = clip_id
-        self.ids.add(clip_id)
+        self.claims.claim(clip_id, sha)
         return True
 
     def _submit(self, batch: list[tuple[dict, Any]]) -> None:

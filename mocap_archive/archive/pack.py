@@ -3,8 +3,13 @@
 Files stream through in batches sized by frames x joints, so memory stays bounded however
 large the library; each batch goes to :meth:`Encoder.encode_batch` (on ``device``), its coded
 bytes to new shard files. A file that cannot be read or coded is reported (file, line, reason)
-and skipped; identical files (same sha256) are packed once. Nothing is visible to readers
-until the final manifest rename, so an interrupted pack or append leaves the archive as it was.
+and skipped; identical files (same sha256) are stored once, and a copy under another id keeps
+that id as an alias of the stored clip. Nothing is visible to readers until the final manifest
+rename, so an interrupted pack or append leaves the archive as it was; a write that fails (a
+full disk) removes what it wrote and raises :class:`ArchiveWriteError`.
+
+Every writer starts with :func:`state.begin_write` (the committed state must be consistent,
+its unreferenced leftovers are deleted) and ends with a commit or :func:`state.abort_write`.
 """
 
 from __future__ import annotations
@@ -12,19 +17,22 @@ from __future__ import annotations
 import hashlib
 import time
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import asdict, dataclass, field
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
+from typing import Protocol
 
 import pyarrow as pa
+import pyarrow.compute as pc
 
 from mocap_archive import __version__
 from mocap_archive.archive.index import (
     CLIP_SCHEMA,
     SKELETON_SCHEMA,
     ClipRecord,
+    alias_row,
     append_rows,
     clip_row,
-    read_table,
     skeleton_row,
     write_table,
 )
@@ -32,6 +40,7 @@ from mocap_archive.archive.layout import (
     INDEX_DIR,
     MANIFEST_NAME,
     Manifest,
+    ShardEntry,
     collect_garbage,
     commit_manifest,
     fsync_dir,
@@ -39,15 +48,23 @@ from mocap_archive.archive.layout import (
     new_file_name,
     now_utc,
     read_manifest,
-    table_checksum,
     writer_lock,
+    writing,
 )
 from mocap_archive.archive.shards import DEFAULT_SHARD_BYTES, ShardWriter, checksum
 from mocap_archive.archive.sources import SourceFile, discover
+from mocap_archive.archive.state import State, abort_write, begin_write, state_counts
 from mocap_archive.bvh import read_bvh
 from mocap_archive.clip import Clip
 from mocap_archive.codec import CodecSettings, Encoder
-from mocap_archive.errors import ArchiveExistsError, BVHParseError, MocapArchiveError
+from mocap_archive.errors import (
+    ArchiveExistsError,
+    ArchiveWriteError,
+    BVHParseError,
+    CorruptArchiveError,
+    MocapArchiveError,
+    SettingsError,
+)
 
 __all__ = [
     "pack",
@@ -82,11 +99,13 @@ class PackedClip:
 
 @dataclass(frozen=True)
 class DuplicateFile:
-    """A file whose bytes equal an already packed one; not stored again."""
+    """A file whose bytes equal the stored clip ``duplicate_of``; not stored again. ``alias``:
+    its own id was free and now names that clip too (False: the id was that clip's already)."""
 
     source_path: str
     clip_id: str
     duplicate_of: str
+    alias: bool = False
 
 
 @dataclass(frozen=True)
@@ -168,21 +187,21 @@ def pack(
     """
     root = Path(out_dir)
     files = discover(sources, clip_ids=clip_ids)
-    _prepare_new_archive(root, overwrite)
+    created = _prepare_new_archive(root, overwrite)
     with writer_lock(root):
+        committed = begin_write(root, archive_required=False)
         return _Packer(
             root,
             settings or CodecSettings(),
-            generation=_new_generation(root),
-            created_at=now_utc().isoformat(),
-            index=CLIP_SCHEMA.empty_table(),
-            skeletons=SKELETON_SCHEMA.empty_table(),
+            start=State.empty(),
+            committed=committed,
+            created=created,
         ).run(files, device=device, shard_bytes=shard_bytes, batch_samples=batch_samples, on_progress=on_progress)
 
 
-def _prepare_new_archive(root: Path, overwrite: bool) -> None:
+def _prepare_new_archive(root: Path, overwrite: bool) -> bool:
     """Refuse a target :func:`pack` must not write into, else create the folder (shared with
-    :func:`mocap_archive.archive.distributed.pack_distributed`)."""
+    :func:`mocap_archive.archive.distributed.pack_distributed`); True if it created it."""
     if root.exists():
         if not root.is_dir():
             raise ArchiveExistsError(f"{root} exists and is not a folder")
@@ -191,17 +210,10 @@ def _prepare_new_archive(root: Path, overwrite: bool) -> None:
             raise ArchiveExistsError(f"{root} holds other files ({', '.join(sorted(foreign)[:3])}); use a new folder")
         if (root / MANIFEST_NAME).exists() and not overwrite:
             raise ArchiveExistsError(f"{root} is an archive already; pass overwrite=True to replace it")
-    root.mkdir(parents=True, exist_ok=True)
-
-
-def _new_generation(root: Path) -> int:
-    """Generation of a new archive at ``root`` (call under the writer lock)."""
-    if (root / MANIFEST_NAME).exists():
-        try:  # only to keep generations increasing; a damaged archive is replaced all the same
-            return read_manifest(root).generation + 1
-        except MocapArchiveError:
-            pass
-    return 1
+        return False
+    with writing(root):
+        root.mkdir(parents=True)
+    return True
 
 
 def append(
@@ -222,17 +234,70 @@ def append(
     """
     root = Path(archive)
     files = discover(sources, clip_ids=clip_ids)
+    read_manifest(root)  # no archive there: say so before taking its lock
     with writer_lock(root):
-        m = read_manifest(root)
+        committed = begin_write(root, archive_required=True)
         return _Packer(
             root,
-            settings or CodecSettings.from_dict(m.codec),
-            generation=m.generation + 1,
-            created_at=m.created_at,
-            index=read_table(root / m.index, CLIP_SCHEMA, table_checksum(m, m.index)),
-            skeletons=read_table(root / m.skeletons, SKELETON_SCHEMA, table_checksum(m, m.skeletons)),
-            base=m,
+            settings or _archive_settings(committed.manifest),
+            start=committed,
+            committed=committed,
         ).run(files, device=device, shard_bytes=shard_bytes, batch_samples=batch_samples, on_progress=on_progress)
+
+
+def _archive_settings(manifest: Manifest) -> CodecSettings:
+    """The archive's own codec settings, from its manifest (checked: an append must not code
+    with settings the archive never had)."""
+    unknown = sorted(set(manifest.codec) - {f.name for f in fields(CodecSettings)})
+    if unknown:
+        raise CorruptArchiveError(f"manifest codec has unknown settings {unknown} (written by a newer mocap-archive?)")
+    try:
+        return CodecSettings.from_dict(manifest.codec)
+    except (SettingsError, TypeError) as exc:
+        raise CorruptArchiveError(f"manifest codec settings are invalid: {exc}") from None
+
+
+class _Claims:
+    """Which ids and bytes an archive (with the files decided so far) holds, and so what becomes
+    of a file: packed, a duplicate (an alias when its id is free) or an id collision. One rule
+    for :func:`pack`, :func:`append` and the Ray driver."""
+
+    def __init__(self, index: pa.Table) -> None:
+        ids = index.column("clip_id").to_pylist()
+        shas = index.column("source_sha256").to_pylist()
+        self.sha_of_id = dict(zip(ids, shas))
+        aliases = index.column("alias_of").to_pylist()
+        self.by_sha = {sha: cid for cid, sha, alias in zip(ids, shas, aliases) if alias is None}  # stored clips
+
+    def decide(self, path: str, clip_id: str, sha: str) -> "DuplicateFile | FailedFile | None":
+        """None: the file is to be parsed and packed (then :meth:`claim` it)."""
+        stored = self.by_sha.get(sha)
+        owner = self.sha_of_id.get(clip_id)
+        if owner is not None:
+            if owner == sha and stored is not None:
+                return DuplicateFile(path, clip_id, stored)
+            held = f"; its bytes are stored as {stored!r}" if stored is not None else ""
+            return FailedFile(
+                path, clip_id, "ClipIdCollision", f"clip id {clip_id!r} is taken by another clip (different bytes){held}"
+            )
+        if stored is not None:
+            self.sha_of_id[clip_id] = sha
+            return DuplicateFile(path, clip_id, stored, alias=True)
+        return None
+
+    def claim(self, clip_id: str, sha: str) -> None:
+        """A file that parsed: a later file with the same bytes or id in this run is caught too."""
+        self.by_sha[sha] = clip_id
+        self.sha_of_id[clip_id] = sha
+
+    def release(self, clip_id: str, sha: str) -> None:
+        """A claimed file that failed to encode."""
+        self.by_sha.pop(sha, None)
+        self.sha_of_id.pop(clip_id, None)
+
+
+class _Shards(Protocol):
+    entries: list[ShardEntry]
 
 
 @dataclass
@@ -253,29 +318,41 @@ class _Packer:
         root: Path,
         settings: CodecSettings,
         *,
-        generation: int,
-        created_at: str,
-        index: pa.Table,
-        skeletons: pa.Table,
-        base: Manifest | None = None,
+        start: State,
+        committed: State,
+        created: bool = False,
     ) -> None:
+        """``start``: the state the new one extends (empty for a pack); ``committed``: the state
+        on disk (the old archive a pack replaces); ``created``: this write made the folder."""
         self.root = root
         self.settings = settings
         self.encoder = Encoder(settings)
-        self.generation = generation
-        self.created_at = created_at
-        self.index = index
-        self.skeletons = skeletons
-        self.base = base  # the committed state an append builds on; None for a new archive
-        self.codec = base.codec if base else settings.to_dict()
-        ids = index.column("clip_id").to_pylist()
-        self.ids = set(ids)
-        self.by_sha = dict(zip(index.column("source_sha256").to_pylist(), ids))
-        self.skeleton_ids = set(skeletons.column("skeleton_id").to_pylist())
-        self.report = PackReport(str(root), generation)
+        self.committed = committed
+        self.created = created
+        self.generation = committed.manifest.generation + 1 if committed.manifest else 1
+        self.created_at = start.manifest.created_at if start.manifest else now_utc().isoformat()
+        self.base = start.manifest  # the committed state an append builds on; None for a pack
+        self.index = start.index
+        self.skeletons = start.skeletons
+        self.codec = self.base.codec if self.base else settings.to_dict()
+        self.claims = _Claims(start.index)
+        self.skeleton_ids = set(start.skeletons.column("skeleton_id").to_pylist())
+        self.report = PackReport(str(root), self.generation)
         self.rows: list[dict] = []
         self.row_tables: list[pa.Table] = []  # earlier batches' rows, columnar (~10x smaller than dicts)
         self.skeleton_rows: list[dict] = []
+
+    @contextmanager
+    def transaction(self) -> Iterator[None]:
+        """Run the write; if anything fails, remove what it made (:func:`state.abort_write`)."""
+        try:
+            yield
+        except BaseException as exc:
+            as_was = abort_write(self.root, self.committed, self.generation, created=self.created)
+            if isinstance(exc, ArchiveWriteError):
+                outcome = f"{self.root} was left as it was" if as_was else "its new state was committed"
+                raise ArchiveWriteError(f"{exc}; {outcome}") from None
+            raise
 
     def run(
         self,
@@ -289,19 +366,20 @@ class _Packer:
         start = time.perf_counter()
         sizes = [_size(f.path) for f in files]
         done = done_bytes = 0
-        with ShardWriter(self.root, self.generation, shard_bytes=shard_bytes) as shards:
-            for batch, consumed in self._batches(files, batch_samples):
-                self._encode(batch, shards, device)
-                done_bytes += sum(sizes[done : done + consumed])
-                done += consumed
-                if on_progress is not None:
-                    on_progress(
-                        PackProgress(
-                            done, len(files), done_bytes, sum(sizes), len(self.report.packed), len(self.report.failed)
+        with self.transaction():
+            with ShardWriter(self.root, self.generation, shard_bytes=shard_bytes) as shards:
+                for batch, consumed in self._batches(files, batch_samples):
+                    self._encode(batch, shards, device)
+                    done_bytes += sum(sizes[done : done + consumed])
+                    done += consumed
+                    if on_progress is not None:
+                        on_progress(
+                            PackProgress(
+                                done, len(files), done_bytes, sum(sizes), len(self.report.packed), len(self.report.failed)
+                            )
                         )
-                    )
-        if self.rows or self.row_tables or self.base is None:
-            self._commit(shards)
+            if self.rows or self.row_tables or self.base is None or any(d.alias for d in self.report.duplicates):
+                self._commit(shards)
         self.report.seconds = time.perf_counter() - start
         return self.report
 
@@ -332,11 +410,12 @@ class _Packer:
             self._fail(src, "OSError", str(exc))
             return None
         sha = hashlib.sha256(data).hexdigest()
-        if sha in self.by_sha:
-            self.report.duplicates.append(DuplicateFile(path, src.clip_id, self.by_sha[sha]))
+        outcome = self.claims.decide(path, src.clip_id, sha)
+        if isinstance(outcome, DuplicateFile):
+            self.report.duplicates.append(outcome)
             return None
-        if src.clip_id in self.ids:
-            self._fail(src, "ClipIdCollision", f"clip id {src.clip_id!r} is taken by another clip (different bytes)")
+        if isinstance(outcome, FailedFile):
+            self.report.failed.append(outcome)
             return None
         try:
             clip = read_bvh(data, name=path)
@@ -347,9 +426,7 @@ class _Packer:
         except (MocapArchiveError, ValueError) as exc:  # ValueError: a hierarchy BVH cannot express
             self._fail(src, type(exc).__name__, str(exc))
             return None
-        # claimed now, so a later file with the same bytes or id in this run is caught too
-        self.by_sha[sha] = src.clip_id
-        self.ids.add(src.clip_id)
+        self.claims.claim(src.clip_id, sha)
         return _Pending(src, clip, sha, len(data))
 
     def _add_skeleton(self, clip: Clip) -> None:
@@ -367,8 +444,7 @@ class _Packer:
         for p, enc in zip(batch, results):
             if isinstance(enc, MocapArchiveError):
                 self._fail(p.src, type(enc).__name__, str(enc))
-                del self.by_sha[p.sha256]
-                self.ids.discard(p.src.clip_id)
+                self.claims.release(p.src.clip_id, p.sha256)
                 continue
             shard, offset = shards.write(enc.data)
             rec = ClipRecord(p.src.clip_id, str(p.src.path), p.sha256, p.bvh_bytes, shard, offset, checksum(enc.data))
@@ -386,32 +462,25 @@ class _Packer:
     def _fail(self, src: SourceFile, error: str, reason: str, line: int | None = None) -> None:
         self.report.failed.append(FailedFile(str(src.path), src.clip_id, error, reason, line))
 
-    def _commit(self, shards: ShardWriter) -> None:
+    def _commit(self, shards: _Shards) -> None:
         """Write the new index tables, then switch the manifest, then drop unreferenced files."""
-        index = append_rows(pa.concat_tables([self.index, *self.row_tables]), self.rows, CLIP_SCHEMA)
+        index = append_rows(pa.concat_tables([self.index, *self.row_tables]), self._new_rows(), CLIP_SCHEMA)
         skeletons = append_rows(self.skeletons, self.skeleton_rows, SKELETON_SCHEMA)
         used = set(index.column("skeleton_id").to_pylist())  # skeletons of failed files drop out
         skeletons = skeletons.filter(pa.array([s in used for s in skeletons.column("skeleton_id").to_pylist()], pa.bool_()))
-        (self.root / INDEX_DIR).mkdir(exist_ok=True)
         index_name = new_file_name(INDEX_DIR, "clips", self.generation, ".parquet")
         skeleton_name = new_file_name(INDEX_DIR, "skeletons", self.generation, ".parquet")
         checksums = {
             index_name: write_table(index, self.root / index_name),
             skeleton_name: write_table(skeletons, self.root / skeleton_name),
         }
-        fsync_dir(self.root / INDEX_DIR)
+        with writing(self.root / INDEX_DIR):
+            fsync_dir(self.root / INDEX_DIR)
         all_shards = (self.base.shards if self.base else ()) + tuple(shards.entries)
         manifest = Manifest(
             generation=self.generation,
             codec=self.codec,
-            counts={
-                "clips": index.num_rows,
-                "frames": sum(index.column("frames").to_pylist()),
-                "skeletons": skeletons.num_rows,
-                "shards": len(all_shards),
-                "coded_bytes": sum(index.column("coded_bytes").to_pylist()),
-                "bvh_bytes": sum(index.column("bvh_bytes").to_pylist()),
-            },
+            counts=state_counts(index, skeletons, all_shards),
             shards=all_shards,
             index=index_name,
             skeletons=skeleton_name,
@@ -421,7 +490,35 @@ class _Packer:
             extra={"checksums": checksums},
         )
         commit_manifest(self.root, manifest)
-        collect_garbage(self.root, manifest)
+        try:
+            collect_garbage(self.root, State(manifest, index, skeletons).referenced())
+        except OSError:
+            pass  # committed; what is left is unreferenced, and the next writer deletes it
+
+    def _new_rows(self) -> list[dict]:
+        """This run's rows (dicts) and one row per alias, pointing at its stored clip's bytes.
+        An alias whose clip failed to encode fails with it."""
+        aliases = [d for d in self.report.duplicates if d.alias]
+        if not aliases:
+            return self.rows
+        wanted = pa.array(sorted({d.duplicate_of for d in aliases}), pa.string())
+        stored = {r["clip_id"]: r for r in self.rows if r["clip_id"] in set(wanted.to_pylist())}
+        for table in (self.index, *self.row_tables):
+            hits = table.filter(pc.and_(pc.is_in(table.column("clip_id"), value_set=wanted), pc.is_null(table.column("alias_of"))))
+            stored.update((r["clip_id"], r) for r in hits.to_pylist())
+        failed = {f.clip_id: f for f in self.report.failed}
+        packed_at = now_utc()
+        rows = list(self.rows)
+        for d in aliases:
+            if d.duplicate_of in stored:
+                rows.append(alias_row(stored[d.duplicate_of], d.clip_id, d.source_path, packed_at))
+                continue
+            self.report.duplicates.remove(d)
+            f = failed[d.duplicate_of]
+            self.report.failed.append(
+                FailedFile(d.source_path, d.clip_id, f.error, f"same bytes as {d.duplicate_of!r}: {f.reason}", f.line)
+            )
+        return rows
 
 
 def _size(path: Path) -> int:

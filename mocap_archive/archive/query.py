@@ -15,6 +15,11 @@ Grammar (keywords in any case; strings in single or double quotes; nothing is ev
     atom    := NUMBER | STRING | "true" | "false" | COLUMN | FUNC "(" sum "," STRING ")" | "(" expr ")"
     FUNC    := startswith | endswith | contains
 
+``=`` is a synonym of ``==`` (as in SQL). ``fps`` is the nominal frame rate (120 for a file
+written ``Frame Time: 0.00833333``, see ``index.nominal_fps``), so ``fps == 120`` matches those
+files; the exact rate is ``fps_exact`` (``1 / frame_time``), and ``frame_time`` the seconds.
+``alias_of is null`` selects the stored clips (an alias shares a stored clip's bytes).
+
 Examples: ``frames > 1000 and fps == 120``, ``clip_id LIKE 'cmu/%'``,
 ``startswith(source_path, '/data/run') or bvh_bytes / coded_bytes < 10``.
 """

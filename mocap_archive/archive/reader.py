@@ -1,9 +1,12 @@
 """Reading an archive: open through the manifest, query the index, decode clips by id, verify.
 
 Opening reads only ``manifest.json`` and the two Parquet tables it names; decoding one clip
-reads only that clip's byte range (seek + read) and checks it against the index checksum
+reads only that clip's byte range (one pread) and checks it against the index checksum
 before decoding, so a damaged clip raises :class:`CorruptClipError` and never becomes wrong
-motion, while every other clip stays readable.
+motion, while every other clip stays readable. A row is trusted no further than the manifest
+backs it: its shard must be one the manifest lists (inside the archive's ``shards/``), its byte
+range inside that shard's recorded and real size, and the decoded clip must have the frames and
+joints the row says.
 """
 
 from __future__ import annotations
@@ -14,15 +17,16 @@ from pathlib import Path
 from typing import Any
 
 import pyarrow as pa
+import pyarrow.compute as pc
 
-from mocap_archive.archive.index import CLIP_SCHEMA, SKELETON_SCHEMA, read_table
-from mocap_archive.archive.layout import Manifest, read_manifest, table_checksum
+from mocap_archive.archive.layout import SHARD_DIR, Manifest, read_manifest, resolve_inside
 from mocap_archive.archive.query import QuerySyntaxError, filter_table
 from mocap_archive.archive.shards import read_range
+from mocap_archive.archive.state import State, read_tables, state_problems
 from mocap_archive.bvh import read_hierarchy
 from mocap_archive.clip import Clip
 from mocap_archive.codec import DecodedClip, Decoder
-from mocap_archive.errors import ClipNotFoundError, CorruptArchiveError, MocapArchiveError
+from mocap_archive.errors import ClipNotFoundError, CorruptArchiveError, CorruptClipError, MocapArchiveError
 from mocap_archive.skeleton import Skeleton
 
 __all__ = ["Archive", "VerifyReport"]
@@ -54,7 +58,11 @@ class Archive:
         self.root = root
         self.manifest = manifest
         self.index = index
+        self._skeleton_table = skeletons
         self._row = {cid: i for i, cid in enumerate(index.column("clip_id").to_pylist())}
+        if len(self._row) != index.num_rows:
+            raise CorruptArchiveError(f"{root}: the index lists a clip id more than once")
+        self._shards = {s.file: s for s in manifest.shards}
         self._hierarchies = dict(
             zip(skeletons.column("skeleton_id").to_pylist(), skeletons.column("hierarchy_text").to_pylist())
         )
@@ -67,17 +75,17 @@ class Archive:
         for attempt in range(_OPEN_ATTEMPTS):
             m = read_manifest(root)
             try:
-                index = read_table(root / m.index, CLIP_SCHEMA, table_checksum(m, m.index))
-                skeletons = read_table(root / m.skeletons, SKELETON_SCHEMA, table_checksum(m, m.skeletons))
+                state = read_tables(root, m)
                 break
             except CorruptArchiveError:
                 # a writer may have committed a newer state and collected this one's tables
                 # between our reads of the manifest and of the tables: open the newer state
                 if attempt + 1 == _OPEN_ATTEMPTS or read_manifest(root).index == m.index:
                     raise
-        if index.num_rows != m.counts.get("clips", index.num_rows):
+        index = state.index
+        if index.num_rows != m.counts["clips"]:
             raise CorruptArchiveError(f"{root}: index has {index.num_rows} rows, manifest says {m.counts['clips']}")
-        return cls(root, m, index, skeletons)
+        return cls(root, m, index, state.skeletons)
 
     # ---- index
 
@@ -127,9 +135,10 @@ class Archive:
             return row
         m = self.manifest
         t = self.index
+        stored = t.filter(pc.is_null(t.column("alias_of")))  # sizes and frames: aliases add none
 
         def total(col: str) -> float:
-            return sum(t.column(col).to_pylist())
+            return sum(stored.column(col).to_pylist())
 
         coded = total("coded_bytes")
         return {
@@ -141,6 +150,7 @@ class Archive:
             "library_version": m.library_version,
             "codec": m.codec,
             "clips": t.num_rows,
+            "aliases": t.num_rows - stored.num_rows,
             "frames": int(total("frames")),
             "duration_s": total("duration"),
             "skeletons": len(self._hierarchies),
@@ -174,12 +184,27 @@ class Archive:
         return self._read(self.row(clip_id))
 
     def _read(self, row: dict[str, Any]) -> bytes:
-        return read_range(self.root / row["shard"], row["offset"], row["length"], row["checksum"])
+        """The row's bytes, trusting its shard and range only as far as the manifest backs them."""
+        cid, shard, offset, length = row["clip_id"], row["shard"], row["offset"], row["length"]
+        entry = self._shards.get(shard)
+        if entry is None:
+            raise CorruptClipError(f"clip {cid!r}: its shard {shard!r:.120} is not one the manifest lists")
+        if not (0 <= offset and 0 < length and offset + length <= entry.bytes):
+            raise CorruptClipError(
+                f"clip {cid!r}: bytes {offset}..{offset + length} lie outside {shard} ({entry.bytes} bytes)"
+            )
+        try:
+            path = resolve_inside(self.root, shard, SHARD_DIR, "shard")
+        except CorruptArchiveError as exc:
+            raise CorruptClipError(f"clip {cid!r}: {exc}") from None
+        return read_range(path, offset, length, row["checksum"])
 
     def decode(self, clip_id: str, frames: slice | None = None) -> DecodedClip:
         """Decode one clip (optionally only ``frames``); raises :class:`CorruptClipError` if damaged."""
         row = self.row(clip_id)
-        return self._decoder.decode(self._read(row), self.skeleton(row["skeleton_id"]), frames)
+        decoded = self._decoder.decode(self._read(row), self.skeleton(row["skeleton_id"]), frames)
+        _check_shape(row, decoded, frames)
+        return decoded
 
     def decode_many(self, clip_ids: Iterable[str], *, device: str = "cpu") -> list[tuple[str, DecodedClip]]:
         """(id, decoded clip) pairs in the order given, their geometry in one kernel launch on
@@ -187,20 +212,21 @@ class Archive:
         ids = list(clip_ids)
         rows = [self.row(cid) for cid in ids]
         items = [(self._read(row), self.skeleton(row["skeleton_id"])) for row in rows]
-        return list(zip(ids, self._decoder.decode_many(items, device=device)))
+        decoded = self._decoder.decode_many(items, device=device)
+        for row, clip in zip(rows, decoded):
+            _check_shape(row, clip, None)
+        return list(zip(ids, decoded))
 
     def get_clip(self, clip_id: str, frames: slice | None = None) -> Clip:
         """A BVH-ready :class:`Clip` (write it with :func:`mocap_archive.bvh.write_bvh`)."""
         return self.decode(clip_id, frames).to_clip(source=clip_id)
 
     def verify(self) -> VerifyReport:
-        """Check every clip's checksum and decode it; names exactly the damaged clips."""
+        """Check that the manifest, the index and the shard files agree (``problems``), then
+        every clip id (aliases too): its checksum, its decode, and that it decodes to the frames
+        and joints its row says; names exactly the damaged clips."""
         report = VerifyReport(str(self.root), self.index.num_rows)
-        for s in self.manifest.shards:
-            path = self.root / s.file
-            size = path.stat().st_size if path.is_file() else None
-            if size != s.bytes:
-                report.problems.append(f"{s.file}: {'missing' if size is None else f'{size} bytes'}, manifest says {s.bytes}")
+        report.problems = state_problems(self.root, State(self.manifest, self.index, self._skeleton_table))
         in_file_order = self.index.sort_by([("shard", "ascending"), ("offset", "ascending")])
         for cid in in_file_order.column("clip_id").to_pylist():
             try:
@@ -211,3 +237,14 @@ class Archive:
 
     def __repr__(self) -> str:
         return f"Archive({str(self.root)!r}: {len(self)} clips, generation {self.manifest.generation})"
+
+
+def _check_shape(row: dict[str, Any], decoded: DecodedClip, frames: slice | None) -> None:
+    """A clip must decode to the frames (of ``frames``) and joints its index row says."""
+    want = len(range(*frames.indices(row["frames"]))) if frames is not None else row["frames"]
+    got = decoded.rotations.shape
+    if got[0] != want or got[1] != row["joints"]:
+        raise CorruptClipError(
+            f"clip {row['clip_id']!r} decodes to {got[0]} frames of {got[1]} joints; its index row says "
+            f"{want} frames of {row['joints']} joints"
+        )
