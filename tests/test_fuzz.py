@@ -1,11 +1,13 @@
-"""Fuzzing under hypothesis with a bounded budget: the BVH reader, the coded-clip container, and
-the archive's shard and index bytes (targets shared with ``benchmarks/fuzz.py``, which runs
-them longer). A crash is any exception other than MocapArchiveError, or wrong data without one.
+"""Fuzzing under hypothesis with a bounded budget: the BVH reader, the coded-clip container, the
+archive's shard and index bytes, crafted manifests and index rows (targets shared with
+``benchmarks/fuzz.py``, which runs them longer). A crash is any exception other than
+MocapArchiveError, or wrong data without one.
 """
 
 from __future__ import annotations
 
 import importlib.util
+import random
 import sys
 from pathlib import Path
 
@@ -148,15 +150,27 @@ def test_fuzz_index_bytes(corpus, data) -> None:
     assert_no_crash(lambda i, d: corpus.index(d), 0, blob)
 
 
-def test_random_mutation_smoke(corpus) -> None:
-    """The benchmark's own mutator for a few hundred inputs per target (fast, seeded)."""
-    import random
+@SMALL
+@given(st.integers(0, 2**32 - 1))
+def test_fuzz_crafted_manifest(corpus, seed: int) -> None:
+    blob = fuzz.mutate_manifest(corpus.manifest_text, random.Random(seed), str(corpus.outside))
+    assert_no_crash(lambda i, d: corpus.manifest_target(d), 0, blob)
 
+
+@SMALL
+@given(st.integers(0, 2**32 - 1))
+def test_fuzz_crafted_index_rows(corpus, seed: int) -> None:
+    blob = fuzz.mutate_rows(corpus.index_rows, random.Random(seed), str(corpus.outside))
+    assert_no_crash(lambda i, d: corpus.index_rows_target(d), 0, blob)
+
+
+def test_random_mutation_smoke(corpus) -> None:
+    """The benchmark's own mutators for a few hundred inputs per target (fast, seeded)."""
     rng = random.Random(5)
-    for name, (seeds, fn) in fuzz.targets(corpus).items():
-        for _ in range(40 if name in ("shard", "index") else 300):
+    for name, (seeds, fn, mutator) in fuzz.targets(corpus).items():
+        for _ in range(40 if name in ("shard", "index", "manifest", "index-rows") else 300):
             which = rng.randrange(len(seeds))
-            blob = fuzz.mutate(seeds[which], rng)
+            blob = mutator(seeds[which], rng)
             crash = fuzz.crash_of(lambda d: fn(which, d), blob, hang_s=20.0)
             assert crash is None, (name, crash)
     assert issubclass(fuzz.WrongData, Exception) and not issubclass(fuzz.WrongData, MocapArchiveError)

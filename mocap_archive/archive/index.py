@@ -21,12 +21,13 @@ import math
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass
-from datetime import datetime
+from datetime import datetime, timedelta, timezone
 from decimal import Decimal, InvalidOperation
 from functools import lru_cache
 from pathlib import Path
 
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from mocap_archive.archive.layout import open_regular, writing
@@ -87,6 +88,10 @@ CLIP_SCHEMA = pa.schema(
 
 #: the only columns that may hold nulls
 NULLABLE = frozenset({"alias_of"})
+_EPOCH = datetime(1970, 1, 1, tzinfo=timezone.utc)
+#: the microseconds since 1970 a Python datetime can hold (years 1 to 9999)
+_MIN_US = (datetime(1, 1, 1, tzinfo=timezone.utc) - _EPOCH) // timedelta(microseconds=1)
+_MAX_US = (datetime(9999, 12, 31, 23, 59, 59, 999999, tzinfo=timezone.utc) - _EPOCH) // timedelta(microseconds=1)
 
 SKELETON_SCHEMA = pa.schema(
     [
@@ -265,6 +270,11 @@ def _conform(table: pa.Table, schema: pa.Schema, path: Path) -> pa.Table:
     nulls = [n for n in schema.names if n not in NULLABLE and table.column(n).null_count]
     if nulls:
         raise CorruptArchiveError(f"{path}: index table has missing values in columns {nulls}")
+    for f in schema:
+        if pa.types.is_timestamp(f.type) and table.num_rows:
+            span = pc.min_max(table.column(f.name).cast(pa.int64())).as_py()
+            if span["min"] < _MIN_US or span["max"] > _MAX_US:  # would not convert to a datetime
+                raise CorruptArchiveError(f"{path}: index table has dates out of range in {f.name}")
     return table
 
 
