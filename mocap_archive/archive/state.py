@@ -13,7 +13,6 @@ fails runs :func:`abort_write`, which removes what it made.
 from __future__ import annotations
 
 import shutil
-from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -75,8 +74,10 @@ def read_tables(root: Path, m: Manifest) -> State:
     return State(m, index, skeletons)
 
 
-def _stored(index: pa.Table) -> pa.Table:
-    return index.filter(pc.is_null(index.column("alias_of")))
+def _stored(index: pa.Table, columns: list[str]) -> pa.Table:
+    """``columns`` of the rows that hold bytes (not aliases); selected first, since filtering
+    every column of a large index costs far more."""
+    return index.select([*columns, "alias_of"]).filter(pc.is_null(index.column("alias_of")))
 
 
 def _total(table: pa.Table, column: str) -> int:
@@ -85,7 +86,7 @@ def _total(table: pa.Table, column: str) -> int:
 
 def state_counts(index: pa.Table, skeletons: pa.Table, shards: tuple[ShardEntry, ...]) -> dict[str, int]:
     """The manifest's ``counts`` of a state (see :data:`layout.COUNT_KEYS`)."""
-    stored = _stored(index)
+    stored = _stored(index, ["frames", "coded_bytes", "bvh_bytes"])
     return {
         "clips": index.num_rows,
         "frames": _total(stored, "frames"),
@@ -104,7 +105,6 @@ def state_problems(root: Path, state: State) -> list[str]:
     m = state.manifest
     assert m is not None
     problems: list[str] = []
-    entries = {s.file: s for s in m.shards}
     for s in m.shards:
         try:
             path = resolve_inside(root, s.file, SHARD_DIR, "shard")
@@ -114,50 +114,60 @@ def state_problems(root: Path, state: State) -> list[str]:
         size = path.stat().st_size if path.is_file() else None
         if size != s.bytes:
             problems.append(f"{s.file}: {'missing' if size is None else f'{size} bytes'}, manifest says {s.bytes}")
-    cols = {c: state.index.column(c).to_pylist() for c in ("clip_id", "alias_of", "shard", "offset", "length", "checksum")}
-    rows = [dict(zip(cols, values)) for values in zip(*cols.values())]
-    unlisted = Counter(r["shard"] for r in rows if r["shard"] not in entries)
-    for shard, n in sorted(unlisted.items()):
-        problems.append(f"{n} clips name shard {shard!r:.120}, which the manifest does not list")
-    outside = [r["clip_id"] for r in rows if r["shard"] in entries and not _in_range(r, entries[r["shard"]])]
-    if outside:
-        problems.append(f"{len(outside)} clips have byte ranges outside their shard (first: {outside[0]!r})")
-    clips, used = Counter(), Counter()
-    for r in rows:
-        if r["alias_of"] is None:
-            clips[r["shard"]] += 1
-            used[r["shard"]] += r["length"]
+    index = state.index
+    listed = pa.array([s.file for s in m.shards], pa.string())
+    at = pc.index_in(index.column("shard"), value_set=listed)  # null: a shard the manifest does not list
+    unlisted = pc.value_counts(pc.filter(index.column("shard"), pc.is_null(at))).to_pylist()
+    for item in sorted(unlisted, key=lambda v: v["values"]):
+        problems.append(f"{item['counts']} clips name shard {item['values']!r:.120}, which the manifest does not list")
+    size = pc.take(pa.array([s.bytes for s in m.shards], pa.int64()), at)
+    offset, length = index.column("offset"), index.column("length")
+    # offset + length <= size, written so that no sum can overflow (size - length wraps only
+    # where length < 1 already makes the range bad)
+    bad = pc.or_(
+        pc.or_(pc.less(offset, 0), pc.less(length, 1)),
+        pc.or_(pc.greater(length, size), pc.greater(offset, pc.subtract(size, length))),
+    )
+    outside = pc.filter(index.column("clip_id"), pc.and_(pc.is_valid(at), pc.fill_null(bad, False)))
+    if len(outside):
+        problems.append(f"{len(outside)} clips have byte ranges outside their shard (first: {outside[0].as_py()!r})")
+    keys = ["shard", "offset", "length", "checksum"]
+    stored = _stored(index, ["clip_id", *keys])
+    per_shard = {
+        r["shard"]: (r["clip_id_count"], r["length_sum"])
+        for r in stored.group_by("shard").aggregate([("clip_id", "count"), ("length", "sum")]).to_pylist()
+    }
     for s in m.shards:
-        if (clips[s.file], used[s.file]) != (s.clips, s.bytes):
+        clips, used = per_shard.get(s.file, (0, 0))
+        if (clips, used) != (s.clips, s.bytes):
             problems.append(
-                f"{s.file}: the index puts {clips[s.file]} clips ({used[s.file]} bytes) in it, "
+                f"{s.file}: the index puts {clips} clips ({used} bytes) in it, "
                 f"the manifest says {s.clips} clips ({s.bytes} bytes)"
             )
-    repeated = [cid for cid, n in Counter(cols["clip_id"]).items() if n > 1]
-    if repeated:
+    ids = index.column("clip_id")
+    if pc.count_distinct(ids).as_py() != len(ids):
+        repeated = [v["values"] for v in pc.value_counts(ids).to_pylist() if v["counts"] > 1]
         problems.append(f"{len(repeated)} clip ids appear more than once (first: {repeated[0]!r})")
-    stored = {r["clip_id"]: r for r in rows if r["alias_of"] is None}
-    keys = ("shard", "offset", "length", "checksum")
-    bad_aliases = [
-        r["clip_id"] for r in rows
-        if r["alias_of"] is not None
-        and (r["alias_of"] not in stored or any(r[k] != stored[r["alias_of"]][k] for k in keys))
-    ]
-    if bad_aliases:
-        problems.append(f"{len(bad_aliases)} aliases do not point at the bytes of a stored clip (first: {bad_aliases[0]!r})")
-    known = set(state.skeletons.column("skeleton_id").to_pylist())
-    orphans = set(state.index.column("skeleton_id").to_pylist()) - known
-    if orphans:
-        problems.append(f"{len(orphans)} skeletons named by clips are not in the skeleton table")
-    expected = state_counts(state.index, state.skeletons, m.shards)
+    aliases = index.select(["clip_id", "alias_of", *keys]).filter(pc.is_valid(index.column("alias_of")))
+    if aliases.num_rows:
+        target = stored.drop_columns(["alias_of"]).rename_columns(["alias_of", *(f"_{k}" for k in keys)])
+        joined = aliases.join(target, "alias_of", join_type="left outer")
+        same = [pc.fill_null(pc.equal(joined.column(k), joined.column(f"_{k}")), False) for k in keys]
+        wrong = joined.filter(pc.invert(pc.and_(pc.and_(same[0], same[1]), pc.and_(same[2], same[3]))))
+        if wrong.num_rows:
+            problems.append(
+                f"{wrong.num_rows} aliases do not point at the bytes of a stored clip "
+                f"(first: {wrong.column('clip_id')[0].as_py()!r})"
+            )
+    named = index.column("skeleton_id")
+    orphans = pc.filter(named, pc.invert(pc.is_in(named, value_set=state.skeletons.column("skeleton_id").combine_chunks())))
+    if len(orphans):
+        problems.append(f"{len(pc.unique(orphans))} skeletons named by clips are not in the skeleton table")
+    expected = state_counts(index, state.skeletons, m.shards)
     for key in COUNT_KEYS:
         if m.counts[key] != expected[key]:
             problems.append(f"manifest counts.{key} is {m.counts[key]}, the index gives {expected[key]}")
     return problems
-
-
-def _in_range(row: dict, entry: ShardEntry) -> bool:
-    return 0 <= row["offset"] and 0 < row["length"] and row["offset"] + row["length"] <= entry.bytes
 
 
 def begin_write(root: Path, *, archive_required: bool) -> State:
