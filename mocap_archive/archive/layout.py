@@ -403,10 +403,12 @@ def collect_garbage(root: Path, keep: set[str]) -> list[str]:
             rel = f"{folder}/{p.name}"
             generated = p.name.endswith(suffix) and _GENERATED.fullmatch(p.name[: -len(suffix)])
             if generated and rel not in keep and (p.is_symlink() or p.is_file()):
-                p.unlink()
+                with writing(p):
+                    p.unlink()
                 removed.append(rel)
     for p in root.glob(f"{_TMP_PREFIX}*.tmp"):
         if p.is_symlink() or p.is_file():
-            p.unlink()
+            with writing(p):
+                p.unlink()
             removed.append(p.name)
     return removed

@@ -492,7 +492,7 @@ class _Packer:
         commit_manifest(self.root, manifest)
         try:
             collect_garbage(self.root, State(manifest, index, skeletons).referenced())
-        except OSError:
+        except ArchiveWriteError:
             pass  # committed; what is left is unreferenced, and the next writer deletes it
 
     def _new_rows(self) -> list[dict]:

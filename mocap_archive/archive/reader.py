@@ -135,7 +135,8 @@ class Archive:
             return row
         m = self.manifest
         t = self.index
-        stored = t.filter(pc.is_null(t.column("alias_of")))  # sizes and frames: aliases add none
+        sums = ["coded_bytes", "frames", "duration", "bvh_bytes", "acl_raw_bytes"]
+        stored = t.select(sums).filter(pc.is_null(t.column("alias_of")))  # sizes and frames: aliases add none
 
         def total(col: str) -> float:
             return sum(stored.column(col).to_pylist())

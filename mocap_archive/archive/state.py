@@ -12,7 +12,6 @@ fails runs :func:`abort_write`, which removes what it made.
 
 from __future__ import annotations
 
-import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -34,7 +33,7 @@ from mocap_archive.archive.layout import (
     resolve_inside,
     table_checksum,
 )
-from mocap_archive.errors import CorruptArchiveError, InconsistentArchiveError, MocapArchiveError
+from mocap_archive.errors import ArchiveWriteError, CorruptArchiveError, InconsistentArchiveError, MocapArchiveError
 
 __all__ = ["State", "read_state", "read_tables", "state_counts", "state_problems", "begin_write", "abort_write"]
 
@@ -213,7 +212,7 @@ def abort_write(root: Path, committed: State, generation: int, *, created: bool)
                     (root / folder).rmdir()
             (root / LOCK_NAME).unlink(missing_ok=True)
             if not any(root.iterdir()):
-                shutil.rmtree(root)
-    except OSError:
+                root.rmdir()
+    except (OSError, ArchiveWriteError):
         pass  # best effort: what is left is unreferenced, and the next writer deletes it
     return True
