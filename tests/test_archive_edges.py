@@ -723,11 +723,12 @@ def test_alias_rules_on_append(archive: Path, sources: Path, tmp_path: Path, mon
         ("0.00833333", 120.0), ("0.008333", 120.0), (".0083333", 120.0), ("0.0083", 120.0),
         ("8.333333e-03", 120.0), ("0.008342", 119.88), ("0.0333333", 30.0), ("0.033333", 30.0),
         ("0.0333667", 29.97), ("0.041667", 24.0), ("0.0416833", 23.99), ("0.04", 25.0), ("0.5", 2.0), ("1", 1.0),
-        ("0.03", 33.333), ("0.016666666666666666", 60.0), ("0.0166833", 59.94),
+        ("0.03", 33.333), ("0.016666666666666666", 60.0), ("0.0166833", 59.94), ("5e-324", float("inf")),
     ],
 )
 def test_nominal_fps(text: str, fps: float) -> None:
     assert nominal_fps(float(text), text) == fps
+    assert np.isnan(nominal_fps(0.0, "0")) and np.isnan(nominal_fps(float("nan"), "nan"))
 
 
 def test_query_fps_uses_the_nominal_rate(packed: Path) -> None:

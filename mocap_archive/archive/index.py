@@ -179,6 +179,8 @@ def nominal_fps(frame_time: float, frame_time_text: str = "") -> float:
     if not (frame_time > 0 and math.isfinite(frame_time)):
         return math.nan
     exact = 1.0 / frame_time
+    if not math.isfinite(exact):  # a denormal frame time
+        return exact
     try:  # half a unit of the last written digit
         exponent = Decimal(frame_time_text.strip()).as_tuple().exponent
         half = 0.5 * 10.0 ** exponent if isinstance(exponent, int) else frame_time * 1e-4
