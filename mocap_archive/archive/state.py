@@ -132,10 +132,10 @@ def state_problems(root: Path, state: State) -> list[str]:
         problems.append(f"{len(outside)} clips have byte ranges outside their shard (first: {outside[0].as_py()!r})")
     keys = ["shard", "offset", "length", "checksum"]
     stored = _stored(index, ["clip_id", *keys])
-    per_shard = {
-        r["shard"]: (r["clip_id_count"], r["length_sum"])
-        for r in stored.group_by("shard").aggregate([("clip_id", "count"), ("length", "sum")]).to_pylist()
-    }
+    # group_by and join without threads: Arrow's worker pool, alive when a short command
+    # exits, can abort it (the other compute calls here run on the calling thread)
+    per_shard = stored.group_by("shard", use_threads=False).aggregate([("clip_id", "count"), ("length", "sum")])
+    per_shard = {r["shard"]: (r["clip_id_count"], r["length_sum"]) for r in per_shard.to_pylist()}
     for s in m.shards:
         clips, used = per_shard.get(s.file, (0, 0))
         if (clips, used) != (s.clips, s.bytes):
@@ -150,7 +150,7 @@ def state_problems(root: Path, state: State) -> list[str]:
     aliases = index.select(["clip_id", "alias_of", *keys]).filter(pc.is_valid(index.column("alias_of")))
     if aliases.num_rows:
         target = stored.drop_columns(["alias_of"]).rename_columns(["alias_of", *(f"_{k}" for k in keys)])
-        joined = aliases.join(target, "alias_of", join_type="left outer")
+        joined = aliases.join(target, "alias_of", join_type="left outer", use_threads=False)
         same = [pc.fill_null(pc.equal(joined.column(k), joined.column(f"_{k}")), False) for k in keys]
         wrong = joined.filter(pc.invert(pc.and_(pc.and_(same[0], same[1]), pc.and_(same[2], same[3]))))
         if wrong.num_rows:
