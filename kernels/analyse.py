@@ -48,7 +48,7 @@ from mocap_archive.kernels.geometry import (
     wrapped_twist,
     wrapped_twist_numpy,
 )
-from mocap_archive.kernels.ids import StreamKind
+from mocap_archive.ids import StreamKind
 from mocap_archive.kernels.quantize import DIRECTION, LOCAL, DeviceQuantizeBatch, QuantizeArrays, QuantizeBatch
 from mocap_archive.kernels.quat import axis_angle_quat, quat_mul, quat_rotate
 from mocap_archive.rotations import axis_angle_quat as axis_angle_quat_numpy

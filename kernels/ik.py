@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
-from mocap_archive.kernels.ids import IK, IK_VELOCITY
+from mocap_archive.ids import IK, IK_VELOCITY
 
 __all__ = [
     "ChainTable",

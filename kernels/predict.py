@@ -2,7 +2,7 @@
 
 Values are quantized onto an absolute grid first, so every prediction is made from decoded
 integers and encoder and decoder agree bit for bit on any device. Predictor ids are format
-constants (see :mod:`mocap_archive.kernels.ids`):
+constants (see :mod:`mocap_archive.ids`):
 
 - 0 ``last``   (SPBLF, the paper's baseline): ``q[n-1]``
 - 1 ``linear``: ``2 q[n-1] - q[n-2]``
@@ -25,7 +25,7 @@ from collections.abc import Sequence
 import numpy as np
 import warp as wp
 
-from mocap_archive.kernels.ids import DAMPED, LAST, LINEAR, TEMPORAL_PREDICTORS
+from mocap_archive.ids import DAMPED, LAST, LINEAR, TEMPORAL_PREDICTORS
 
 __all__ = [
     "residuals_numpy",

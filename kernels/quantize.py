@@ -63,7 +63,7 @@ from mocap_archive.kernels.geometry import (
     wrapped_twist_numpy,
 )
 from mocap_archive.kernels.batch import starts
-from mocap_archive.kernels.ids import RotMode
+from mocap_archive.ids import RotMode
 from mocap_archive.rotations import quat_conj, quat_identity
 from mocap_archive.rotations import quat_mul as quat_mul_numpy
 from mocap_archive.rotations import quat_rotate as quat_rotate_numpy
@@ -86,7 +86,7 @@ __all__ = [
     "device_bytes",
 ]
 
-#: rotation modes as plain ints, for kernel code (:class:`~mocap_archive.kernels.ids.RotMode`)
+#: rotation modes as plain ints, for kernel code (:class:`~mocap_archive.ids.RotMode`)
 NONE, FIXED, LOCAL, DIRECTION = (int(m) for m in RotMode)
 
 TWO_PI = wp.constant(wp.float64(2.0 * math.pi))

@@ -23,7 +23,7 @@ import numpy as np
 import zstandard
 
 from mocap_archive.errors import CorruptClipError, FormatVersionError
-from mocap_archive.kernels.ids import PREDICTOR_IDS, REPRESENTATION_IDS
+from mocap_archive.ids import PREDICTOR_IDS, REPRESENTATION_IDS
 
 __all__ = [
     "MAGIC",

@@ -12,7 +12,7 @@ from functools import cached_property
 
 import numpy as np
 
-from mocap_archive.kernels.ids import RotMode, StreamKind, TransMode
+from mocap_archive.ids import RotMode, StreamKind, TransMode
 from mocap_archive.skeleton import Skeleton
 
 __all__ = ["RotMode", "TransMode", "StreamKind", "Stream", "Layout", "axis_children"]

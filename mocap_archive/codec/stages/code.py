@@ -19,7 +19,7 @@ from mocap_archive.codec.format import ByteWriter, Container, pack_container
 from mocap_archive.codec.layout import RotMode
 from mocap_archive.codec.stages.predict import Predicted
 from mocap_archive.errors import MocapArchiveError
-from mocap_archive.kernels.ids import PREDICTOR_IDS, REPRESENTATION_IDS
+from mocap_archive.ids import PREDICTOR_IDS, REPRESENTATION_IDS
 from mocap_archive.metrics import acl_raw_bytes
 
 __all__ = ["EncodedClip", "EncodeError", "code"]

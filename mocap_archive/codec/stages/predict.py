@@ -19,7 +19,7 @@ from mocap_archive.codec.chains import chain_table, decoded_poles, motion_chains
 from mocap_archive.codec.format import ByteWriter
 from mocap_archive.codec.settings import CodecSettings
 from mocap_archive.codec.stages.search import Quantized
-from mocap_archive.kernels.ids import LINEAR, PREDICTOR_IDS
+from mocap_archive.ids import LINEAR, PREDICTOR_IDS
 from mocap_archive.kernels.ik import ik_residuals_numpy
 from mocap_archive.kernels.predict import StreamLayout, choose_predictors, choose_predictors_numpy, residuals_numpy
 

@@ -1,4 +1,5 @@
-"""Format ids shared by the kernels and the codec: the one place they are defined.
+"""Format ids shared by the kernels and the codec: the one place they are defined (here, below
+both, so that reading a container needs no Warp).
 
 Every value here is written into coded clips: never renumber, only append.
 """
