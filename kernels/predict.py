@@ -113,6 +113,17 @@ def floor_half(x: wp.int64) -> wp.int64:
 
 
 @wp.func
+def integrated_delta(predictor: int, n: int, prev_d: wp.int64, r: wp.int64) -> wp.int64:
+    """Frame ``n >= 1``'s delta from its residual ``r`` and the previous delta: the inverse of
+    :func:`predictor_residual`, shared by every integration kernel."""
+    if n == 1 or predictor == LAST:
+        return r
+    if predictor == LINEAR:
+        return prev_d + r
+    return floor_half(prev_d) + r
+
+
+@wp.func
 def bit_cost(r: wp.int64) -> wp.float64:
     """One term of :func:`residual_cost`."""
     return wp.log2(wp.float64(1.0) + wp.float64(2.0) * wp.float64(wp.abs(r)))
@@ -200,13 +211,7 @@ def integrate_kernel(
     q[start] = value
     d = wp.int64(0)
     for n in range(1, length):
-        r = residuals[start + n * stride]
-        if n == 1 or pid == LAST:
-            d = r
-        elif pid == LINEAR:
-            d = d + r
-        else:
-            d = floor_half(d) + r
+        d = integrated_delta(pid, n, d, residuals[start + n * stride])
         value = value + d
         q[start + n * stride] = value
 

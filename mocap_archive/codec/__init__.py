@@ -5,8 +5,8 @@ errors); ``decode(data, skeleton)`` / ``Decoder`` give a :class:`DecodedClip`. T
 everything but the skeleton, which archives store once per distinct hierarchy.
 """
 
-from mocap_archive.codec.decoder import DecodedClip, Decoder, decode
+from mocap_archive.codec.decoder import DecodedBatch, DecodedClip, Decoder, decode
 from mocap_archive.codec.encoder import EncodedClip, Encoder, encode
 from mocap_archive.codec.settings import CodecSettings
 
-__all__ = ["CodecSettings", "Encoder", "EncodedClip", "encode", "Decoder", "DecodedClip", "decode"]
+__all__ = ["CodecSettings", "Encoder", "EncodedClip", "encode", "Decoder", "DecodedClip", "DecodedBatch", "decode"]

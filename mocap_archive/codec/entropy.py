@@ -56,6 +56,12 @@ class StreamCoder(Protocol):
 
     def decode(self, data: bytes, lengths: Sequence[int]) -> list[np.ndarray]: ...
 
+    def decode_into(self, data: bytes, out: np.ndarray, length: int) -> None:
+        """Decode ``out.shape[0]`` streams of ``length`` values each, writing the first
+        ``out.shape[1]`` values of stream ``i`` into row ``i`` of the int64 view ``out`` (the
+        decoder's own buffer: no per-stream arrays, no stacking)."""
+        ...
+
 
 # ---------------------------------------------------------------------------- helpers
 
@@ -195,27 +201,48 @@ class ZstdStreamCoder:
 
     def decode(self, data: bytes, lengths: Sequence[int]) -> list[np.ndarray]:
         ls = _check_lengths(lengths)
+        out: list[np.ndarray] = [np.zeros(0, np.int64)] * len(ls)
+        for idx, content in self.group_frames(data, ls):
+            glens = [ls[i] for i in idx]
+            total = sum(glens)
+            vals = _small_values(content[:total]).astype(np.int64)
+            esc, big = _escapes(content, total)
+            vals[esc] = big
+            for i, v in zip(idx, _split(vals, glens)):
+                out[i] = v
+        return out
+
+    def decode_into(self, data: bytes, out: np.ndarray, length: int) -> None:
+        cols = out.shape[1]
+        for idx, content in self.group_frames(data, [length] * out.shape[0]):
+            total = len(idx) * length
+            out[idx, :] = _small_values(content[:total]).reshape(len(idx), length)[:, :cols]
+            esc, big = _escapes(content, total)
+            if esc.size:
+                rows, at = np.divmod(esc, length)
+                keep = at < cols
+                out[idx[rows[keep]], at[keep]] = big[keep]
+
+    def group_frames(self, data: bytes, lengths: Sequence[int]) -> list[tuple[np.ndarray, np.ndarray]]:
+        """The decompressed frame of each non-empty group: (its streams in coded order, the
+        frame's bytes as uint8: ``main`` then the escape section). The host half of a decode;
+        ``kernels.symbols`` does the rest on a device."""
+        ls = _check_lengths(lengths)
         rest = bytes(data)
         nhead = (len(ls) + 3) // 4
         if len(rest) < nhead:
             raise CorruptClipError("truncated stream group table")
         groups = _unpack2(rest[:nhead], len(ls))
         rest = rest[nhead:]
-        out: list[np.ndarray] = [np.zeros(0, np.int64)] * len(ls)
+        lens = np.asarray(ls, np.int64)
+        out = []
         for g in range(4):
             idx = np.flatnonzero(groups == g)
-            glens = [ls[i] for i in idx]
-            total = sum(glens)
+            total = int(lens[idx].sum())
             if not total:
                 continue
             raw, rest = self._decompress(rest, total, total + _MAX_VARINT * total)
-            buf = np.frombuffer(raw, np.uint8)
-            main = buf[:total]
-            esc = main == _ESC
-            vals = main.astype(np.uint64)
-            vals[esc] = _varint_decode(buf[total:], int(esc.sum())) + np.uint64(_ESC)
-            for i, s in zip(idx, _split(_unzigzag(vals), glens)):
-                out[i] = s
+            out.append((idx, np.frombuffer(raw, np.uint8)))
         if rest:
             raise CorruptClipError("trailing bytes after the last zstd frame")
         return out
@@ -236,6 +263,19 @@ class ZstdStreamCoder:
         if not obj.eof or len(raw) != size:
             raise CorruptClipError("truncated zstd frame")
         return raw, obj.unused_data
+
+
+def _small_values(main: np.ndarray) -> np.ndarray:
+    """int16 values of ``main`` bytes below the escape (the escape byte gives a placeholder):
+    unzigzag in 2-byte arithmetic, converted once when stored."""
+    v = main.astype(np.int16)
+    return (v >> 1) ^ -(v & 1)
+
+
+def _escapes(content: np.ndarray, total: int) -> tuple[np.ndarray, np.ndarray]:
+    """Positions of the escape bytes in ``content[:total]`` and the int64 values they stand for."""
+    esc = np.flatnonzero(content[:total] == _ESC)
+    return esc, _unzigzag(_varint_decode(content[total:], esc.size) + np.uint64(_ESC))
 
 
 def _pack2(groups: np.ndarray) -> bytes:
@@ -404,6 +444,10 @@ class RansStreamCoder:
                 i += k
             out.append(s)
         return out
+
+    def decode_into(self, data: bytes, out: np.ndarray, length: int) -> None:
+        for row, values in zip(out, self.decode(data, [length] * out.shape[0])):
+            row[:] = values[: out.shape[1]]
 
 
 # ---------------------------------------------------------------------------- registry, shorthands

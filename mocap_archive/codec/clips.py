@@ -1,0 +1,232 @@
+"""The decoder's per-clip types: a coded clip read and checked (:class:`CodedClip`, stage 1 of
+decoding, :func:`parse_clip`) and a decoded one (:class:`DecodedClip`), plus the numpy
+reference path of one clip.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from mocap_archive.clip import Clip
+from mocap_archive.codec.chains import Chain, chain_table, motion_chains
+from mocap_archive.codec.entropy import StreamCoder, coder_from_id
+from mocap_archive.codec.format import (
+    PREDICTOR_IDS,
+    REPRESENTATION_IDS,
+    ByteReader,
+    decode_step,
+    unpack_container,
+)
+from mocap_archive.codec.layout import Layout, RotMode, StreamKind, TransMode
+from mocap_archive.codec.reconstruct import reconstruct
+from mocap_archive.errors import CorruptClipError
+from mocap_archive.kernels.fk import fk_numpy
+from mocap_archive.kernels.ik import ik_integrate_numpy
+from mocap_archive.kernels.predict import integrate_numpy
+from mocap_archive.skeleton import Skeleton
+
+__all__ = ["DecodedClip", "CodedClip", "IKHeader", "parse_clip", "decode_numpy"]
+
+
+@dataclass
+class DecodedClip:
+    """Decoded motion: local transforms, with world positions and a BVH-ready Clip on demand.
+
+    ``positions`` / ``world_rotations`` are set when the clip was decoded with ``world=True``
+    (the kernels' forward kinematics); otherwise :meth:`world` computes them with numpy.
+    """
+
+    skeleton: Skeleton
+    rotations: np.ndarray  # local, (F, J, 4) xyzw
+    translations: np.ndarray  # local, (F, J, 3)
+    frame_time: float
+    frame_time_text: str
+    positions: np.ndarray | None = None  # world, (F, J, 3)
+    world_rotations: np.ndarray | None = None  # world, (F, J, 4)
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.rotations.shape[0])
+
+    @property
+    def root_translation(self) -> np.ndarray:
+        """(F, R, 3) for the skeleton's R roots."""
+        return self.translations[:, self.skeleton.roots]
+
+    def world(self) -> tuple[np.ndarray, np.ndarray]:
+        """World positions ``(F, J, 3)`` and rotations ``(F, J, 4)``."""
+        if self.positions is None or self.world_rotations is None:
+            self.positions, self.world_rotations = fk_numpy(self.skeleton.parents, self.rotations, self.translations)
+        return self.positions, self.world_rotations
+
+    def world_positions(self) -> np.ndarray:
+        return self.world()[0]
+
+    def to_clip(self, source: str | None = None) -> Clip:
+        return Clip.from_local(
+            self.skeleton, self.rotations, self.translations, self.frame_time, self.frame_time_text, source
+        )
+
+
+@dataclass(frozen=True, eq=False)
+class IKHeader:
+    """The header fields of a clip whose chains are IK-predicted."""
+
+    chains: list[Chain]
+    modes: np.ndarray  # one predictor id per chain
+    s_ee: float
+    ee_first: np.ndarray  # int64 (chains, 3)
+
+
+@dataclass(frozen=True, eq=False)
+class CodedClip:
+    """One clip's container, checked and read: the header fields and the still-coded payload."""
+
+    layout: Layout
+    frames: int
+    frame_time: float
+    frame_time_text: str
+    fixed: np.ndarray  # float64: exact channel values of FIXED joints, layout.fixed_columns() order
+    group_steps: np.ndarray  # float64 (groups,)
+    stream_steps: np.ndarray  # float64 (S,)
+    predictors: np.ndarray  # uint8 (S,), codec.format.PREDICTOR_IDS
+    first: np.ndarray  # int64 (S,): each stream's frame-0 integer
+    poles: np.ndarray  # float64 (J, 3): unit poles of DIRECTION joints (other rows 0)
+    coder: StreamCoder
+    payload: bytes
+    ik: IKHeader | None
+
+    @property
+    def num_streams(self) -> int:
+        return self.layout.num_streams
+
+    def coded_streams(self) -> int:
+        """Residual streams in the payload (the layout's, then 3 end-effector streams a chain)."""
+        return self.num_streams + (3 * len(self.ik.modes) if self.ik else 0)
+
+    def integers(self) -> np.ndarray:
+        """int64 ``(F, S)`` integer streams, integrated in numpy: the reference path, and the
+        path of IK-predicted clips (their chains integrate frame by frame on the host)."""
+        n = max(self.frames - 1, 0)
+        if self.frames == 0:
+            return np.zeros((0, self.num_streams), np.int64)
+        resid = np.zeros((n, self.coded_streams()), np.int64)
+        if n:
+            self.coder.decode_into(self.payload, resid.T, n)
+        else:  # still checks that the payload holds exactly the empty streams
+            self.coder.decode(self.payload, [0] * self.coded_streams())
+        if self.ik is None:
+            return integrate_numpy(self.first, resid, self.predictors)
+        return _integrate_ik(self, resid)
+
+
+def parse_clip(data: bytes, skeleton: Skeleton, layouts: dict[tuple[str, bytes], Layout] | None = None) -> CodedClip:
+    """Stage 1: check a container and read its header. ``layouts`` caches the layout of each
+    (skeleton, joint modes): building one (and its per-joint tables) costs more than a short
+    clip's geometry. Raises :class:`CorruptClipError` for damaged or mismatched bytes."""
+    c = unpack_container(data)
+    if c.representation_id not in REPRESENTATION_IDS.values():
+        raise CorruptClipError(f"unknown representation id {c.representation_id}")
+    coder = coder_from_id(c.coder_id)
+    r = ByteReader(c.header)
+    frame_time_text = r.text()
+    try:
+        frame_time = float(frame_time_text)
+    except ValueError:
+        raise CorruptClipError(f"bad frame time {frame_time_text!r}") from None
+    layout = _layout(skeleton, r.array(skeleton.num_joints, "u1"), {} if layouts is None else layouts)
+    fixed = r.array(len(layout.fixed_columns()), "<f8")
+    steps = decode_step(r.array(len(layout.groups), "<u2"))
+    pred_ids = r.array(layout.num_streams, "u1")
+    if pred_ids.max(initial=0) > max(PREDICTOR_IDS.values()):
+        raise CorruptClipError("unknown predictor id")
+    first = r.ints(layout.num_streams)
+    direction = np.flatnonzero(layout.rot_mode == RotMode.DIRECTION)
+    poles = np.zeros((skeleton.num_joints, 3))
+    if len(direction):
+        p = r.array(len(direction) * 3, "<f4").astype(np.float64).reshape(-1, 3)
+        poles[direction] = p / np.linalg.norm(p, axis=1, keepdims=True)
+    ik = None
+    chains, modes = _ik_chains(layout, pred_ids)
+    if len(modes):
+        s_ee = float(r.array(1, "<f8")[0])
+        if not s_ee > 0:
+            raise CorruptClipError(f"bad end-effector step {s_ee!r}")
+        ik = IKHeader(chains, modes, s_ee, r.ints(3 * len(modes)).reshape(-1, 3))
+    r.done()
+    return CodedClip(
+        layout, c.frames, frame_time, frame_time_text, fixed, steps, steps[_stream_groups(layout)], pred_ids,
+        first, poles, coder, c.payload, ik,
+    )
+
+
+def _layout(skeleton: Skeleton, modes: np.ndarray, cache: dict[tuple[str, bytes], Layout]) -> Layout:
+    key = (skeleton.fingerprint, modes.tobytes())
+    layout = cache.get(key)
+    if layout is None:
+        rot_mode, trans_mode = modes & 0x0F, modes >> 4
+        if rot_mode.max(initial=0) > max(RotMode) or trans_mode.max(initial=0) > max(TransMode):
+            raise CorruptClipError("unknown joint coding mode")
+        try:
+            layout = cache[key] = Layout(skeleton, rot_mode, trans_mode)
+        except (KeyError, IndexError, ValueError) as exc:
+            raise CorruptClipError(f"coded clip does not fit this skeleton: {exc}") from None
+    return layout
+
+
+_GROUPS_ATTR = "_decoder_stream_groups"
+
+
+def _stream_groups(layout: Layout) -> np.ndarray:
+    """``layout.stream_groups()``, kept on the (cached) layout: it is a Python loop over streams."""
+    groups = layout.__dict__.get(_GROUPS_ATTR)
+    if groups is None:
+        groups = layout.__dict__[_GROUPS_ATTR] = layout.stream_groups()
+    return groups
+
+
+def decode_numpy(coded: CodedClip, frames: slice | None) -> DecodedClip:
+    """The numpy reference path: integrate, select frames, walk the joints."""
+    q = coded.integers()
+    if frames is not None:
+        q = q[frames]
+    lrot, ltrans = reconstruct(coded.layout, q * coded.stream_steps[None, :], coded.fixed, coded.poles)
+    return DecodedClip(coded.layout.skeleton, lrot, ltrans, coded.frame_time, coded.frame_time_text)
+
+
+def _ik_chains(layout: Layout, pred_ids: np.ndarray) -> tuple[list[Chain], np.ndarray]:
+    """The chains whose THETA/PHI streams are IK-predicted, and their modes (one id each)."""
+    ik_ids = (PREDICTOR_IDS["ik"], PREDICTOR_IDS["ik-velocity"])
+    flagged = np.isin(pred_ids, ik_ids)
+    if not flagged.any():
+        return [], np.zeros(0, np.int64)
+    used, modes = [], []
+    covered = np.zeros(len(pred_ids), bool)
+    for chain in motion_chains(layout):
+        cols = [layout.columns[(j, int(kind), 0)] for j in chain.joints for kind in (StreamKind.THETA, StreamKind.PHI)]
+        ids = np.unique(pred_ids[cols])
+        if ids[0] in ik_ids:
+            if len(ids) != 1:
+                raise CorruptClipError("a motion chain mixes IK and other predictors")
+            used.append(chain)
+            modes.append(int(ids[0]))
+            covered[cols] = True
+    if np.any(flagged & ~covered):
+        raise CorruptClipError("IK predictor on a stream outside the chains it predicts")
+    return used, np.array(modes, np.int64)
+
+
+def _integrate_ik(coded: CodedClip, resid: np.ndarray) -> np.ndarray:
+    """Integer streams (F, S) when some chains are IK-predicted: the end-effector streams
+    (linear predictor, after the regular ones in the payload) give the targets; the other
+    streams integrate as usual; the chains' angles follow frame by frame."""
+    layout, ik, streams = coded.layout, coded.ik, coded.num_streams
+    ee_res = resid[:, streams:]
+    ee = integrate_numpy(ik.ee_first.ravel(), ee_res, np.full(ee_res.shape[1], PREDICTOR_IDS["linear"], np.uint8))
+    ik_ids = (PREDICTOR_IDS["ik"], PREDICTOR_IDS["ik-velocity"])
+    temporal = np.where(np.isin(coded.predictors, ik_ids), 0, coded.predictors)
+    q = integrate_numpy(coded.first, resid[:, :streams], temporal)
+    table = chain_table(layout, ik.chains, coded.poles, coded.group_steps)
+    return ik_integrate_numpy(q, resid[:, :streams], table, ee.reshape(len(q), -1, 3), ik.s_ee, ik.modes)

@@ -1,0 +1,417 @@
+"""Flat batches of clips through the decoder's stages, on the CPU or a GPU.
+
+For a batch of parsed clips (:class:`~mocap_archive.codec.clips.CodedClip`):
+entropy decoding into one stream buffer -> ``kernels.reconstruct.integrate_clips`` (one launch)
+-> ``kernels.reconstruct.reconstruct`` with forward kinematics (one launch), giving a
+:class:`DecodedBatch` of flat Warp arrays on the device. On the CPU the entropy decoding
+writes straight into the stream buffer (numpy); on a GPU the zstd coder's frames are
+decompressed on the host and their one-byte symbols expanded on the device
+(``kernels.symbols``), so one byte a value crosses the bus. Other coders decode on the host.
+
+:class:`StreamBatch` is the state after integration: any frames of its clips can be rebuilt
+from it, many times (the training windows do that).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING
+
+import numpy as np
+import warp as wp
+
+from mocap_archive.codec.clips import CodedClip, DecodedClip, decode_numpy
+from mocap_archive.codec.layout import RotMode
+from mocap_archive.codec.reconstruct import joint_tables
+from mocap_archive.errors import CorruptClipError, MocapArchiveError
+from mocap_archive.kernels import reconstruct as K
+from mocap_archive.kernels.fk import fk_numpy
+from mocap_archive.skeleton import Skeleton
+
+if TYPE_CHECKING:
+    from mocap_archive.codec.decoder import Decoder
+
+__all__ = ["DecodedBatch", "StreamBatch", "Workspace", "decode_items", "decode_coded", "integrate_coded"]
+
+_INT32_MAX = np.iinfo(np.int32).max
+ERRORS = ("raise", "skip")
+
+
+@dataclass(eq=False)
+class DecodedBatch:
+    """Decoded clips as flat arrays on one device.
+
+    Layout (C clips; clip ``c`` has ``F_c`` frames and ``J_c`` joints, End Sites included):
+    its frames are rows ``frame_start[c] : frame_start[c+1]``, its (frame, joint) samples rows
+    ``sample_start[c] : sample_start[c+1]`` of the sample arrays, frame-major (row
+    ``sample_start[c] + f * J_c + j``); ``joint_start`` indexes ``parents`` (clip-local parent of
+    each joint, -1 for roots). Offsets are host int64 arrays of ``C + 1`` entries.
+
+    Sample arrays are Warp arrays on :attr:`device`, float64: ``rotations`` (local, ``quatd``
+    xyzw) and ``translations`` (local, ``vec3d``), and with ``world=True`` ``positions`` and
+    ``world_rotations``. Each hands itself zero-copy to PyTorch, JAX or CuPy through DLPack
+    as an ``(N, 4)`` / ``(N, 3)`` tensor: ``torch.from_dlpack(batch.positions)``.
+
+    ``failed`` maps the position of each clip that could not be decoded (``errors="skip"``)
+    to the reason; such clips have zero frames.
+    """
+
+    skeletons: list[Skeleton]
+    frame_times: list[float]
+    frame_time_texts: list[str]
+    frame_start: np.ndarray
+    joint_start: np.ndarray
+    sample_start: np.ndarray
+    parents: np.ndarray
+    rotations: wp.array
+    translations: wp.array
+    positions: wp.array | None = None
+    world_rotations: wp.array | None = None
+    failed: dict[int, str] = field(default_factory=dict)
+    clip_ids: list[str] | None = None
+    _host: dict[str, np.ndarray] = field(default_factory=dict, repr=False)
+
+    def __len__(self) -> int:
+        return len(self.skeletons)
+
+    @property
+    def device(self) -> wp.Device:
+        return self.rotations.device
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.frame_start[-1])
+
+    @property
+    def frames(self) -> np.ndarray:
+        """int64 ``(C,)`` frames of each clip."""
+        return np.diff(self.frame_start)
+
+    def host(self, name: str) -> np.ndarray | None:
+        """A sample array (``"rotations"``, ``"translations"``, ``"positions"``,
+        ``"world_rotations"``) as a host numpy ``(N, 4|3)`` array: a view on the CPU, one
+        copy (kept) from a GPU."""
+        if name not in self._host:
+            arr = getattr(self, name)
+            self._host[name] = None if arr is None else arr.numpy()
+        return self._host[name]
+
+    def clip(self, c: int) -> DecodedClip:
+        """Clip ``c`` as a :class:`DecodedClip` of host arrays (views of :meth:`host`)."""
+        f, j = int(self.frame_start[c + 1] - self.frame_start[c]), self.skeletons[c].num_joints
+        a, b = int(self.sample_start[c]), int(self.sample_start[c + 1])
+
+        def part(name: str, width: int) -> np.ndarray | None:
+            arr = self.host(name)
+            return None if arr is None else arr[a:b].reshape(f, j, width)
+
+        return DecodedClip(self.skeletons[c], part("rotations", 4), part("translations", 3), self.frame_times[c],
+                           self.frame_time_texts[c], part("positions", 3), part("world_rotations", 4))
+
+    def __iter__(self):
+        return (self.clip(c) for c in range(len(self)))
+
+    def items(self):
+        """(clip id, :class:`DecodedClip`) pairs, for batches decoded from an archive."""
+        if self.clip_ids is None:
+            raise ValueError("this batch was not decoded by clip id")
+        return zip(self.clip_ids, self)
+
+
+class Workspace:
+    """Reusable input buffers of one CPU decoding thread.
+
+    Constructing a Warp array costs 10-20 us and a launch about 16 us: for one clip that is more
+    than its geometry. So the CPU decoder keeps its input arrays (grown by doubling), fills them
+    through numpy views, and the kernels read only the rows of the current batch. Outputs are
+    new arrays every call: they belong to the caller.
+    """
+
+    def __init__(self) -> None:
+        self._arrays: dict[str, tuple[wp.array, np.ndarray]] = {}
+
+    @staticmethod
+    def for_device(device: str) -> Workspace | None:
+        return Workspace() if wp.get_device(device).is_cpu else None
+
+    def take(self, name: str, dtype, rows: int) -> tuple[wp.array, np.ndarray]:
+        """The buffer ``name`` with room for ``rows`` rows, and its numpy view."""
+        arr, view = self._arrays.get(name, (None, None))
+        if arr is None or arr.shape[0] < rows or arr.dtype != dtype:
+            size = max(rows, 16, 2 * arr.shape[0] if arr is not None else 0)
+            arr = wp.empty(size, dtype=dtype, device="cpu")
+            view = arr.numpy()
+            self._arrays[name] = (arr, view)
+        return arr, view
+
+
+def _put(ws: Workspace | None, name: str, data: np.ndarray, dtype, device: wp.Device) -> wp.array:
+    """``data`` as a Warp array on ``device``: copied into the workspace on the CPU, uploaded else."""
+    if ws is None:
+        return wp.array(np.ascontiguousarray(data), dtype=dtype, device=device)
+    arr, view = ws.take(name, dtype, len(data))
+    view[: len(data)] = data
+    return arr
+
+
+def _new(shape_rows: int, dtype, width: int, device: wp.Device) -> wp.array:
+    """A fresh output array (numpy-backed on the CPU, so host views need no Warp round trip)."""
+    if device.is_cpu:
+        return wp.array(np.empty((shape_rows, width)), dtype=dtype, device=device, copy=False)
+    return wp.empty(shape_rows, dtype=dtype, device=device)
+
+
+def _starts(counts: np.ndarray, what: str) -> np.ndarray:
+    s = np.zeros(len(counts) + 1, np.int64)
+    np.cumsum(counts, out=s[1:])
+    if s[-1] > _INT32_MAX:
+        raise ValueError(f"batch too large: {s[-1]} {what} exceed int32 indexing; decode fewer clips at once")
+    return s
+
+
+def _span(frames: int, sel: slice | None) -> tuple[int, int, int]:
+    """(first coded frame, step, count) of a frame selection."""
+    if sel is None:
+        return 0, 1, frames
+    r = range(frames)[sel]
+    return (r.start if len(r) else 0), r.step, len(r)
+
+
+def _needed(span: tuple[int, int, int]) -> int:
+    """Frames the streams must be integrated to for ``span``."""
+    first, step, count = span
+    return 0 if count == 0 else max(first, first + (count - 1) * step) + 1
+
+
+# ---- stage 2-3: entropy decoding and integration ------------------------------------------------
+
+
+@dataclass(eq=False)
+class StreamBatch:
+    """Clips whose integer streams are integrated on a device: :meth:`reconstruct` rebuilds any
+    of their frames. ``info`` holds each clip's static :data:`~mocap_archive.kernels.reconstruct.ClipInfo`
+    fields (stream buffer base and length, stream and joint starts)."""
+
+    coded: list[CodedClip]
+    lengths: np.ndarray  # int64 (C,): frames integrated
+    info: np.ndarray  # int32 (C, len(CLIP_FIELDS))
+    has_direction: np.ndarray  # bool (C,)
+    parents: np.ndarray  # int32 (total joints,)
+    arrays: K.DecodeArrays
+    q: wp.array
+    workspace: Workspace | None
+
+    @property
+    def device(self) -> wp.Device:
+        return self.q.device
+
+    def reconstruct(
+        self, clips: np.ndarray, first: np.ndarray, step: np.ndarray, count: np.ndarray, world: bool
+    ) -> tuple[K.DecodeArrays, wp.array, wp.array, wp.array | None, wp.array | None, np.ndarray, np.ndarray]:
+        """Frames ``first[i] + k * step[i]`` (``k < count[i]``) of clips ``clips[i]``, each an
+        output clip of their own: (arrays, lrot, ltrans, grot, gpos, frame starts, sample starts)."""
+        if np.any(first + np.maximum(count - 1, 0) * step >= np.maximum(self.lengths[clips], 1)) and count.any():
+            raise ValueError("frames beyond what the streams were integrated to")
+        ws, dev = self.workspace, self.device
+        info = self.info[clips].copy()
+        info[:, K.FRAME0] = first
+        info[:, K.FRAME_STEP] = step
+        frame_start = _starts(count, "frames")
+        sample_start = _starts(count * info[:, K.JOINTS], "samples")
+        info[:, K.SAMPLE_START] = sample_start[:-1]
+        need_world = world | self.has_direction[clips]
+        info[:, K.WORLD] = need_world
+        arrays = replace(
+            self.arrays, clip=_put(ws, "clip_out", info, K.ClipInfo, dev),
+            clip_frame_start=_put(ws, "clip_frame_start", frame_start, wp.int32, dev),
+            num_clips=len(clips), num_frames=int(frame_start[-1]),
+        )
+        n = int(sample_start[-1])
+        lrot, ltrans = _new(n, wp.quatd, 4, dev), _new(n, wp.vec3d, 3, dev)
+        if world:
+            grot, gpos = _new(n, wp.quatd, 4, dev), _new(n, wp.vec3d, 3, dev)
+        elif need_world.any():  # DIRECTION joints need their parents' world rotations: scratch
+            grot, gpos = _scratch(ws, "grot", wp.quatd, n, dev), _scratch(ws, "gpos", wp.vec3d, n, dev)
+        else:
+            grot, gpos = _scratch(ws, "grot", wp.quatd, 0, dev), _scratch(ws, "gpos", wp.vec3d, 0, dev)
+        K.reconstruct(arrays, self.q, lrot, ltrans, grot, gpos)
+        return arrays, lrot, ltrans, (grot if world else None), (gpos if world else None), frame_start, sample_start
+
+
+def _scratch(ws: Workspace | None, name: str, dtype, rows: int, device: wp.Device) -> wp.array:
+    return ws.take(name, dtype, rows)[0] if ws is not None else wp.empty(rows, dtype=dtype, device=device)
+
+
+def integrate_coded(coded: Sequence[CodedClip], lengths: Sequence[int], device: str, workspace: Workspace | None) -> StreamBatch:
+    """Stages 2-3 for a batch: entropy-decode each clip's first ``lengths[c]`` frames into one
+    stream buffer on ``device`` and integrate every stream (one launch)."""
+    dev = wp.get_device(device)
+    ws = workspace
+    lengths = np.asarray(lengths, np.int64)
+    streams = np.array([c.num_streams for c in coded], np.int64)
+    joints = np.array([c.layout.skeleton.num_joints for c in coded], np.int64)
+    q_start = _starts(streams * lengths, "stream values")
+    stream_start = _starts(streams, "streams")
+    joint_start = _starts(joints, "joints")
+    info = np.zeros((len(coded), len(K.CLIP_FIELDS)), np.int32)
+    info[:, K.Q_BASE] = q_start[:-1]
+    info[:, K.STREAM_LEN] = lengths
+    info[:, K.STREAM_START] = stream_start[:-1]
+    info[:, K.STREAMS] = streams
+    info[:, K.JOINT_START] = joint_start[:-1]
+    info[:, K.JOINTS] = joints
+    tables = [joint_tables(c.layout, c.fixed, c.poles) for c in coded]
+    predictor = np.concatenate([c.predictors if c.ik is None else np.zeros(c.num_streams, np.uint8) for c in coded]
+                               or [np.zeros(0, np.uint8)])
+    arrays = K.DecodeArrays(
+        clip_frame_start=_put(ws, "clip_frame_start", np.zeros(1), wp.int32, dev),
+        clip=_put(ws, "clip", info, K.ClipInfo, dev),
+        stream_clip=_put(ws, "stream_clip", np.repeat(np.arange(len(coded), dtype=np.int32), streams), wp.int32, dev),
+        predictor=_put(ws, "predictor", predictor, wp.int32, dev),
+        step=_put(ws, "step", _cat([c.stream_steps for c in coded], ()), wp.float64, dev),
+        joint_code=_put(ws, "joint_code", _cat([K.joint_codes(t) for t in tables], (6,)), K.JointCode, dev),
+        fixed_rot=_put(ws, "fixed_rot", _cat([t.fixed_rot for t in tables], (4,)), wp.quatd, dev),
+        base_trans=_put(ws, "base_trans", _cat([t.base_trans for t in tables], (3,)), wp.vec3d, dev),
+        pole_frame=_put(ws, "pole_frame", _cat([t.pole_frame for t in tables], (3, 3)), wp.mat33d, dev),
+        rest_axis=_put(ws, "rest_axis", _cat([t.rest_axis for t in tables], (3,)), wp.vec3d, dev),
+        num_clips=len(coded), num_streams=int(stream_start[-1]), num_frames=0,
+    )
+    total = int(q_start[-1])
+    if ws is not None:
+        q, view = ws.take("q", wp.int64, total)
+        for c, l, base in zip(coded, lengths, q_start):
+            _host_rows(c, int(l), view[base : base + c.num_streams * l].reshape(c.num_streams, l))
+    else:
+        from mocap_archive.codec.device_entropy import fill_streams
+
+        q = wp.empty(total, dtype=wp.int64, device=dev)
+        fill_streams(coded, lengths, q_start, q, _host_rows)
+    K.integrate_clips(arrays, q)
+    has_direction = np.array([bool(np.any(c.layout.rot_mode == RotMode.DIRECTION)) for c in coded], bool)
+    parents = _cat([c.layout.skeleton.parents for c in coded], ()).astype(np.int32)
+    return StreamBatch(list(coded), lengths, info, has_direction, parents, arrays, q, ws)
+
+
+def _cat(parts: list[np.ndarray], tail: tuple[int, ...]) -> np.ndarray:
+    if len(parts) == 1:
+        return parts[0]
+    return np.concatenate([np.reshape(p, (-1,) + tail) for p in parts]) if parts else np.zeros((0,) + tail)
+
+
+def _host_rows(c: CodedClip, length: int, rows: np.ndarray) -> None:
+    """Write clip ``c``'s first value and residuals of its first ``length`` frames into the
+    stream-major ``rows (S, length)``: entropy decoding straight into the buffer, or (for
+    IK-predicted clips, integrated on the host) the integers as last-value residuals."""
+    if length == 0:
+        return
+    if c.ik is not None:
+        q = c.integers()[:length]
+        rows[:, 0] = q[0]
+        rows[:, 1:] = np.diff(q, axis=0).T
+        return
+    rows[:, 0] = c.first
+    if length > 1:
+        c.coder.decode_into(c.payload, rows[:, 1:], c.frames - 1)
+
+
+# ---- whole decodes --------------------------------------------------------------------------------
+
+
+def decode_coded(
+    coded: Sequence[CodedClip], frames: Sequence[slice | None], device: str, *, world: bool,
+    workspace: Workspace | None,
+) -> DecodedBatch:
+    """Stages 2-4 for parsed clips: one output clip each, ``frames[c]`` of clip ``c``."""
+    spans = np.array([_span(c.frames, f) for c, f in zip(coded, frames)], np.int64).reshape(-1, 3)
+    streams = integrate_coded(coded, [_needed(tuple(s)) for s in spans], device, workspace)
+    _, lrot, ltrans, grot, gpos, frame_start, sample_start = streams.reconstruct(
+        np.arange(len(coded)), spans[:, 0], spans[:, 1], spans[:, 2], world
+    )
+    return DecodedBatch(
+        [c.layout.skeleton for c in coded], [c.frame_time for c in coded], [c.frame_time_text for c in coded],
+        frame_start, _starts(streams.info[:, K.JOINTS].astype(np.int64), "joints"), sample_start, streams.parents,
+        lrot, ltrans, gpos, grot,
+    )
+
+
+def decode_items(
+    decoder: Decoder, items: Sequence[tuple[bytes, Skeleton]], frames: slice | Sequence[slice | None] | None,
+    device: str, *, world: bool, errors: str,
+) -> DecodedBatch:
+    """``Decoder.decode_many``: parse every clip, decode the good ones as one batch, and give
+    each damaged one (``errors="skip"``) zero frames and its reason in ``failed``."""
+    if errors not in ERRORS:
+        raise ValueError(f"errors must be one of {ERRORS}, got {errors!r}")
+    sels = list(frames) if isinstance(frames, Sequence) else [frames] * len(items)
+    if len(sels) != len(items):
+        raise ValueError(f"{len(sels)} frame selections for {len(items)} clips")
+    coded: list[CodedClip] = []
+    keep: list[int] = []
+    failed: dict[int, str] = {}
+    for i, (data, skeleton) in enumerate(items):
+        try:
+            coded.append(decoder.parse(data, skeleton))
+            keep.append(i)
+        except MocapArchiveError as exc:
+            if errors == "raise":
+                raise type(exc)(f"clip {i}: {exc}") from None
+            failed[i] = str(exc)
+    kept_sels = [sels[i] for i in keep]
+    if decoder.use_kernels:
+        good = decode_coded(coded, kept_sels, device, world=world, workspace=decoder._workspace(device))
+    else:
+        good = _numpy_batch(coded, kept_sels, device, world)
+    return _with_failed(good, keep, failed, items)
+
+
+def _numpy_batch(coded: list[CodedClip], sels: list[slice | None], device: str, world: bool) -> DecodedBatch:
+    """The numpy reference path as a batch (arrays copied to ``device``)."""
+    dev = wp.get_device(device)
+    clips = [decode_numpy(c, s) for c, s in zip(coded, sels)]
+    worlds = [fk_numpy(c.skeleton.parents, c.rotations, c.translations) for c in clips] if world else []
+
+    def flat(parts: list[np.ndarray], dtype, width: int) -> wp.array:
+        return wp.array(_cat([p.reshape(-1, width) for p in parts], (width,)).reshape(-1, width), dtype=dtype, device=dev)
+
+    frames = np.array([c.num_frames for c in clips], np.int64)
+    joints = np.array([c.skeleton.num_joints for c in clips], np.int64)
+    return DecodedBatch(
+        [c.skeleton for c in clips], [c.frame_time for c in clips], [c.frame_time_text for c in clips],
+        _starts(frames, "frames"), _starts(joints, "joints"), _starts(frames * joints, "samples"),
+        _cat([c.skeleton.parents for c in clips], ()).astype(np.int32),
+        flat([c.rotations for c in clips], wp.quatd, 4), flat([c.translations for c in clips], wp.vec3d, 3),
+        flat([w[0] for w in worlds], wp.vec3d, 3) if world else None,
+        flat([w[1] for w in worlds], wp.quatd, 4) if world else None,
+    )
+
+
+def _with_failed(good: DecodedBatch, keep: list[int], failed: dict[int, str], items) -> DecodedBatch:
+    """``good`` (the decoded clips ``keep`` of ``items``) with zero-frame entries for the others."""
+    if not failed:
+        return good
+    n = len(items)
+    pos = np.full(n, -1, np.int64)
+    pos[keep] = np.arange(len(keep))
+
+    def spread(starts: np.ndarray) -> np.ndarray:
+        counts = np.zeros(n, np.int64)
+        counts[keep] = np.diff(starts)
+        return _starts(counts, "rows")
+
+    parents = [good.parents[good.joint_start[p] : good.joint_start[p + 1]] if p >= 0 else items[i][1].parents
+               for i, p in enumerate(pos)]
+    return replace(
+        good,
+        skeletons=[sk for _, sk in items],
+        frame_times=[good.frame_times[p] if p >= 0 else float("nan") for p in pos],
+        frame_time_texts=[good.frame_time_texts[p] if p >= 0 else "" for p in pos],
+        frame_start=spread(good.frame_start),
+        joint_start=_starts(np.array([len(p) for p in parents], np.int64), "joints"),
+        sample_start=spread(good.sample_start),
+        parents=_cat([np.asarray(p, np.int32) for p in parents], ()).astype(np.int32),
+        failed=failed,
+        _host={},
+    )
