@@ -63,6 +63,6 @@ def test_many_clips_in_one_launch_equal_one_by_one(warp_cpu, tmp_path):
     pack([tmp_path], tmp_path / "lib.mca", settings=settings)
     lib = Archive.open(tmp_path / "lib.mca")
     ids = sorted(lib.clip_ids)
-    for cid, decoded in lib.decode_many(ids):
+    for cid, decoded in lib.decode_many(ids).items():
         single = lib.decode(cid)
         assert quat_angle(single.rotations, decoded.rotations).max() < 1e-9

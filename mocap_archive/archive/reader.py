@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -21,8 +22,8 @@ from mocap_archive.archive.query import QuerySyntaxError, filter_table
 from mocap_archive.archive.shards import read_range
 from mocap_archive.bvh import read_hierarchy
 from mocap_archive.clip import Clip
-from mocap_archive.codec import DecodedClip, Decoder
-from mocap_archive.errors import ClipNotFoundError, CorruptArchiveError, MocapArchiveError
+from mocap_archive.codec import DecodedBatch, DecodedClip, Decoder
+from mocap_archive.errors import ClipNotFoundError, CorruptArchiveError, CorruptClipError, MocapArchiveError
 from mocap_archive.skeleton import Skeleton
 
 __all__ = ["Archive", "VerifyReport"]
@@ -169,25 +170,60 @@ class Archive:
 
     # ---- decoding
 
+    @cached_property
+    def _locations(self) -> dict[str, tuple[str, int, int, str, str]]:
+        """clip id -> (shard, offset, length, checksum, skeleton id): what decoding needs of a
+        row, as plain values (reading a row through pyarrow costs more than a short decode)."""
+        cols = [self.index.column(n).to_pylist() for n in ("clip_id", "shard", "offset", "length", "checksum", "skeleton_id")]
+        return {cid: loc for cid, *loc in zip(*cols)}
+
+    def _location(self, clip_id: str) -> tuple[str, int, int, str, str]:
+        try:
+            return self._locations[clip_id]
+        except KeyError:
+            raise ClipNotFoundError(f"no clip {clip_id!r} in {self.root}") from None
+
     def coded_bytes(self, clip_id: str) -> bytes:
         """One clip's coded bytes, checked against the index checksum."""
-        return self._read(self.row(clip_id))
-
-    def _read(self, row: dict[str, Any]) -> bytes:
-        return read_range(self.root / row["shard"], row["offset"], row["length"], row["checksum"])
+        shard, offset, length, digest, _ = self._location(clip_id)
+        return read_range(self.root / shard, offset, length, digest)
 
     def decode(self, clip_id: str, frames: slice | None = None) -> DecodedClip:
         """Decode one clip (optionally only ``frames``); raises :class:`CorruptClipError` if damaged."""
-        row = self.row(clip_id)
-        return self._decoder.decode(self._read(row), self.skeleton(row["skeleton_id"]), frames)
+        return self._decoder.decode(self.coded_bytes(clip_id), self.skeleton(self._location(clip_id)[4]), frames)
 
-    def decode_many(self, clip_ids: Iterable[str], *, device: str = "cpu") -> list[tuple[str, DecodedClip]]:
-        """(id, decoded clip) pairs in the order given, their geometry in one kernel launch on
-        ``device`` ("cpu" or "cuda"); each clip's bytes are checked first, as in :meth:`decode`."""
+    def decode_many(
+        self,
+        clip_ids: Iterable[str],
+        *,
+        device: str = "cpu",
+        frames: slice | Sequence[slice | None] | None = None,
+        world: bool = True,
+        errors: str = "raise",
+    ) -> DecodedBatch:
+        """Decode clips (in the order given) into one :class:`~mocap_archive.codec.DecodedBatch`
+        of flat arrays on ``device`` ("cpu" or "cuda"; see ``Decoder.decode_many``); each clip's
+        bytes are checked first, as in :meth:`decode`. With ``errors="skip"`` a damaged clip gets
+        zero frames and its reason in ``batch.failed`` instead of stopping the batch."""
         ids = list(clip_ids)
-        rows = [self.row(cid) for cid in ids]
-        items = [(self._read(row), self.skeleton(row["skeleton_id"])) for row in rows]
-        return list(zip(ids, self._decoder.decode_many(items, device=device)))
+        locations = [self._location(cid) for cid in ids]
+        items, unreadable = [], {}
+        for i, (cid, (shard, offset, length, digest, skeleton_id)) in enumerate(zip(ids, locations)):
+            sk = self.skeleton(skeleton_id)
+            try:
+                items.append((read_range(self.root / shard, offset, length, digest), sk))
+            except CorruptClipError as exc:
+                if errors == "raise":
+                    raise CorruptClipError(f"{cid}: {exc}") from None
+                unreadable[i] = str(exc)
+                items.append((b"", sk))  # parses as damaged: zero frames
+        try:
+            batch = self._decoder.decode_many(items, frames, device=device, world=world, errors=errors)
+        except MocapArchiveError as exc:
+            raise type(exc)(_name_clip(str(exc), ids)) from None
+        batch.failed.update(unreadable)
+        batch.clip_ids = ids
+        return batch
 
     def get_clip(self, clip_id: str, frames: slice | None = None) -> Clip:
         """A BVH-ready :class:`Clip` (write it with :func:`mocap_archive.bvh.write_bvh`)."""
@@ -211,3 +247,11 @@ class Archive:
 
     def __repr__(self) -> str:
         return f"Archive({str(self.root)!r}: {len(self)} clips, generation {self.manifest.generation})"
+
+
+def _name_clip(message: str, ids: list[str]) -> str:
+    """``Decoder.decode_many`` names a clip by its position ("clip 3: ..."): name it by id."""
+    head, sep, rest = message.partition(": ")
+    if sep and head.startswith("clip ") and head[5:].isdigit() and int(head[5:]) < len(ids):
+        return f"{ids[int(head[5:])]}: {rest}"
+    return message

@@ -14,9 +14,7 @@ from it, many times (the training windows do that).
 
 from __future__ import annotations
 
-import os
 from collections.abc import Sequence
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
 
@@ -24,6 +22,7 @@ import numpy as np
 import warp as wp
 
 from mocap_archive.codec.clips import CodedClip, DecodedClip, decode_numpy
+from mocap_archive.codec.device_entropy import fill_streams, host_map
 from mocap_archive.codec.layout import RotMode
 from mocap_archive.codec.reconstruct import joint_tables
 from mocap_archive.errors import CorruptClipError, MocapArchiveError
@@ -203,6 +202,7 @@ class StreamBatch:
     arrays: K.DecodeArrays
     q: wp.array
     workspace: Workspace | None
+    failed: dict[int, str] = field(default_factory=dict)  # position -> reason: rows not decoded
 
     @property
     def device(self) -> wp.Device:
@@ -245,9 +245,17 @@ def _scratch(ws: Workspace | None, name: str, dtype, rows: int, device: wp.Devic
     return ws.take(name, dtype, rows)[0] if ws is not None else wp.empty(rows, dtype=dtype, device=device)
 
 
-def integrate_coded(coded: Sequence[CodedClip], lengths: Sequence[int], device: str, workspace: Workspace | None) -> StreamBatch:
+def integrate_coded(
+    coded: Sequence[CodedClip], lengths: Sequence[int], device: str, workspace: Workspace | None,
+    *, host_entropy: bool | None = None,
+) -> StreamBatch:
     """Stages 2-3 for a batch: entropy-decode each clip's first ``lengths[c]`` frames into one
-    stream buffer on ``device`` and integrate every stream (one launch)."""
+    stream buffer on ``device`` and integrate every stream (one launch).
+
+    ``host_entropy``: decode on the host into the buffer (the default on the CPU), or expand the
+    zstd coder's symbols on the device (the default on a GPU; on the CPU it runs the same
+    kernels, for tests). Clips found damaged are listed in ``StreamBatch.failed``.
+    """
     dev = wp.get_device(device)
     ws = workspace
     lengths = np.asarray(lengths, np.int64)
@@ -280,19 +288,27 @@ def integrate_coded(coded: Sequence[CodedClip], lengths: Sequence[int], device: 
         num_clips=len(coded), num_streams=int(stream_start[-1]), num_frames=0,
     )
     total = int(q_start[-1])
-    if ws is not None:
-        q, view = ws.take("q", wp.int64, total)
-        for c, l, base in zip(coded, lengths, q_start):
-            _host_rows(c, int(l), view[base : base + c.num_streams * l].reshape(c.num_streams, l))
+    failed: dict[int, str] = {}
+    if dev.is_cpu if host_entropy is None else host_entropy:
+        if ws is not None:
+            q, view = ws.take("q", wp.int64, total)
+        else:
+            view = np.empty(total, np.int64)
+            q = wp.array(view, dtype=wp.int64, device=dev) if not dev.is_cpu else wp.array(view, dtype=wp.int64, copy=False)
+        for i, (c, n, base) in enumerate(zip(coded, lengths, q_start)):
+            try:
+                _host_rows(c, int(n), view[base : base + c.num_streams * n].reshape(c.num_streams, n))
+            except MocapArchiveError as exc:
+                failed[i] = str(exc)
+        if not dev.is_cpu:
+            q = wp.array(view[:total], dtype=wp.int64, device=dev)
     else:
-        from mocap_archive.codec.device_entropy import fill_streams
-
-        q = wp.empty(total, dtype=wp.int64, device=dev)
-        fill_streams(coded, lengths, q_start, q, _host_rows)
+        q = _scratch(ws, "q", wp.int64, total, dev)
+        failed = fill_streams(coded, lengths, q_start, q, _host_rows)
     K.integrate_clips(arrays, q)
     has_direction = np.array([bool(np.any(c.layout.rot_mode == RotMode.DIRECTION)) for c in coded], bool)
     parents = _cat([c.layout.skeleton.parents for c in coded], ()).astype(np.int32)
-    return StreamBatch(list(coded), lengths, info, has_direction, parents, arrays, q, ws)
+    return StreamBatch(list(coded), lengths, info, has_direction, parents, arrays, q, ws, failed)
 
 
 def _cat(parts: list[np.ndarray], tail: tuple[int, ...]) -> np.ndarray:
@@ -322,18 +338,20 @@ def _host_rows(c: CodedClip, length: int, rows: np.ndarray) -> None:
 
 def decode_coded(
     coded: Sequence[CodedClip], frames: Sequence[slice | None], device: str, *, world: bool,
-    workspace: Workspace | None,
+    workspace: Workspace | None, host_entropy: bool | None = None,
 ) -> DecodedBatch:
-    """Stages 2-4 for parsed clips: one output clip each, ``frames[c]`` of clip ``c``."""
+    """Stages 2-4 for parsed clips: one output clip each, ``frames[c]`` of clip ``c``. Clips
+    found damaged get zero frames and a ``failed`` entry (position -> reason)."""
     spans = np.array([_span(c.frames, f) for c, f in zip(coded, frames)], np.int64).reshape(-1, 3)
-    streams = integrate_coded(coded, [_needed(tuple(s)) for s in spans], device, workspace)
+    streams = integrate_coded(coded, [_needed(tuple(s)) for s in spans], device, workspace, host_entropy=host_entropy)
+    spans[list(streams.failed), 2] = 0
     _, lrot, ltrans, grot, gpos, frame_start, sample_start = streams.reconstruct(
         np.arange(len(coded)), spans[:, 0], spans[:, 1], spans[:, 2], world
     )
     return DecodedBatch(
         [c.layout.skeleton for c in coded], [c.frame_time for c in coded], [c.frame_time_text for c in coded],
         frame_start, _starts(streams.info[:, K.JOINTS].astype(np.int64), "joints"), sample_start, streams.parents,
-        lrot, ltrans, gpos, grot,
+        lrot, ltrans, gpos, grot, failed=dict(streams.failed),
     )
 
 
@@ -351,17 +369,22 @@ def decode_items(
     coded: list[CodedClip] = []
     keep: list[int] = []
     failed: dict[int, str] = {}
-    for i, (data, skeleton) in enumerate(items):
-        try:
-            coded.append(decoder.parse(data, skeleton))
-            keep.append(i)
-        except MocapArchiveError as exc:
+    for i, parsed in enumerate(host_map(lambda i: decoder.parse(*items[i]), range(len(items)))):
+        if isinstance(parsed, MocapArchiveError):
             if errors == "raise":
-                raise type(exc)(f"clip {i}: {exc}") from None
-            failed[i] = str(exc)
+                raise type(parsed)(f"clip {i}: {parsed}") from None
+            failed[i] = str(parsed)
+        else:
+            coded.append(parsed)
+            keep.append(i)
     kept_sels = [sels[i] for i in keep]
     if decoder.use_kernels:
         good = decode_coded(coded, kept_sels, device, world=world, workspace=decoder._workspace(device))
+        late = {keep[p]: reason for p, reason in good.failed.items()}
+        if late and errors == "raise":
+            i = min(late)
+            raise CorruptClipError(f"clip {i}: {late[i]}")
+        failed.update(late)
     else:
         good = _numpy_batch(coded, kept_sels, device, world)
     return _with_failed(good, keep, failed, items)
@@ -390,8 +413,8 @@ def _numpy_batch(coded: list[CodedClip], sels: list[slice | None], device: str, 
 
 def _with_failed(good: DecodedBatch, keep: list[int], failed: dict[int, str], items) -> DecodedBatch:
     """``good`` (the decoded clips ``keep`` of ``items``) with zero-frame entries for the others."""
-    if not failed:
-        return good
+    if len(keep) == len(items):
+        return replace(good, failed=failed)
     n = len(items)
     pos = np.full(n, -1, np.int64)
     pos[keep] = np.arange(len(keep))

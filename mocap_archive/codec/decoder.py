@@ -19,6 +19,7 @@ from collections.abc import Sequence
 from mocap_archive.codec.clips import CodedClip, DecodedClip, decode_numpy, parse_clip
 from mocap_archive.codec.decode_batch import DecodedBatch, Workspace, decode_coded, decode_items
 from mocap_archive.codec.layout import Layout
+from mocap_archive.errors import CorruptClipError
 from mocap_archive.skeleton import Skeleton
 
 __all__ = ["DecodedClip", "DecodedBatch", "Decoder", "decode"]
@@ -46,7 +47,10 @@ class Decoder:
         coded = self.parse(data, skeleton)
         if not self.use_kernels:
             return decode_numpy(coded, frames)
-        return decode_coded([coded], [frames], "cpu", world=False, workspace=self._workspace("cpu")).clip(0)
+        batch = decode_coded([coded], [frames], "cpu", world=False, workspace=self._workspace("cpu"))
+        if batch.failed:
+            raise CorruptClipError(batch.failed[0])
+        return batch.clip(0)
 
     def decode_many(
         self,

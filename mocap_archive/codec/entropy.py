@@ -23,6 +23,7 @@ import numpy as np
 import zstandard
 
 from ..errors import CorruptClipError, SettingsError
+from ..kernels.symbols import ESC
 
 __all__ = [
     "StreamCoder",
@@ -42,7 +43,7 @@ __all__ = [
 CODER_IDS: dict[str, int] = {"zstd": 1, "rans": 2}
 DEFAULT_CODER = "zstd"
 
-_ESC = 255  # zstd coder: byte value that announces an escaped (large) value
+_ESC = ESC  # zstd coder: byte value that announces an escaped (large) value
 _MAX_VARINT = 10  # LEB128 bytes of a 64-bit value
 
 
