@@ -15,12 +15,11 @@ stream over a flat batch: stream ``i`` has ``stream_length[i]`` values at
 ``stream_start[i] + n * stream_stride[i]`` (stride 1 for streams laid end to end; ``S_c`` for
 a clip's frame-major ``(F, S)`` block, as ``kernels.quantize`` writes ``q``). Residuals use the
 same layout: position ``n = 0`` holds the first value ``q[0]`` itself and position ``n >= 1``
-the residual of frame ``n`` (row ``n - 1`` of :func:`residuals_numpy`).
+the residual of frame ``n`` (row ``n - 1`` of :func:`residuals_numpy`). The decoder's
+integration (the inverse) runs in ``kernels.reconstruct``, over its own batch layout.
 """
 
 from __future__ import annotations
-
-from collections.abc import Sequence
 
 import numpy as np
 import warp as wp
@@ -34,11 +33,8 @@ __all__ = [
     "residual_cost",
     "choose_predictors_numpy",
     "choose_predictors_kernel",
-    "integrate_kernel",
     "StreamLayout",
     "choose_predictors",
-    "integrate",
-    "integrate_streams",
 ]
 
 LAST, LINEAR, DAMPED = 0, 1, 2
@@ -113,17 +109,6 @@ def floor_half(x: wp.int64) -> wp.int64:
 
 
 @wp.func
-def integrated_delta(predictor: int, n: int, prev_d: wp.int64, r: wp.int64) -> wp.int64:
-    """Frame ``n >= 1``'s delta from its residual ``r`` and the previous delta: the inverse of
-    :func:`predictor_residual`, shared by every integration kernel."""
-    if n == 1 or predictor == LAST:
-        return r
-    if predictor == LINEAR:
-        return prev_d + r
-    return floor_half(prev_d) + r
-
-
-@wp.func
 def bit_cost(r: wp.int64) -> wp.float64:
     """One term of :func:`residual_cost`."""
     return wp.log2(wp.float64(1.0) + wp.float64(2.0) * wp.float64(wp.abs(r)))
@@ -189,33 +174,6 @@ def choose_predictors_kernel(
         prev_d = d
 
 
-@wp.kernel
-def integrate_kernel(
-    residuals: wp.array(dtype=wp.int64),
-    predictor: wp.array(dtype=wp.int32),
-    stream_start: wp.array(dtype=wp.int32),
-    stream_length: wp.array(dtype=wp.int32),
-    stream_stride: wp.array(dtype=wp.int32),
-    # outputs
-    q: wp.array(dtype=wp.int64),
-):
-    """Inverse of :func:`choose_predictors_kernel` (the decoder's sequential recursion)."""
-    i = wp.tid()
-    start = stream_start[i]
-    length = stream_length[i]
-    stride = stream_stride[i]
-    pid = predictor[i]
-    if length == 0:
-        return
-    value = residuals[start]
-    q[start] = value
-    d = wp.int64(0)
-    for n in range(1, length):
-        d = integrated_delta(pid, n, d, residuals[start + n * stride])
-        value = value + d
-        q[start + n * stride] = value
-
-
 class StreamLayout:
     """Per-stream ``start``, ``length`` and ``stride`` (int32 ``(N,)`` Warp arrays on one device)."""
 
@@ -275,41 +233,3 @@ def choose_predictors(
         device=dev,
     )
     return residuals, ids, cost
-
-
-def integrate(residuals: wp.array, predictor: wp.array, layout: StreamLayout, q: wp.array | None = None) -> wp.array:
-    """Inverse of :func:`choose_predictors`: int64 streams in ``residuals``' layout."""
-    dev = residuals.device
-    _check("residuals", residuals, wp.int64, layout.device, layout.extent)
-    _check("predictor", predictor, wp.int32, dev, layout.num_streams)
-    if q is None:
-        q = wp.zeros(residuals.shape[0], dtype=wp.int64, device=dev)
-    _check("q", q, wp.int64, dev, residuals.shape[0])
-    wp.launch(
-        integrate_kernel,
-        dim=layout.num_streams,
-        inputs=[residuals, predictor, layout.start, layout.length, layout.stride],
-        outputs=[q],
-        device=dev,
-    )
-    return q
-
-
-def integrate_streams(
-    first: np.ndarray, residuals: Sequence[np.ndarray], predictors: np.ndarray, device: wp.DeviceLike = "cpu"
-) -> np.ndarray:
-    """Stream-major int64 ``(S, F)`` from each stream's first value and its ``F - 1`` residuals
-    (as the entropy coder returns them), on :func:`integrate_kernel`: the decoder's fast path.
-    Each stream stays contiguous (numpy's per-predictor column gathers and cumsums cost
-    several times more), and the recursion runs in place: a thread reads each value before
-    it overwrites it."""
-    streams = len(first)
-    frames = 1 + (len(residuals[0]) if streams else 0)
-    flat = np.empty((streams, frames), np.int64)
-    flat[:, 0] = first
-    if streams:
-        np.stack(residuals, out=flat[:, 1:])
-    layout = StreamLayout(np.arange(streams) * frames, np.full(streams, frames), np.ones(streams), device)
-    buf = wp.array(flat.reshape(-1), dtype=wp.int64, device=device, copy=False)  # aliased on the CPU
-    integrate(buf, wp.array(np.asarray(predictors, np.int32), dtype=wp.int32, device=device), layout, q=buf)
-    return buf.numpy().reshape(streams, frames)

@@ -2,48 +2,61 @@
 
 Two launches over a flat batch (C clips with their own skeletons, layouts and lengths):
 
-1. :func:`integrate_clips` — one thread per stream runs the temporal recursion of
-   ``kernels.predict`` in place, turning first value + residuals into the integer stream;
-2. :func:`reconstruct` — one thread per output frame walks the joints in topological order the
-   way the numpy reference ``mocap_archive.codec.reconstruct.reconstruct`` does (LOCAL rotation
-   vectors to quaternions, DIRECTION joints from direction and twist against the decoded parent,
-   FIXED and NONE joints from their tables, coded position channels in place), and, where asked,
-   forward kinematics in the same thread (``kernels.fk.fk_numpy``'s world positions and rotations).
+1. :func:`integrate_clips` — each task integrates ``width`` consecutive streams of a clip with
+   the temporal predictors of ``kernels.predict`` (first value + residuals -> integers) and
+   writes their values ``q * step``, frame-major;
+2. :func:`reconstruct` — each task rebuilds ``block`` consecutive output frames the way the
+   numpy reference ``mocap_archive.codec.reconstruct.reconstruct`` does: LOCAL rotation vectors
+   to quaternions, FIXED and NONE joints from their tables, coded position channels in place;
+   then, for clips whose ``WORLD`` is set, DIRECTION joints from direction and twist against
+   the decoded parent, and forward kinematics (``kernels.fk.fk_numpy``'s world transforms).
 
-Both run on the CPU (one core) and on CUDA alike; float64 throughout, so devices agree to
+The same kernels run on the CPU (one core) and on CUDA; only the decomposition differs: on the
+CPU a task takes 8 streams (a frame's 8 values fill a cache line) and 64 frames, on a GPU one
+stream and one frame (parallelism). The inner loops are native snippets: Warp's array indexing
+(negative-index wrap, a bounds-checked address a value) cost about 2.5x in them. Float64
+throughout; on the CPU the result does not depend on the decomposition, and devices agree to
 round-off (FMA contraction may differ in the last bits).
 
 Flat layout (see :mod:`mocap_archive.kernels.batch` for the sample layout):
 
-- ``q`` int64: stream ``s`` of clip ``c`` holds its integrated frames at
-  ``q[clip[Q_BASE] + s * clip[STREAM_LEN] + f]`` for ``f < STREAM_LEN`` (stream-major, each stream
-  contiguous). Before :func:`integrate_clips`, position 0 holds the first value and position ``n``
-  the residual of frame ``n``; afterwards the integers. A clip's ``STREAM_LEN`` may stop short of
-  its frame count: the recursion only needs the frames up to the last one decoded.
+- ``res`` int64, the entropy stage's output: stream ``s`` of clip ``c`` at
+  ``res[clip[Q_BASE] + s * clip[STREAM_LEN] + n]``, position 0 its first value and ``n >= 1`` the
+  residual of frame ``n``. ``STREAM_LEN`` may stop short of the clip's frames: the recursion only
+  needs the frames up to the last one decoded.
+- ``vals`` float64, integration's output: frame ``n`` of clip ``c``'s stream ``s`` at
+  ``vals[clip[Q_BASE] + n * clip[STREAMS] + s]`` (frame-major: a frame's values are contiguous).
 - ``clip_frame_start`` int32 ``(C + 1,)``: clip c's output frames are global frames
   ``[clip_frame_start[c], clip_frame_start[c+1])``; output frame ``k`` of clip c is coded frame
   ``FRAME0 + k * FRAME_STEP`` (a ``frames=slice``).
-- per stream (``clip[STREAM_START] + s``): ``predictor`` int32, ``step`` float64;
-- per joint (``clip[JOINT_START] + j``): ``joint_code`` (:data:`JointCode`: rotation mode,
-  parent, first rotation stream, coded translation stream per axis or -1) and the float tables of
-  ``kernels.quantize.JointTables``;
+- per stream (``clip[STREAM_START] + s``): ``predictor`` int32, ``step`` float64, ``stream_clip``;
+- per joint (``clip[JOINT_START] + j``): ``joint_code`` (:data:`JointCode`) and the float tables
+  of ``kernels.quantize.JointTables``;
 - outputs, per sample (``clip[SAMPLE_START] + k * JOINTS + j``): ``lrot``, ``ltrans`` and, for
-  clips whose ``WORLD`` is set, ``grot``, ``gpos``. DIRECTION joints need the decoded parent's
-  world rotation, so their clips always set ``WORLD``.
+  clips with ``WORLD`` (DIRECTION joints need their parents' world rotations, so their clips
+  always set it), ``grot``, ``gpos``.
 
 Segments (a clip's streams restarting at segment boundaries) map onto this layout as more
 streams: one per (stream, segment), each with its own first value.
+
+Rotation vectors become quaternions without trigonometric calls (two libm calls a joint a frame
+were the decoder's costliest maths): with ``h = angle / 4`` and ``x = h**2``, ``sin(h) / h``
+and ``cos(h)`` are even Taylor series in ``x``; on ``angle <= 8`` their first 12 and 13 terms
+leave a remainder below 1e-18, and two double-angle steps give ``sin(angle / 2) / angle = S C / 2``
+and ``cos(angle / 2) = C**2 - x S**2``. That matches the libm form of
+``kernels.quantize.rotvec_to_quat`` to a few ulps (tests: 1e-15). Decoded rotation vectors stay
+below 2 pi plus a step; longer ones (only from hostile bytes) take the libm form.
 """
 
 from __future__ import annotations
 
 import math
+import string
 from dataclasses import dataclass
 
 import numpy as np
 import warp as wp
 
-from mocap_archive.kernels.predict import integrated_delta
 from mocap_archive.kernels.quantize import (
     DIRECTION,
     FIXED,
@@ -53,12 +66,13 @@ from mocap_archive.kernels.quantize import (
     direction_rotation,
     spherical_to_unit,
 )
-from mocap_archive.kernels.quantize import rotvec_to_quat as rotvec_to_quat_trig
 
 __all__ = [
     "ClipInfo",
     "JointCode",
     "CLIP_FIELDS",
+    "CPU_WIDTH",
+    "CPU_BLOCK",
     "rotvec_to_quat",
     "joint_codes",
     "DecodeArrays",
@@ -75,46 +89,129 @@ FRAME0, FRAME_STEP, Q_BASE, STREAM_LEN, STREAM_START, STREAMS, JOINT_START, JOIN
 ClipInfo = wp.types.vector(length=len(CLIP_FIELDS), dtype=wp.int32)
 #: per joint: rotation mode, parent (-1 root), first rotation stream (-1), translation stream x, y, z (-1)
 JointCode = wp.types.vector(length=6, dtype=wp.int32)
+#: task sizes on the CPU: streams an integration task takes, frames a reconstruction task takes
+CPU_WIDTH, CPU_BLOCK = 8, 64
 
-# ---- rotation vector -> quaternion without trigonometric calls ---------------------------------
-#
-# sin and cos of the half angle are the decoder's costliest maths (two libm calls a joint a frame).
-# With h = angle / 4 and x = h**2, sin(h) / h and cos(h) are even Taylor series in x; on
-# angle <= 8 (x <= 4) the first 12 and 13 terms leave a remainder below 1e-18, and two
-# double-angle steps give sin(angle / 2) / angle = S C / 2 and cos(angle / 2) = C**2 - x S**2.
-# The result matches the libm form to a few ulps (tests: 1e-15); decoded rotation vectors stay
-# below 2 pi plus a step, and larger ones (only from hostile bytes) take the libm form.
-
-_S = [wp.constant(wp.float64((-1) ** n / math.factorial(2 * n + 1))) for n in range(12)]
-_C = [wp.constant(wp.float64((-1) ** n / math.factorial(2 * n))) for n in range(13)]
-_POLY_MAX_ANGLE2 = wp.constant(wp.float64(64.0))
-_QUARTER2 = wp.constant(wp.float64(0.0625))
+# ---- native snippets -------------------------------------------------------------------------
 
 
-@wp.func
-def _sinc_cos_quarter(x: wp.float64) -> wp.vec2d:
-    """(sin(h) / h, cos(h)) for ``x = h**2 <= 4``, evaluated in Estrin form (short dependency
-    chains, so consecutive joints overlap in the CPU's pipelines)."""
-    x2 = x * x
-    x4 = x2 * x2
-    x8 = x4 * x4
-    s = ((wp.static(_S[0]) + wp.static(_S[1]) * x) + (wp.static(_S[2]) + wp.static(_S[3]) * x) * x2) + ((wp.static(_S[4]) + wp.static(_S[5]) * x) + (wp.static(_S[6]) + wp.static(_S[7]) * x) * x2) * x4
-    s = s + ((wp.static(_S[8]) + wp.static(_S[9]) * x) + (wp.static(_S[10]) + wp.static(_S[11]) * x) * x2) * x8
-    c = ((wp.static(_C[0]) + wp.static(_C[1]) * x) + (wp.static(_C[2]) + wp.static(_C[3]) * x) * x2) + ((wp.static(_C[4]) + wp.static(_C[5]) * x) + (wp.static(_C[6]) + wp.static(_C[7]) * x) * x2) * x4
-    c = c + ((wp.static(_C[8]) + wp.static(_C[9]) * x) + (wp.static(_C[10]) + wp.static(_C[11]) * x) * x2 + wp.static(_C[12]) * x4) * x8
-    return wp.vec2d(s, c)
+def _poly(coefficients: list[float], x: str, x2: str, x4: str, x8: str) -> str:
+    """C text of ``sum c_n x**n`` (n < 16) in Estrin form: short dependency chains, so the
+    rotations of consecutive joints overlap in the CPU's pipelines."""
+    c = [repr(v) for v in coefficients] + ["0.0"] * (16 - len(coefficients))
+    pairs = [f"({c[2 * i]} + {c[2 * i + 1]} * {x})" for i in range(8)]
+    quads = [f"({pairs[2 * i]} + {pairs[2 * i + 1]} * {x2})" for i in range(4)]
+    return f"(({quads[0]} + {quads[1]} * {x4}) + ({quads[2]} + {quads[3]} * {x4}) * {x8})"
 
 
-@wp.func
+_ROTVEC = string.Template("""{
+    const double a2_ = $x0 * $x0 + $x1 * $x1 + $x2 * $x2;
+    if (a2_ <= 64.0) {
+        const double x_ = a2_ * 0.0625, x2_ = x_ * x_, x4_ = x2_ * x2_, x8_ = x4_ * x4_;
+        const double s_ = $S, c_ = $C;
+        const double k_ = 0.5 * s_ * c_;
+        $out[0] = $x0 * k_; $out[1] = $x1 * k_; $out[2] = $x2 * k_; $out[3] = c_ * c_ - x_ * s_ * s_;
+    } else {
+        const double a_ = wp::sqrt(a2_), k_ = wp::sin(0.5 * a_) / a_;
+        $out[0] = $x0 * k_; $out[1] = $x1 * k_; $out[2] = $x2 * k_; $out[3] = wp::cos(0.5 * a_);
+    }
+}""").safe_substitute(
+    S=_poly([(-1) ** n / math.factorial(2 * n + 1) for n in range(12)], "x_", "x2_", "x4_", "x8_"),
+    C=_poly([(-1) ** n / math.factorial(2 * n) for n in range(13)], "x_", "x2_", "x4_", "x8_"),
+)
+
+
+def _rotvec_c(x0: str, x1: str, x2: str, out: str) -> str:
+    """C block writing the quaternion of rotation vector ``(x0, x1, x2)`` to ``out[0..3]``."""
+    return string.Template(_ROTVEC).substitute(x0=x0, x1=x1, x2=x2, out=out)
+
+
+@wp.func_native(
+    "double o[4];\n" + _rotvec_c("r[0]", "r[1]", "r[2]", "o") + "\nreturn wp::quat_t<double>(o[0], o[1], o[2], o[3]);"
+)
 def rotvec_to_quat(r: wp.vec3d) -> wp.quatd:
-    """``rotations.rotvec_to_quat`` for one rotation vector, trig-free (see above)."""
-    a2 = wp.dot(r, r)
-    if a2 > _POLY_MAX_ANGLE2:
-        return rotvec_to_quat_trig(r)
-    x = a2 * _QUARTER2
-    sc = _sinc_cos_quarter(x)
-    k = wp.float64(0.5) * sc[0] * sc[1]
-    return wp.quatd(r[0] * k, r[1] * k, r[2] * k, sc[1] * sc[1] - x * sc[0] * sc[0])
+    """``rotations.rotvec_to_quat`` for one rotation vector, trig-free (see the module docstring).
+    The same code as the decoder's loops: kernels that call it reconstruct what it decodes."""
+    ...
+
+
+_INTEGRATE_RUN = """
+// streams [s0, s0 + n) of one clip, up to 8 at a time held in registers
+const long long* r = res.data + base;
+double* v = vals.data + base;
+for (int k0 = s0; k0 < s0 + n; k0 += 8) {
+    const int w = (s0 + n - k0) < 8 ? (s0 + n - k0) : 8;
+    unsigned long long val[8], d[8];
+    int p[8];
+    double sc[8];
+    for (int k = 0; k < w; ++k) {
+        val[k] = length > 0 ? (unsigned long long)r[(k0 + k) * length] : 0ull;
+        d[k] = 0ull;
+        p[k] = predictor.data[sb + k0 + k];
+        sc[k] = step.data[sb + k0 + k];
+        if (length > 0) v[k0 + k] = (double)(long long)val[k] * sc[k];
+    }
+    for (int f = 1; f < length; ++f) {
+        double* row = v + f * streams;
+        for (int k = 0; k < w; ++k) {
+            // kernels.predict: frame 1 and "last" add the residual to the previous value,
+            // "linear" the residual plus the previous delta, "damped" plus floor(delta / 2);
+            // unsigned adds wrap like numpy's int64 (a signed overflow would be undefined)
+            const unsigned long long x = (unsigned long long)r[(k0 + k) * length + f];
+            const unsigned long long dd = (f == 1 || p[k] == 0) ? x
+                : (p[k] == 1 ? d[k] + x : (unsigned long long)((long long)d[k] >> 1) + x);
+            d[k] = dd;
+            val[k] += dd;
+            row[k0 + k] = (double)(long long)val[k] * sc[k];
+        }
+    }
+}
+"""
+
+
+@wp.func_native(_INTEGRATE_RUN)
+def _integrate_run(
+    res: wp.array(dtype=wp.int64), vals: wp.array(dtype=wp.float64), predictor: wp.array(dtype=wp.int32),
+    step: wp.array(dtype=wp.float64), base: int, length: int, streams: int, sb: int, s0: int, n: int,
+): ...
+
+
+_LOCAL_RUN = """
+// output frames [k0, k0 + n) of one clip: LOCAL / FIXED / NONE rotations, every translation
+const int* codes = (const int*)joint_code.data + 6 * jb;
+const double* fixed = (const double*)fixed_rot.data + 4 * jb;
+const double* offsets = (const double*)base_trans.data + 3 * jb;
+for (int i = 0; i < n; ++i) {
+    const double* row = vals.data + base + (frame0 + (k0 + i) * frame_step) * streams;
+    double* lr = (double*)lrot.data + 4 * (ob + (k0 + i) * joints);
+    double* lt = (double*)ltrans.data + 3 * (ob + (k0 + i) * joints);
+    for (int j = 0; j < joints; ++j, lr += 4, lt += 3) {
+        const int* code = codes + 6 * j;
+        const int mode = code[0];
+        if (mode == $LOCAL) {
+            const double* x = row + code[2];
+            $ROTVEC
+        } else if (mode == $FIXED) {
+            const double* f = fixed + 4 * j;
+            lr[0] = f[0]; lr[1] = f[1]; lr[2] = f[2]; lr[3] = f[3];
+        } else {  // NONE; DIRECTION joints are done by the world loop
+            lr[0] = 0.0; lr[1] = 0.0; lr[2] = 0.0; lr[3] = 1.0;
+        }
+        const double* o = offsets + 3 * j;
+        lt[0] = code[3] >= 0 ? row[code[3]] : o[0];
+        lt[1] = code[4] >= 0 ? row[code[4]] : o[1];
+        lt[2] = code[5] >= 0 ? row[code[5]] : o[2];
+    }
+}
+"""
+
+
+@wp.func_native(string.Template(_LOCAL_RUN).substitute(LOCAL=LOCAL, FIXED=FIXED, ROTVEC=_rotvec_c("x[0]", "x[1]", "x[2]", "lr")))
+def _local_run(
+    vals: wp.array(dtype=wp.float64), base: int, streams: int, frame0: int, frame_step: int, k0: int, n: int,
+    joint_code: wp.array(dtype=JointCode), fixed_rot: wp.array(dtype=wp.quatd), base_trans: wp.array(dtype=wp.vec3d),
+    jb: int, joints: int, ob: int, lrot: wp.array(dtype=wp.quatd), ltrans: wp.array(dtype=wp.vec3d),
+): ...
 
 
 # ---- tables --------------------------------------------------------------------------------------
@@ -137,7 +234,7 @@ class DecodeArrays:
 
     clip_frame_start: wp.array  # int32 (C + 1,)
     clip: wp.array  # ClipInfo (C,)
-    stream_clip: wp.array  # int32 (streams,): clip of each stream, for the integration launch
+    stream_clip: wp.array  # int32 (streams,)
     predictor: wp.array  # int32 (streams,)
     step: wp.array  # float64 (streams,)
     joint_code: wp.array  # JointCode (joints,)
@@ -162,27 +259,29 @@ def integrate_clips_kernel(
     clip: wp.array(dtype=ClipInfo),
     stream_clip: wp.array(dtype=wp.int32),
     predictor: wp.array(dtype=wp.int32),
-    # in place: first value + residuals in, integers out
-    q: wp.array(dtype=wp.int64),
+    step: wp.array(dtype=wp.float64),
+    num_streams: int,
+    width: int,
+    res: wp.array(dtype=wp.int64),
+    # outputs
+    vals: wp.array(dtype=wp.float64),
 ):
-    """One thread per stream of the batch; a thread reads each value before it overwrites it."""
-    i = wp.tid()
-    c = stream_clip[i]
-    info = clip[c]
-    length = info[STREAM_LEN]
-    start = info[Q_BASE] + (i - info[STREAM_START]) * length
-    pid = predictor[i]
-    value = q[start]
-    d = wp.int64(0)
-    for n in range(1, length):
-        d = integrated_delta(pid, n, d, q[start + n])
-        value = value + d
-        q[start + n] = value
+    """Task ``t`` integrates global streams ``[t * width, (t + 1) * width)`` (split by clip)."""
+    s = wp.tid() * width
+    end = wp.min(s + width, num_streams)
+    while s < end:
+        c = stream_clip[s]
+        info = clip[c]
+        sb = info[STREAM_START]
+        n = wp.min(end, sb + info[STREAMS]) - s
+        _integrate_run(res, vals, predictor, step, info[Q_BASE], info[STREAM_LEN], info[STREAMS], sb, s - sb, n)
+        s += n
 
 
 @wp.func
 def _clip_of(clip_frame_start: wp.array(dtype=wp.int32), num_clips: int, t: int) -> int:
-    """The clip whose output frames hold global frame ``t`` (binary search; empty clips skipped)."""
+    """The clip whose output frames hold global frame ``t``: the last c with start <= t (so
+    clips without frames are passed over)."""
     lo = int(0)
     hi = num_clips
     while hi - lo > 1:
@@ -195,8 +294,34 @@ def _clip_of(clip_frame_start: wp.array(dtype=wp.int32), num_clips: int, t: int)
 
 
 @wp.func
-def _value(q: wp.array(dtype=wp.int64), step: wp.array(dtype=wp.float64), qb: int, length: int, sb: int, s: int) -> wp.float64:
-    return wp.float64(q[qb + s * length]) * step[sb + s]
+def _world_frame(
+    vals: wp.array(dtype=wp.float64), row: int, jb: int, joints: int, ob: int,
+    joint_code: wp.array(dtype=JointCode), pole_frame: wp.array(dtype=wp.mat33d), rest_axis: wp.array(dtype=wp.vec3d),
+    lrot: wp.array(dtype=wp.quatd), ltrans: wp.array(dtype=wp.vec3d), grot: wp.array(dtype=wp.quatd), gpos: wp.array(dtype=wp.vec3d),
+):
+    """One frame's DIRECTION joints (from their decoded parents) and world transforms."""
+    zero = wp.float64(0.0)
+    for j in range(joints):
+        jj = jb + j
+        code = joint_code[jj]
+        p = code[1]
+        parent_rot = wp.quatd(zero, zero, zero, wp.float64(1.0))
+        if p >= 0:
+            parent_rot = grot[ob + p]
+        local = lrot[ob + j]
+        if code[0] == DIRECTION:
+            col = row + code[2]
+            u = spherical_to_unit(vals[col], vals[col + 1], pole_frame[jj])
+            reference = direction_reference(parent_rot, rest_axis[jj], u)
+            local = wp.quat_inverse(parent_rot) * direction_rotation(reference, u, vals[col + 2])
+            lrot[ob + j] = local
+        tr = ltrans[ob + j]
+        if p >= 0:
+            grot[ob + j] = parent_rot * local
+            gpos[ob + j] = gpos[ob + p] + wp.quat_rotate(parent_rot, tr)
+        else:
+            grot[ob + j] = local
+            gpos[ob + j] = tr
 
 
 @wp.kernel(enable_backward=False)
@@ -204,8 +329,9 @@ def reconstruct_kernel(
     clip_frame_start: wp.array(dtype=wp.int32),
     clip: wp.array(dtype=ClipInfo),
     num_clips: int,
-    q: wp.array(dtype=wp.int64),
-    step: wp.array(dtype=wp.float64),
+    num_frames: int,
+    block: int,
+    vals: wp.array(dtype=wp.float64),
     joint_code: wp.array(dtype=JointCode),
     fixed_rot: wp.array(dtype=wp.quatd),
     base_trans: wp.array(dtype=wp.vec3d),
@@ -217,99 +343,78 @@ def reconstruct_kernel(
     grot: wp.array(dtype=wp.quatd),
     gpos: wp.array(dtype=wp.vec3d),
 ):
-    """One thread per output frame of the batch (see the module docstring)."""
-    t = wp.tid()
-    c = _clip_of(clip_frame_start, num_clips, t)
-    info = clip[c]
-    k = t - clip_frame_start[c]
-    length = info[STREAM_LEN]
-    qb = info[Q_BASE] + info[FRAME0] + k * info[FRAME_STEP]
-    sb = info[STREAM_START]
-    jb = info[JOINT_START]
-    joints = info[JOINTS]
-    ob = info[SAMPLE_START] + k * joints
-    world = info[WORLD]
-    zero = wp.float64(0.0)
-    identity = wp.quatd(zero, zero, zero, wp.float64(1.0))
-    for j in range(joints):
-        jj = jb + j
-        code = joint_code[jj]
-        mode = code[0]
-        p = code[1]
-        col = code[2]
-        parent_rot = identity
-        if world != 0 and p >= 0:
-            parent_rot = grot[ob + p]
-        local = identity
-        if mode == FIXED:
-            local = fixed_rot[jj]
-        elif mode == LOCAL:
-            local = rotvec_to_quat(
-                wp.vec3d(_value(q, step, qb, length, sb, col), _value(q, step, qb, length, sb, col + 1),
-                         _value(q, step, qb, length, sb, col + 2))
-            )
-        elif mode == DIRECTION:
-            u = spherical_to_unit(_value(q, step, qb, length, sb, col), _value(q, step, qb, length, sb, col + 1), pole_frame[jj])
-            reference = direction_reference(parent_rot, rest_axis[jj], u)
-            local = wp.quat_inverse(parent_rot) * direction_rotation(reference, u, _value(q, step, qb, length, sb, col + 2))
-        lrot[ob + j] = local
-        tr = base_trans[jj]
-        for a in range(3):
-            tc = code[3 + a]
-            if tc >= 0:
-                tr[a] = _value(q, step, qb, length, sb, tc)
-        ltrans[ob + j] = tr
-        if world != 0:
-            if p >= 0:
-                grot[ob + j] = parent_rot * local
-                gpos[ob + j] = gpos[ob + p] + wp.quat_rotate(parent_rot, tr)
-            else:
-                grot[ob + j] = local
-                gpos[ob + j] = tr
+    """Task ``t`` rebuilds global output frames ``[t * block, (t + 1) * block)`` (split by clip)."""
+    g = wp.tid() * block
+    end = wp.min(g + block, num_frames)
+    while g < end:
+        c = _clip_of(clip_frame_start, num_clips, g)
+        info = clip[c]
+        k0 = g - clip_frame_start[c]
+        n = wp.min(end, clip_frame_start[c + 1]) - g
+        base = info[Q_BASE]
+        streams = info[STREAMS]
+        jb = info[JOINT_START]
+        joints = info[JOINTS]
+        ob = info[SAMPLE_START]
+        _local_run(vals, base, streams, info[FRAME0], info[FRAME_STEP], k0, n, joint_code, fixed_rot, base_trans,
+                   jb, joints, ob, lrot, ltrans)
+        if info[WORLD] != 0:
+            for i in range(n):
+                k = k0 + i
+                _world_frame(vals, base + (info[FRAME0] + k * info[FRAME_STEP]) * streams, jb, joints, ob + k * joints,
+                             joint_code, pole_frame, rest_axis, lrot, ltrans, grot, gpos)
+        g += n
 
 
 # ---- launches ------------------------------------------------------------------------------------
 
 
-def _check(name: str, arr: wp.array, dtype, device: wp.Device, rows: int) -> None:
-    if arr.dtype != dtype or arr.device != device or arr.shape[0] < rows:
+def _check(name: str, arr: wp.array, dtype, device: wp.Device) -> None:
+    if arr.dtype != dtype or arr.device != device or (arr.size and not arr.is_contiguous):
         raise ValueError(
-            f"{name}: expected {dtype.__name__} with at least {rows} rows on {device}; "
+            f"{name}: expected a contiguous {dtype.__name__} array on {device}; "
             f"got {arr.dtype.__name__} {arr.shape} on {arr.device}"
         )
 
 
-def integrate_clips(arrays: DecodeArrays, q: wp.array) -> None:
-    """Integrate every stream of the batch in ``q``, in place (stage 1)."""
-    _check("q", q, wp.int64, arrays.device, 0)
+def integrate_clips(arrays: DecodeArrays, res: wp.array, vals: wp.array, width: int | None = None) -> None:
+    """Integrate every stream of the batch: ``res`` (residuals) -> ``vals`` (values), stage 1.
+    ``width``: streams a task (default: :data:`CPU_WIDTH` on the CPU, 1 on a GPU)."""
+    dev = arrays.device
+    _check("res", res, wp.int64, dev)
+    _check("vals", vals, wp.float64, dev)
+    width = width or (CPU_WIDTH if dev.is_cpu else 1)
     if arrays.num_streams:
         wp.launch(
             integrate_clips_kernel,
-            dim=arrays.num_streams,
-            inputs=[arrays.clip, arrays.stream_clip, arrays.predictor],
-            outputs=[q],
-            device=arrays.device,
+            dim=-(-arrays.num_streams // width),
+            inputs=[arrays.clip, arrays.stream_clip, arrays.predictor, arrays.step, arrays.num_streams, width, res],
+            outputs=[vals],
+            device=dev,
         )
 
 
 def reconstruct(
-    arrays: DecodeArrays, q: wp.array, lrot: wp.array, ltrans: wp.array, grot: wp.array, gpos: wp.array
+    arrays: DecodeArrays, vals: wp.array, lrot: wp.array, ltrans: wp.array, grot: wp.array, gpos: wp.array,
+    block: int | None = None,
 ) -> None:
-    """Local transforms (and world ones for clips with ``WORLD``) of every output frame (stage 2).
+    """Local transforms (and world ones for clips with ``WORLD``) of every output frame, stage 2.
 
-    ``grot`` / ``gpos`` may be empty when no clip of the batch sets ``WORLD``.
+    ``grot`` / ``gpos`` may be empty when no clip of the batch sets ``WORLD``. ``block``: frames
+    a task (default: :data:`CPU_BLOCK` on the CPU, 1 on a GPU).
     """
     dev = arrays.device
-    _check("q", q, wp.int64, dev, 0)
+    _check("vals", vals, wp.float64, dev)
     for name, arr, dtype in (("lrot", lrot, wp.quatd), ("ltrans", ltrans, wp.vec3d),
                              ("grot", grot, wp.quatd), ("gpos", gpos, wp.vec3d)):
-        _check(name, arr, dtype, dev, 0)
+        _check(name, arr, dtype, dev)
+    block = block or (CPU_BLOCK if dev.is_cpu else 1)
     if arrays.num_frames:
         wp.launch(
             reconstruct_kernel,
-            dim=arrays.num_frames,
-            inputs=[arrays.clip_frame_start, arrays.clip, arrays.num_clips, q, arrays.step, arrays.joint_code,
-                    arrays.fixed_rot, arrays.base_trans, arrays.pole_frame, arrays.rest_axis],
+            dim=-(-arrays.num_frames // block),
+            inputs=[arrays.clip_frame_start, arrays.clip, arrays.num_clips, arrays.num_frames, block, vals,
+                    arrays.joint_code, arrays.fixed_rot, arrays.base_trans, arrays.pole_frame, arrays.rest_axis],
             outputs=[lrot, ltrans, grot, gpos],
             device=dev,
         )

@@ -22,7 +22,6 @@ from mocap_archive.kernels.predict import (
     StreamLayout,
     choose_predictors,
     choose_predictors_numpy,
-    integrate,
     integrate_numpy,
     residuals_numpy,
 )
@@ -206,10 +205,6 @@ def test_predictor_kernels_match_numpy(warp_cpu, forced):
         np.testing.assert_array_equal(back, q)
         k += s
         off += f * s
-    q_back = integrate(
-        wp.array(r, dtype=wp.int64, device=warp_cpu), wp.array(ids, dtype=wp.int32, device=warp_cpu), layout
-    )
-    np.testing.assert_array_equal(q_back.numpy(), flat)
 
 
 def test_predictor_costs_match_numpy(warp_cpu):
@@ -239,7 +234,6 @@ def test_stride_one_layout(warp_cpu):
         ref_ids, ref_r = choose_predictors_numpy(q)
         assert pid == ref_ids[0]
         np.testing.assert_array_equal(r.numpy()[s + 1 : s + n], ref_r[:, 0])
-    np.testing.assert_array_equal(integrate(r, ids, layout).numpy(), flat)
 
 
 # ---- codec.batch ----------------------------------------------------------------------------

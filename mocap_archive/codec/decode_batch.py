@@ -200,13 +200,13 @@ class StreamBatch:
     has_direction: np.ndarray  # bool (C,)
     parents: np.ndarray  # int32 (total joints,)
     arrays: K.DecodeArrays
-    q: wp.array
+    vals: wp.array  # float64 stream values, frame-major (kernels.reconstruct)
     workspace: Workspace | None
     failed: dict[int, str] = field(default_factory=dict)  # position -> reason: rows not decoded
 
     @property
     def device(self) -> wp.Device:
-        return self.q.device
+        return self.vals.device
 
     def reconstruct(
         self, clips: np.ndarray, first: np.ndarray, step: np.ndarray, count: np.ndarray, world: bool
@@ -237,7 +237,7 @@ class StreamBatch:
             grot, gpos = _scratch(ws, "grot", wp.quatd, n, dev), _scratch(ws, "gpos", wp.vec3d, n, dev)
         else:
             grot, gpos = _scratch(ws, "grot", wp.quatd, 0, dev), _scratch(ws, "gpos", wp.vec3d, 0, dev)
-        K.reconstruct(arrays, self.q, lrot, ltrans, grot, gpos)
+        K.reconstruct(arrays, self.vals, lrot, ltrans, grot, gpos)
         return arrays, lrot, ltrans, (grot if world else None), (gpos if world else None), frame_start, sample_start
 
 
@@ -290,25 +290,22 @@ def integrate_coded(
     total = int(q_start[-1])
     failed: dict[int, str] = {}
     if dev.is_cpu if host_entropy is None else host_entropy:
-        if ws is not None:
-            q, view = ws.take("q", wp.int64, total)
-        else:
-            view = np.empty(total, np.int64)
-            q = wp.array(view, dtype=wp.int64, device=dev) if not dev.is_cpu else wp.array(view, dtype=wp.int64, copy=False)
+        q, view = ws.take("q", wp.int64, total) if ws is not None else (None, np.empty(total, np.int64))
         for i, (c, n, base) in enumerate(zip(coded, lengths, q_start)):
             try:
                 _host_rows(c, int(n), view[base : base + c.num_streams * n].reshape(c.num_streams, n))
             except MocapArchiveError as exc:
                 failed[i] = str(exc)
-        if not dev.is_cpu:
-            q = wp.array(view[:total], dtype=wp.int64, device=dev)
+        if q is None:
+            q = wp.array(view, dtype=wp.int64, device=dev, copy=not dev.is_cpu)
     else:
         q = _scratch(ws, "q", wp.int64, total, dev)
         failed = fill_streams(coded, lengths, q_start, q, _host_rows)
-    K.integrate_clips(arrays, q)
+    vals = _scratch(ws, "vals", wp.float64, total, dev)
+    K.integrate_clips(arrays, q, vals)
     has_direction = np.array([bool(np.any(c.layout.rot_mode == RotMode.DIRECTION)) for c in coded], bool)
     parents = _cat([c.layout.skeleton.parents for c in coded], ()).astype(np.int32)
-    return StreamBatch(list(coded), lengths, info, has_direction, parents, arrays, q, ws, failed)
+    return StreamBatch(list(coded), lengths, info, has_direction, parents, arrays, vals, ws, failed)
 
 
 def _cat(parts: list[np.ndarray], tail: tuple[int, ...]) -> np.ndarray:
