@@ -20,10 +20,12 @@ round-off (FMA contraction may differ in the last bits).
 
 Flat layout (see :mod:`mocap_archive.kernels.batch` for the sample layout):
 
-- ``res`` int64, the entropy stage's output: stream ``s`` of clip ``c`` at
-  ``res[clip[Q_BASE] + s * clip[STREAM_LEN] + n]``, position 0 its first value and ``n >= 1`` the
-  residual of frame ``n``. ``STREAM_LEN`` may stop short of the clip's frames: the recursion only
-  needs the frames up to the last one decoded.
+- residuals, the entropy stage's output, one of two kinds per stream (``rank``): int64 rows of
+  ``res``, stream ``s`` of clip ``c`` at ``res[clip[RES_BASE] + s * clip[STREAM_LEN] + n]``
+  (position 0 its first value, ``n >= 1`` the residual of frame ``n``), or the zstd coder's
+  one-byte symbols with their escapes (``kernels.symbols``), the first value in ``first``.
+  ``STREAM_LEN`` may stop short of the clip's frames: the recursion only needs the frames up
+  to the last one decoded.
 - ``vals`` float64, integration's output: frame ``n`` of clip ``c``'s stream ``s`` at
   ``vals[clip[Q_BASE] + n * clip[STREAMS] + s]`` (frame-major: a frame's values are contiguous).
 - ``clip_frame_start`` int32 ``(C + 1,)``: clip c's output frames are global frames
@@ -66,6 +68,7 @@ from mocap_archive.kernels.quantize import (
     direction_rotation,
     spherical_to_unit,
 )
+from mocap_archive.kernels.symbols import ESC, SymbolArrays
 
 __all__ = [
     "ClipInfo",
@@ -83,9 +86,10 @@ __all__ = [
 ]
 
 #: per-clip fields of :data:`ClipInfo`, in order
-CLIP_FIELDS = ("FRAME0", "FRAME_STEP", "Q_BASE", "STREAM_LEN", "STREAM_START", "STREAMS",
+CLIP_FIELDS = ("FRAME0", "FRAME_STEP", "RES_BASE", "Q_BASE", "STREAM_LEN", "STREAM_START", "STREAMS",
                "JOINT_START", "JOINTS", "SAMPLE_START", "WORLD")
-FRAME0, FRAME_STEP, Q_BASE, STREAM_LEN, STREAM_START, STREAMS, JOINT_START, JOINTS, SAMPLE_START, WORLD = range(10)
+(FRAME0, FRAME_STEP, RES_BASE, Q_BASE, STREAM_LEN, STREAM_START, STREAMS, JOINT_START, JOINTS, SAMPLE_START,
+ WORLD) = range(len(CLIP_FIELDS))
 ClipInfo = wp.types.vector(length=len(CLIP_FIELDS), dtype=wp.int32)
 #: per joint: rotation mode, parent (-1 root), first rotation stream (-1), translation stream x, y, z (-1)
 JointCode = wp.types.vector(length=6, dtype=wp.int32)
@@ -135,29 +139,42 @@ def rotvec_to_quat(r: wp.vec3d) -> wp.quatd:
     ...
 
 
-_INTEGRATE_RUN = """
-// streams [s0, s0 + n) of one clip, up to 8 at a time held in registers
-const long long* r = res.data + base;
+_INTEGRATE_RUN = string.Template("""
+// streams [s0, s0 + n) of one clip, up to 8 at a time held in registers; a stream's residuals
+// are int64 rows of res (rank < 0) or zstd symbols in content, escapes from esc_value
 double* v = vals.data + base;
 for (int k0 = s0; k0 < s0 + n; k0 += 8) {
     const int w = (s0 + n - k0) < 8 ? (s0 + n - k0) : 8;
     unsigned long long val[8], d[8];
-    int p[8];
+    const long long* rows[8];
+    const unsigned char* syms[8];
+    int p[8], cur[8];
     double sc[8];
     for (int k = 0; k < w; ++k) {
-        val[k] = length > 0 ? (unsigned long long)r[(k0 + k) * length] : 0ull;
+        const int s = sb + k0 + k, r = rank.data[s];
+        rows[k] = res.data + res_base + (k0 + k) * length;
+        syms[k] = r >= 0 ? content.data + sym_start.data[r] - 1 : content.data;  // symbol f - 1 is frame f's
+        cur[k] = r >= 0 ? esc_start.data[r] : 0;
+        val[k] = length > 0 ? (unsigned long long)(r >= 0 ? first.data[s] : rows[k][0]) : 0ull;
+        if (r >= 0) rows[k] = 0;
         d[k] = 0ull;
-        p[k] = predictor.data[sb + k0 + k];
-        sc[k] = step.data[sb + k0 + k];
+        p[k] = predictor.data[s];
+        sc[k] = step.data[s];
         if (length > 0) v[k0 + k] = (double)(long long)val[k] * sc[k];
     }
     for (int f = 1; f < length; ++f) {
         double* row = v + f * streams;
         for (int k = 0; k < w; ++k) {
+            unsigned long long x;
+            if (rows[k]) {
+                x = (unsigned long long)rows[k][f];
+            } else {
+                const unsigned long long b = syms[k][f];
+                x = b == $ESC ? (unsigned long long)esc_value.data[cur[k]++] : (b >> 1) ^ (0ull - (b & 1ull));
+            }
             // kernels.predict: frame 1 and "last" add the residual to the previous value,
             // "linear" the residual plus the previous delta, "damped" plus floor(delta / 2);
             // unsigned adds wrap like numpy's int64 (a signed overflow would be undefined)
-            const unsigned long long x = (unsigned long long)r[(k0 + k) * length + f];
             const unsigned long long dd = (f == 1 || p[k] == 0) ? x
                 : (p[k] == 1 ? d[k] + x : (unsigned long long)((long long)d[k] >> 1) + x);
             d[k] = dd;
@@ -166,13 +183,15 @@ for (int k0 = s0; k0 < s0 + n; k0 += 8) {
         }
     }
 }
-"""
+""").substitute(ESC=ESC)
 
 
 @wp.func_native(_INTEGRATE_RUN)
 def _integrate_run(
-    res: wp.array(dtype=wp.int64), vals: wp.array(dtype=wp.float64), predictor: wp.array(dtype=wp.int32),
-    step: wp.array(dtype=wp.float64), base: int, length: int, streams: int, sb: int, s0: int, n: int,
+    res: wp.array(dtype=wp.int64), rank: wp.array(dtype=wp.int32), first: wp.array(dtype=wp.int64),
+    content: wp.array(dtype=wp.uint8), sym_start: wp.array(dtype=wp.int32), esc_start: wp.array(dtype=wp.int32),
+    esc_value: wp.array(dtype=wp.int64), vals: wp.array(dtype=wp.float64), predictor: wp.array(dtype=wp.int32),
+    step: wp.array(dtype=wp.float64), res_base: int, base: int, length: int, streams: int, sb: int, s0: int, n: int,
 ): ...
 
 
@@ -263,6 +282,12 @@ def integrate_clips_kernel(
     num_streams: int,
     width: int,
     res: wp.array(dtype=wp.int64),
+    rank: wp.array(dtype=wp.int32),
+    first: wp.array(dtype=wp.int64),
+    content: wp.array(dtype=wp.uint8),
+    sym_start: wp.array(dtype=wp.int32),
+    esc_start: wp.array(dtype=wp.int32),
+    esc_value: wp.array(dtype=wp.int64),
     # outputs
     vals: wp.array(dtype=wp.float64),
 ):
@@ -274,7 +299,8 @@ def integrate_clips_kernel(
         info = clip[c]
         sb = info[STREAM_START]
         n = wp.min(end, sb + info[STREAMS]) - s
-        _integrate_run(res, vals, predictor, step, info[Q_BASE], info[STREAM_LEN], info[STREAMS], sb, s - sb, n)
+        _integrate_run(res, rank, first, content, sym_start, esc_start, esc_value, vals, predictor, step,
+                       info[RES_BASE], info[Q_BASE], info[STREAM_LEN], info[STREAMS], sb, s - sb, n)
         s += n
 
 
@@ -377,18 +403,25 @@ def _check(name: str, arr: wp.array, dtype, device: wp.Device) -> None:
         )
 
 
-def integrate_clips(arrays: DecodeArrays, res: wp.array, vals: wp.array, width: int | None = None) -> None:
-    """Integrate every stream of the batch: ``res`` (residuals) -> ``vals`` (values), stage 1.
-    ``width``: streams a task (default: :data:`CPU_WIDTH` on the CPU, 1 on a GPU)."""
+def integrate_clips(
+    arrays: DecodeArrays, res: wp.array, rank: wp.array, first: wp.array, symbols: SymbolArrays, vals: wp.array,
+    width: int | None = None,
+) -> None:
+    """Integrate every stream of the batch into ``vals`` (stage 1). Stream ``s`` reads its
+    residuals from ``res`` when ``rank[s] < 0``, else from zstd symbols ``rank[s]`` of
+    ``symbols`` (``kernels.symbols``), its first value then ``first[s]``. ``width``: streams a
+    task (default: :data:`CPU_WIDTH` on the CPU, 1 on a GPU)."""
     dev = arrays.device
-    _check("res", res, wp.int64, dev)
-    _check("vals", vals, wp.float64, dev)
+    for name, arr, dtype in (("res", res, wp.int64), ("rank", rank, wp.int32), ("first", first, wp.int64),
+                             ("vals", vals, wp.float64)):
+        _check(name, arr, dtype, dev)
     width = width or (CPU_WIDTH if dev.is_cpu else 1)
     if arrays.num_streams:
         wp.launch(
             integrate_clips_kernel,
             dim=-(-arrays.num_streams // width),
-            inputs=[arrays.clip, arrays.stream_clip, arrays.predictor, arrays.step, arrays.num_streams, width, res],
+            inputs=[arrays.clip, arrays.stream_clip, arrays.predictor, arrays.step, arrays.num_streams, width, res,
+                    rank, first, symbols.content, symbols.sym_start, symbols.esc_start, symbols.esc_value],
             outputs=[vals],
             device=dev,
         )

@@ -1,30 +1,29 @@
-"""The zstd stream coder's symbols to residuals on a device: the device half of its decode.
+"""The zstd stream coder's escapes on a device: the device half of its decode.
 
 The coder (``codec.entropy.ZstdStreamCoder``, whose numpy ``decode`` is the reference) stores
 each group of streams as one zstd frame holding ``main`` (one byte a value,
 ``min(zigzag(v), ESC)``, stream after stream) and then an escape section (``LEB128(zigzag(v) -
-ESC)`` for every ``ESC`` byte of ``main``, in order). zstd runs on the host; these kernels turn
-the decompressed frames into int64 residuals in the decoder's stream buffer, so only about one
-byte a value crosses the bus:
+ESC)`` for every ``ESC`` byte of ``main``, in order). zstd runs on the host; the decompressed
+frames go to the device as they are, and
 
 1. :data:`count_escapes_kernel` — one thread per stream counts its escape bytes;
 2. an exclusive scan of the counts numbers every escape of the batch (streams in frame order);
 3. :data:`decode_escapes_kernel` — one thread per group decodes its LEB128 section into those
    slots, checking what the numpy decoder checks (count, canonical form, width, no trailing
-   bytes) and flagging a damaged group instead of raising;
-4. :data:`expand_kernel` — one thread per stream writes its first value and residuals into the
-   stream buffer (``kernels.reconstruct``'s layout: position 0 the first value, then one
-   residual a frame), reading each escape's value from its slot.
+   bytes) and flagging a damaged group instead of raising.
 
-Flat layout: ``content`` uint8 holds every frame's bytes back to back. Per stream (in frame
-order): ``sym_start``/``sym_len`` its symbols in ``content``, ``out_start``/``out_len`` its rows
-in the stream buffer (``out_len`` may stop short of ``sym_len + 1``: only the frames needed),
-``first``. Per group: ``group_escapes``/``group_end`` the escape section in ``content``,
-``group_stream``/``group_streams`` its streams.
+Integration (``kernels.reconstruct``) then reads each value's byte straight from ``content``
+(:func:`symbol_value`) and, at an escape byte, the next slot of its stream: about one byte a
+value crosses the bus and is read, not eight.
+
+Flat layout: ``content`` uint8 holds every frame's bytes back to back. Per stream, in frame
+order: ``sym_start``/``sym_len`` its bytes in ``content``. Per group: ``group_escapes``/
+``group_end`` its escape section in ``content``, ``group_stream``/``group_streams`` its streams.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -32,22 +31,27 @@ import warp as wp
 
 __all__ = [
     "ESC",
-    "SymbolBatch",
+    "SymbolArrays",
     "count_escapes_kernel",
     "decode_escapes_kernel",
-    "expand_kernel",
-    "expand_symbols",
+    "decode_escapes",
+    "host_layout",
 ]
 
 #: escape byte of the zstd coder's ``main`` section (a format constant, shared with codec.entropy)
 ESC = 255
-_ESC = wp.constant(wp.uint8(ESC))
 _MAX_VARINT = 10  # LEB128 bytes of a 64-bit value
 
+_COUNT = f"""
+const unsigned char* b = content.data + start;
+int n = 0;
+for (int k = 0; k < length; ++k) n += b[k] == {ESC};
+return n;
+"""
 
-@wp.func
-def _unzigzag(u: wp.uint64) -> wp.int64:
-    return wp.int64(u >> wp.uint64(1)) ^ (wp.int64(0) - wp.int64(u & wp.uint64(1)))
+
+@wp.func_native(_COUNT)
+def _count(content: wp.array(dtype=wp.uint8), start: int, length: int) -> int: ...
 
 
 @wp.kernel(enable_backward=False)
@@ -59,12 +63,12 @@ def count_escapes_kernel(
     esc_count: wp.array(dtype=wp.int32),
 ):
     i = wp.tid()
-    start = sym_start[i]
-    n = int(0)
-    for k in range(sym_len[i]):
-        if content[start + k] == _ESC:
-            n += 1
-    esc_count[i] = n
+    esc_count[i] = _count(content, sym_start[i], sym_len[i])
+
+
+@wp.func
+def _unzigzag(u: wp.uint64) -> wp.int64:
+    return wp.int64(u >> wp.uint64(1)) ^ (wp.int64(0) - wp.int64(u & wp.uint64(1)))
 
 
 @wp.kernel(enable_backward=False)
@@ -117,93 +121,60 @@ def decode_escapes_kernel(
     group_bad[g] = bad
 
 
-@wp.kernel(enable_backward=False)
-def expand_kernel(
-    content: wp.array(dtype=wp.uint8),
-    sym_start: wp.array(dtype=wp.int32),
-    out_start: wp.array(dtype=wp.int32),
-    out_len: wp.array(dtype=wp.int32),
-    first: wp.array(dtype=wp.int64),
-    esc_start: wp.array(dtype=wp.int32),
-    esc_value: wp.array(dtype=wp.int64),
-    # outputs
-    q: wp.array(dtype=wp.int64),
-):
-    i = wp.tid()
-    out = out_start[i]
-    n_out = out_len[i]
-    if n_out > 0:
-        q[out] = first[i]
-    start = sym_start[i] - 1
-    cursor = esc_start[i]
-    for n in range(1, n_out):
-        b = content[start + n]
-        r = wp.int64(0)
-        if b == _ESC:
-            r = esc_value[cursor]  # left unset only in a group flagged as damaged
-            cursor += 1
-        else:
-            r = _unzigzag(wp.uint64(b))
-        q[out + n] = r
-
-
 @dataclass(frozen=True, eq=False)
-class SymbolBatch:
-    """Host arrays of a batch of zstd frames (see the module docstring), ready to upload."""
+class SymbolArrays:
+    """A batch's zstd frames on the device, escapes decoded (see the module docstring)."""
 
-    content: np.ndarray  # uint8
-    sym_start: np.ndarray  # int32 per stream
-    sym_len: np.ndarray
-    out_start: np.ndarray
-    out_len: np.ndarray
-    first: np.ndarray  # int64 per stream
-    group_escapes: np.ndarray  # int32 per group
-    group_end: np.ndarray
-    group_stream: np.ndarray
-    group_streams: np.ndarray
-
-    @property
-    def num_streams(self) -> int:
-        return len(self.sym_start)
-
-    @property
-    def num_groups(self) -> int:
-        return len(self.group_end)
+    content: wp.array  # uint8
+    sym_start: wp.array  # int32 per stream, frame order
+    esc_start: wp.array  # int32 per stream: its first escape's slot in esc_value
+    esc_value: wp.array  # int64
+    group_bad: wp.array  # int32 per group: 1 where the escape section is damaged
 
 
-
-def expand_symbols(batch: SymbolBatch, q: wp.array) -> wp.array:
-    """Write every stream of ``batch`` into the stream buffer ``q`` (on its device); returns
-    int32 ``group_bad`` (1 where a group's escape section is damaged), still on the device."""
-    dev = q.device
-
-    def up(a: np.ndarray, dtype) -> wp.array:
-        return wp.array(np.ascontiguousarray(a), dtype=dtype, device=dev)
-
-    content = up(batch.content, wp.uint8)
-    sym_start, sym_len = up(batch.sym_start, wp.int32), up(batch.sym_len, wp.int32)
-    esc_count = wp.empty(batch.num_streams, dtype=wp.int32, device=dev)
-    esc_start = wp.empty(batch.num_streams, dtype=wp.int32, device=dev)
-    group_bad = wp.zeros(batch.num_groups, dtype=wp.int32, device=dev)
-    if batch.num_streams == 0:
-        return group_bad
-    wp.launch(count_escapes_kernel, dim=batch.num_streams, inputs=[content, sym_start, sym_len],
-              outputs=[esc_count], device=dev)
-    wp.utils.array_scan(esc_count, esc_start, inclusive=False)
-    last = batch.num_streams - 1
-    total = int(esc_start[last:].numpy()[0]) + int(esc_count[last:].numpy()[0])  # two 4-byte reads
-    esc_value = wp.empty(max(total, 1), dtype=wp.int64, device=dev)
-    if batch.num_groups:
+def decode_escapes(
+    content: wp.array, sym_start: wp.array, sym_len: wp.array, group_escapes: wp.array, group_end: wp.array,
+    group_stream: wp.array, group_streams: wp.array, streams: int, groups: int,
+    alloc: Callable[[str, type, int], wp.array] | None = None,
+) -> SymbolArrays:
+    """Count, number and decode every escape of a batch of ``streams`` streams in ``groups``
+    groups (three launches and a scan; arrays may be longer). ``alloc(name, dtype, rows)``
+    gives scratch arrays (default: new ones)."""
+    dev = content.device
+    alloc = alloc or (lambda name, dtype, rows: wp.empty(rows, dtype=dtype, device=dev))
+    esc_count, esc_start = alloc("esc_count", wp.int32, streams), alloc("esc_start", wp.int32, streams)
+    group_bad = alloc("group_bad", wp.int32, groups)
+    total = 0
+    if streams:
+        wp.launch(count_escapes_kernel, dim=streams, inputs=[content, sym_start, sym_len], outputs=[esc_count], device=dev)
+        wp.utils.array_scan(esc_count[:streams], esc_start[:streams], inclusive=False)
+        total = int(esc_start[streams - 1 : streams].numpy()[0]) + int(esc_count[streams - 1 : streams].numpy()[0])
+    esc_value = alloc("esc_value", wp.int64, max(total, 1))
+    if groups:
         wp.launch(
-            decode_escapes_kernel, dim=batch.num_groups,
-            inputs=[content, up(batch.group_escapes, wp.int32), up(batch.group_end, wp.int32),
-                    up(batch.group_stream, wp.int32), up(batch.group_streams, wp.int32), esc_start, esc_count],
+            decode_escapes_kernel, dim=groups,
+            inputs=[content, group_escapes, group_end, group_stream, group_streams, esc_start, esc_count],
             outputs=[esc_value, group_bad], device=dev,
         )
-    wp.launch(
-        expand_kernel, dim=batch.num_streams,
-        inputs=[content, sym_start, up(batch.out_start, wp.int32), up(batch.out_len, wp.int32),
-                up(batch.first, wp.int64), esc_start, esc_value],
-        outputs=[q], device=dev,
-    )
-    return group_bad
+    return SymbolArrays(content, sym_start, esc_start, esc_value, group_bad)
+
+
+def host_layout(sizes: np.ndarray, streams: np.ndarray, symbols: np.ndarray) -> dict[str, np.ndarray]:
+    """Host arrays of a batch of groups: ``sizes`` (bytes of each group's frame), ``streams``
+    (its stream count), ``symbols`` (symbols a stream, per group). Streams in frame order."""
+    g_off = np.zeros(len(sizes), np.int64)
+    np.cumsum(sizes[:-1], out=g_off[1:])
+    g_stream = np.zeros(len(sizes), np.int64)
+    np.cumsum(streams[:-1], out=g_stream[1:])
+    s_group = np.repeat(np.arange(len(sizes)), streams)
+    s_rank = np.arange(int(streams.sum())) - g_stream[s_group]
+    if g_off.size and g_off[-1] + sizes[-1] > np.iinfo(np.int32).max:
+        raise ValueError("batch too large: its zstd frames exceed int32 indexing; decode fewer clips at once")
+    return {
+        "sym_start": (g_off[s_group] + s_rank * symbols[s_group]).astype(np.int32),
+        "sym_len": symbols[s_group].astype(np.int32),
+        "group_escapes": (g_off + streams * symbols).astype(np.int32),
+        "group_end": (g_off + sizes).astype(np.int32),
+        "group_stream": g_stream.astype(np.int32),
+        "group_streams": streams.astype(np.int32),
+    }

@@ -106,7 +106,7 @@ def _integration_batch(device: str, rng: np.random.Generator):
             r[:, 0] = q[0]
             for s in range(streams):
                 r[s, 1:] = residuals_numpy(q[:, s : s + 1], int(p[s]))[:, 0]
-        info[c, [K.Q_BASE, K.STREAM_LEN, K.STREAM_START, K.STREAMS]] = base, frames, sb, streams
+        info[c, [K.RES_BASE, K.Q_BASE, K.STREAM_LEN, K.STREAM_START, K.STREAMS]] = base, base, frames, sb, streams
         res.append(r.ravel())
         base += r.size
         sb += streams
@@ -129,9 +129,15 @@ def test_integration_matches_numpy(device, width):
 
     from mocap_archive.kernels import reconstruct as K
 
+    from mocap_archive.kernels.symbols import SymbolArrays
+
     blocks, preds, info, res, arrays = _integration_batch(device, np.random.default_rng(7))
     vals = wp.zeros(res.shape[0], dtype=wp.float64, device=device)
-    K.integrate_clips(arrays, res, vals, width)
+    rows_only = wp.full(arrays.num_streams, -1, dtype=wp.int32, device=device)
+    one = lambda dtype: wp.zeros(1, dtype=dtype, device=device)  # noqa: E731
+    no_symbols = SymbolArrays(one(wp.uint8), one(wp.int32), one(wp.int32), one(wp.int64), one(wp.int32))
+    K.integrate_clips(arrays, res, rows_only, wp.zeros(arrays.num_streams, dtype=wp.int64, device=device),
+                      no_symbols, vals, width)
     got = vals.numpy()
     for q, p, row in zip(blocks, preds, info):
         frames, streams = q.shape
@@ -164,19 +170,19 @@ def test_decode_matches_numpy_reference(device, coded_items):
 
 
 def test_devices_and_task_sizes_agree(coded_items, monkeypatch):
-    """The CPU's decomposition (8 streams, 64 frames a task), a GPU's (1 and 1) and the zstd
-    symbols expanded by kernels instead of numpy give the same bits on the CPU; CUDA agrees to
-    round-off (it may contract multiply-adds differently)."""
+    """The CPU's decomposition (8 streams, 64 frames a task) with residuals decoded by numpy,
+    and a GPU's (1 and 1) reading the zstd symbols, give the same bits on the CPU; CUDA agrees
+    to round-off (it may contract multiply-adds differently)."""
     from mocap_archive.kernels import reconstruct as K
 
     dec = Decoder()
     coded = [dec.parse(*item) for item in coded_items]
     sels = [None] * len(coded)
-    cpu = decode_coded(coded, sels, "cpu", world=True, workspace=None)
+    cpu = decode_coded(coded, sels, "cpu", world=True, workspace=None, zstd_symbols=False)
     orig_i, orig_r = K.integrate_clips, K.reconstruct
-    monkeypatch.setattr(K, "integrate_clips", lambda a, r, v, width=None: orig_i(a, r, v, 1))
+    monkeypatch.setattr(K, "integrate_clips", lambda *a, width=None: orig_i(*a, width=1))
     monkeypatch.setattr(K, "reconstruct", lambda a, v, *o, block=None: orig_r(a, v, *o, block=1))
-    gpu_like = decode_coded(coded, sels, "cpu", world=True, workspace=None, host_entropy=False)
+    gpu_like = decode_coded(coded, sels, "cpu", world=True, workspace=None, zstd_symbols=True)
     monkeypatch.undo()
     for name in ("rotations", "translations", "positions", "world_rotations"):
         np.testing.assert_array_equal(cpu.host(name), gpu_like.host(name))
@@ -209,15 +215,15 @@ def _repacked(coded, frames, edit):
 
 def test_device_symbols_match_host_decode(device):
     coded, _ = _escaping_clip()
-    on_host = integrate_coded([coded], [coded.frames], device, None, host_entropy=True)
-    on_device = integrate_coded([coded], [coded.frames], device, None, host_entropy=False)
+    on_host = integrate_coded([coded], [coded.frames], device, None, zstd_symbols=False)
+    on_device = integrate_coded([coded], [coded.frames], device, None, zstd_symbols=True)
     assert not on_host.failed and not on_device.failed
     np.testing.assert_array_equal(on_device.vals.numpy(), on_host.vals.numpy())
 
 
 @pytest.mark.parametrize("damage", ["truncated varint", "missing escape", "trailing byte", "overlong varint"])
 def test_damaged_escape_sections_are_flagged(device, damage):
-    """What the numpy decoder refuses, the device kernels flag: the clip fails, its batch
+    """What the numpy decoder refuses, the symbol kernels flag: the clip fails, its batch
     neighbour decodes as alone."""
     coded, frames = _escaping_clip()
     g = next(k for k, (idx, c) in enumerate(frames) if len(c) > len(idx) * (coded.frames - 1))
@@ -239,8 +245,8 @@ def test_damaged_escape_sections_are_flagged(device, damage):
         bad.integers()
     good_clip = synthetic_humanoid(seed=2, frames=20)
     good = parse_clip(encode(good_clip).data, good_clip.skeleton)
-    for host_entropy in (True, False):
-        batch = decode_coded([bad, good], [None, None], device, world=False, workspace=None, host_entropy=host_entropy)
+    for zstd_symbols in (True, False):
+        batch = decode_coded([bad, good], [None, None], device, world=False, workspace=None, zstd_symbols=zstd_symbols)
         assert list(batch.failed) == [0]
         assert batch.frames.tolist() == [0, good.frames]
         alone = Decoder(use_kernels=False).decode(encode(good_clip).data, good_clip.skeleton)

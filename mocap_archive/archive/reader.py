@@ -20,6 +20,7 @@ from mocap_archive.archive.index import CLIP_SCHEMA, SKELETON_SCHEMA, read_table
 from mocap_archive.archive.layout import Manifest, read_manifest, table_checksum
 from mocap_archive.archive.query import QuerySyntaxError, filter_table
 from mocap_archive.archive.shards import read_range
+from mocap_archive.archive.training import WindowSampler
 from mocap_archive.bvh import read_hierarchy
 from mocap_archive.clip import Clip
 from mocap_archive.codec import DecodedBatch, DecodedClip, Decoder
@@ -224,6 +225,14 @@ class Archive:
         batch.failed.update(unreadable)
         batch.clip_ids = ids
         return batch
+
+    def windows(
+        self, length: int, batch_size: int, *, seed: int = 0, device: str = "cpu", ids: Sequence[str] | None = None,
+        world: bool = True, batches: int | None = None,
+    ) -> WindowSampler:
+        """Batches of random fixed-length windows of decoded frames as device arrays, for
+        training: see :class:`~mocap_archive.archive.training.WindowSampler`."""
+        return WindowSampler(self, length, batch_size, seed=seed, device=device, ids=ids, world=world, batches=batches)
 
     def get_clip(self, clip_id: str, frames: slice | None = None) -> Clip:
         """A BVH-ready :class:`Clip` (write it with :func:`mocap_archive.bvh.write_bvh`)."""

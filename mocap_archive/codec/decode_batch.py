@@ -22,7 +22,7 @@ import numpy as np
 import warp as wp
 
 from mocap_archive.codec.clips import CodedClip, DecodedClip, decode_numpy
-from mocap_archive.codec.device_entropy import fill_streams, host_map
+from mocap_archive.codec.device_entropy import host_map, prepare_residuals, res_lengths
 from mocap_archive.codec.layout import RotMode
 from mocap_archive.codec.reconstruct import joint_tables
 from mocap_archive.errors import CorruptClipError, MocapArchiveError
@@ -247,24 +247,28 @@ def _scratch(ws: Workspace | None, name: str, dtype, rows: int, device: wp.Devic
 
 def integrate_coded(
     coded: Sequence[CodedClip], lengths: Sequence[int], device: str, workspace: Workspace | None,
-    *, host_entropy: bool | None = None,
+    *, zstd_symbols: bool = True,
 ) -> StreamBatch:
-    """Stages 2-3 for a batch: entropy-decode each clip's first ``lengths[c]`` frames into one
-    stream buffer on ``device`` and integrate every stream (one launch).
+    """Stages 2-3 for a batch: each clip's first ``lengths[c]`` frames of residuals
+    (``codec.device_entropy``), integrated into one values buffer on ``device`` (one launch).
 
-    ``host_entropy``: decode on the host into the buffer (the default on the CPU), or expand the
-    zstd coder's symbols on the device (the default on a GPU; on the CPU it runs the same
-    kernels, for tests). Clips found damaged are listed in ``StreamBatch.failed``.
+    ``zstd_symbols=False`` decodes zstd clips with numpy into int64 rows instead of reading
+    their symbols in the kernels (the reference, for tests). Clips found damaged are listed in
+    ``StreamBatch.failed``.
     """
     dev = wp.get_device(device)
     ws = workspace
+    put = lambda name, data, dtype: _put(ws, name, data, dtype, dev)  # noqa: E731
+    alloc = lambda name, dtype, rows: _scratch(ws, name, dtype, rows, dev)  # noqa: E731
     lengths = np.asarray(lengths, np.int64)
     streams = np.array([c.num_streams for c in coded], np.int64)
     joints = np.array([c.layout.skeleton.num_joints for c in coded], np.int64)
     q_start = _starts(streams * lengths, "stream values")
+    res_start = _starts(res_lengths(coded, lengths, zstd_symbols), "residuals")
     stream_start = _starts(streams, "streams")
     joint_start = _starts(joints, "joints")
     info = np.zeros((len(coded), len(K.CLIP_FIELDS)), np.int32)
+    info[:, K.RES_BASE] = res_start[:-1]
     info[:, K.Q_BASE] = q_start[:-1]
     info[:, K.STREAM_LEN] = lengths
     info[:, K.STREAM_START] = stream_start[:-1]
@@ -272,40 +276,27 @@ def integrate_coded(
     info[:, K.JOINT_START] = joint_start[:-1]
     info[:, K.JOINTS] = joints
     tables = [joint_tables(c.layout, c.fixed, c.poles) for c in coded]
-    predictor = np.concatenate([c.predictors if c.ik is None else np.zeros(c.num_streams, np.uint8) for c in coded]
-                               or [np.zeros(0, np.uint8)])
+    predictor = _cat([c.predictors if c.ik is None else np.zeros(c.num_streams, np.uint8) for c in coded], ())
     arrays = K.DecodeArrays(
-        clip_frame_start=_put(ws, "clip_frame_start", np.zeros(1), wp.int32, dev),
-        clip=_put(ws, "clip", info, K.ClipInfo, dev),
-        stream_clip=_put(ws, "stream_clip", np.repeat(np.arange(len(coded), dtype=np.int32), streams), wp.int32, dev),
-        predictor=_put(ws, "predictor", predictor, wp.int32, dev),
-        step=_put(ws, "step", _cat([c.stream_steps for c in coded], ()), wp.float64, dev),
-        joint_code=_put(ws, "joint_code", _cat([K.joint_codes(t) for t in tables], (6,)), K.JointCode, dev),
-        fixed_rot=_put(ws, "fixed_rot", _cat([t.fixed_rot for t in tables], (4,)), wp.quatd, dev),
-        base_trans=_put(ws, "base_trans", _cat([t.base_trans for t in tables], (3,)), wp.vec3d, dev),
-        pole_frame=_put(ws, "pole_frame", _cat([t.pole_frame for t in tables], (3, 3)), wp.mat33d, dev),
-        rest_axis=_put(ws, "rest_axis", _cat([t.rest_axis for t in tables], (3,)), wp.vec3d, dev),
+        clip_frame_start=put("clip_frame_start", np.zeros(1), wp.int32),
+        clip=put("clip", info, K.ClipInfo),
+        stream_clip=put("stream_clip", np.repeat(np.arange(len(coded), dtype=np.int32), streams), wp.int32),
+        predictor=put("predictor", predictor, wp.int32),
+        step=put("step", _cat([c.stream_steps for c in coded], ()), wp.float64),
+        joint_code=put("joint_code", _cat([K.joint_codes(t) for t in tables], (6,)), K.JointCode),
+        fixed_rot=put("fixed_rot", _cat([t.fixed_rot for t in tables], (4,)), wp.quatd),
+        base_trans=put("base_trans", _cat([t.base_trans for t in tables], (3,)), wp.vec3d),
+        pole_frame=put("pole_frame", _cat([t.pole_frame for t in tables], (3, 3)), wp.mat33d),
+        rest_axis=put("rest_axis", _cat([t.rest_axis for t in tables], (3,)), wp.vec3d),
         num_clips=len(coded), num_streams=int(stream_start[-1]), num_frames=0,
     )
-    total = int(q_start[-1])
-    failed: dict[int, str] = {}
-    if dev.is_cpu if host_entropy is None else host_entropy:
-        q, view = ws.take("q", wp.int64, total) if ws is not None else (None, np.empty(total, np.int64))
-        for i, (c, n, base) in enumerate(zip(coded, lengths, q_start)):
-            try:
-                _host_rows(c, int(n), view[base : base + c.num_streams * n].reshape(c.num_streams, n))
-            except MocapArchiveError as exc:
-                failed[i] = str(exc)
-        if q is None:
-            q = wp.array(view, dtype=wp.int64, device=dev, copy=not dev.is_cpu)
-    else:
-        q = _scratch(ws, "q", wp.int64, total, dev)
-        failed = fill_streams(coded, lengths, q_start, q, _host_rows)
-    vals = _scratch(ws, "vals", wp.float64, total, dev)
-    K.integrate_clips(arrays, q, vals)
+    residuals = prepare_residuals(coded, lengths, res_start, stream_start, dev, put, alloc, _host_rows,
+                                  symbols=zstd_symbols)
+    vals = alloc("vals", wp.float64, int(q_start[-1]))
+    K.integrate_clips(arrays, residuals.res, residuals.rank, residuals.first, residuals.symbols, vals)
     has_direction = np.array([bool(np.any(c.layout.rot_mode == RotMode.DIRECTION)) for c in coded], bool)
     parents = _cat([c.layout.skeleton.parents for c in coded], ()).astype(np.int32)
-    return StreamBatch(list(coded), lengths, info, has_direction, parents, arrays, vals, ws, failed)
+    return StreamBatch(list(coded), lengths, info, has_direction, parents, arrays, vals, ws, residuals.failed)
 
 
 def _cat(parts: list[np.ndarray], tail: tuple[int, ...]) -> np.ndarray:
@@ -335,12 +326,12 @@ def _host_rows(c: CodedClip, length: int, rows: np.ndarray) -> None:
 
 def decode_coded(
     coded: Sequence[CodedClip], frames: Sequence[slice | None], device: str, *, world: bool,
-    workspace: Workspace | None, host_entropy: bool | None = None,
+    workspace: Workspace | None, zstd_symbols: bool = True,
 ) -> DecodedBatch:
     """Stages 2-4 for parsed clips: one output clip each, ``frames[c]`` of clip ``c``. Clips
     found damaged get zero frames and a ``failed`` entry (position -> reason)."""
     spans = np.array([_span(c.frames, f) for c, f in zip(coded, frames)], np.int64).reshape(-1, 3)
-    streams = integrate_coded(coded, [_needed(tuple(s)) for s in spans], device, workspace, host_entropy=host_entropy)
+    streams = integrate_coded(coded, [_needed(tuple(s)) for s in spans], device, workspace, zstd_symbols=zstd_symbols)
     spans[list(streams.failed), 2] = 0
     _, lrot, ltrans, grot, gpos, frame_start, sample_start = streams.reconstruct(
         np.arange(len(coded)), spans[:, 0], spans[:, 1], spans[:, 2], world

@@ -1,11 +1,13 @@
-"""Stage 2 on a device: the batch's residual streams into the stream buffer that integration reads.
+"""Stage 2 of a batch decode: the clips' residual streams, where integration will read them.
 
-zstd-coded clips (the default coder): their frames are decompressed on the host, several clips
-at a time (zstd releases the GIL), and their symbol bytes go to the device in one upload for the
-whole batch, where ``kernels.symbols`` expands them: about one byte a value crosses the bus
-instead of eight. Clips of other coders, and IK-predicted clips (integrated on the host), are
-written on the host and uploaded clip by clip. A coder that decodes on the device plugs in here:
-it only has to write each stream's first value and residuals at its rows of the buffer.
+zstd-coded clips (the default coder) are decompressed on the host, several at a time on large
+batches (zstd releases the GIL), and their frames go to the device as they are: one byte a
+value. ``kernels.symbols`` decodes their escapes there, and integration reads each value's byte
+directly, on the CPU as on a GPU. Clips of other coders, and IK-predicted clips (integrated on
+the host), are written as int64 rows on the host (one upload on a GPU).
+
+A coder that decodes on the device plugs in here: it only has to leave each stream's first
+value and residuals at the stream's rows of ``res`` (``kernels.reconstruct``'s layout).
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ from __future__ import annotations
 import os
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 from typing import TypeVar
 
 import numpy as np
@@ -21,13 +24,20 @@ import warp as wp
 from mocap_archive.codec.clips import CodedClip
 from mocap_archive.codec.entropy import ZstdStreamCoder
 from mocap_archive.errors import MocapArchiveError
-from mocap_archive.kernels.symbols import SymbolBatch, expand_symbols
+from mocap_archive.kernels.symbols import SymbolArrays, decode_escapes, host_layout
 
-__all__ = ["fill_streams", "host_map"]
+__all__ = ["Residuals", "prepare_residuals", "res_lengths", "as_symbols", "host_map"]
 
 T = TypeVar("T")
 _SERIAL_BELOW = 16  # clips: fewer are not worth a thread hand-off
 _pool: ThreadPoolExecutor | None = None
+
+#: (name, host data, Warp dtype) -> the data as an array on the batch's device
+Put = Callable[[str, np.ndarray, type], wp.array]
+#: (name, Warp dtype, rows) -> a scratch array on the batch's device
+Alloc = Callable[[str, type, int], wp.array]
+#: (clip, frames, rows (S, frames) int64) -> None: a clip's first values and residuals, on the host
+HostRows = Callable[[CodedClip, int, np.ndarray], None]
 
 
 def host_map(fn: Callable[[int], T], indices: Sequence[int]) -> list[T | MocapArchiveError]:
@@ -48,82 +58,74 @@ def host_map(fn: Callable[[int], T], indices: Sequence[int]) -> list[T | MocapAr
     return list(_pool.map(safe, indices, chunksize=max(1, len(indices) // (4 * _pool._max_workers))))
 
 
-def fill_streams(
-    coded: Sequence[CodedClip],
-    lengths: np.ndarray,
-    q_start: np.ndarray,
-    q: wp.array,
-    host_rows: Callable[[CodedClip, int, np.ndarray], None],
-) -> dict[int, str]:
-    """Write clip ``c``'s first value and residuals of its first ``lengths[c]`` frames at
-    ``q[q_start[c]:]`` (stream-major, ``lengths[c]`` rows a stream) on ``q``'s device.
+@dataclass(frozen=True, eq=False)
+class Residuals:
+    """Integration's inputs (``kernels.reconstruct.integrate_clips``) and the clips found damaged."""
 
-    Returns the clips found damaged here (position -> reason); their rows are left unset.
-    """
+    res: wp.array  # int64 rows of host-decoded clips, at their RES_BASE
+    rank: wp.array  # int32 per stream: its index among the zstd symbol streams, -1 for rows of res
+    first: wp.array  # int64 per stream: first value of symbol streams
+    symbols: SymbolArrays
+    failed: dict[int, str]  # clip position -> reason
+
+
+def as_symbols(c: CodedClip, length: int) -> bool:
+    """Whether integration reads the clip's residuals as zstd symbols (else as rows of ``res``)."""
+    return bool(length) and c.ik is None and isinstance(c.coder, ZstdStreamCoder)
+
+
+def res_lengths(coded: Sequence[CodedClip], lengths: np.ndarray, symbols: bool = True) -> np.ndarray:
+    """int64 values of ``res`` each clip takes (0 for clips read as symbols)."""
+    return np.array([0 if symbols and as_symbols(c, int(n)) else c.num_streams * int(n) for c, n in zip(coded, lengths)],
+                    np.int64)
+
+
+def prepare_residuals(
+    coded: Sequence[CodedClip], lengths: np.ndarray, res_start: np.ndarray, stream_start: np.ndarray,
+    device: wp.Device, put: Put, alloc: Alloc, host_rows: HostRows, *, symbols: bool = True,
+) -> Residuals:
+    """Stage 2 for a batch: clip ``c``'s first ``lengths[c]`` frames of residuals, as rows of
+    ``res`` at ``res_start[c]`` (stream-major) or as zstd symbols (all rows with
+    ``symbols=False``: numpy's decode, the reference)."""
     failed: dict[int, str] = {}
-    on_device = [i for i, c in enumerate(coded) if lengths[i] and c.ik is None and isinstance(c.coder, ZstdStreamCoder)]
-    chosen = set(on_device)
+    rank = np.full(int(stream_start[-1]), -1, np.int32)
+    first = np.concatenate([c.first for c in coded] or [np.zeros(0, np.int64)]).astype(np.int64)
+    symbol_clips = [i for i, c in enumerate(coded) if symbols and as_symbols(c, int(lengths[i]))]
+    chosen = set(symbol_clips)
+    total = int(res_start[-1])
+    host = np.empty(total, np.int64) if not device.is_cpu else None
+    res = alloc("res", wp.int64, total) if device.is_cpu else None
+    rows_of = res.numpy() if res is not None else host
     for i, c in enumerate(coded):
-        if lengths[i] and i not in chosen:
-            rows = np.empty((c.num_streams, int(lengths[i])), np.int64)
+        n = int(lengths[i])
+        if n and i not in chosen:
             try:
-                host_rows(c, int(lengths[i]), rows)
+                host_rows(c, n, rows_of[res_start[i] : res_start[i] + c.num_streams * n].reshape(c.num_streams, n))
             except MocapArchiveError as exc:
                 failed[i] = str(exc)
-                continue
-            if rows.size:
-                wp.copy(q, wp.array(rows.ravel(), dtype=wp.int64, device=q.device), dest_offset=int(q_start[i]), count=rows.size)
+    if res is None:
+        res = wp.array(host, dtype=wp.int64, device=device)
     frames = host_map(lambda i: coded[i].coder.group_frames(coded[i].payload, [coded[i].frames - 1] * coded[i].num_streams),
-                      on_device)
-    good = []
-    for i, f in zip(on_device, frames):
-        if isinstance(f, MocapArchiveError):
-            failed[i] = str(f)
-        else:
-            good.append((i, f))
-    if good:
-        batch, group_clip = _symbol_batch(coded, lengths, q_start, good)
-        bad = expand_symbols(batch, q).numpy()
-        for g in np.flatnonzero(bad):
-            failed.setdefault(int(group_clip[g]), "damaged escape section in a zstd frame")
-    return failed
-
-
-def _symbol_batch(
-    coded: Sequence[CodedClip], lengths: np.ndarray, q_start: np.ndarray, frames: list[tuple[int, list]]
-) -> tuple[SymbolBatch, np.ndarray]:
-    """The :class:`SymbolBatch` of the clips' decompressed frames, and the clip of each group."""
+                      symbol_clips)
     contents, idxs, g_clip = [], [], []
-    for i, groups in frames:
+    for i, groups in zip(symbol_clips, frames):
+        if isinstance(groups, MocapArchiveError):
+            failed[i] = str(groups)
+            continue
         for idx, content in groups:
             contents.append(content)
             idxs.append(idx)
             g_clip.append(i)
     g_clip = np.array(g_clip, np.int64)
-    g_size = np.array([len(c) for c in contents], np.int64)
-    g_n = np.array([len(i) for i in idxs], np.int64)
-    g_off = np.zeros(len(contents), np.int64)
-    np.cumsum(g_size[:-1], out=g_off[1:])
-    residuals = np.array([c.frames - 1 for c in coded], np.int64)[g_clip]  # symbols a stream
-    g_stream = np.zeros(len(contents), np.int64)
-    np.cumsum(g_n[:-1], out=g_stream[1:])
-    s_group = np.repeat(np.arange(len(contents)), g_n)
-    s_rank = np.arange(int(g_n.sum())) - g_stream[s_group]
-    s_clip = g_clip[s_group]
-    idx = np.concatenate(idxs)
-    content = np.concatenate(contents)
-    if content.size > np.iinfo(np.int32).max:
-        raise ValueError(f"batch too large: {content.size} symbol bytes exceed int32 indexing; decode fewer clips at once")
-    batch = SymbolBatch(
-        content=content,
-        sym_start=(g_off[s_group] + s_rank * residuals[s_group]).astype(np.int32),
-        sym_len=residuals[s_group].astype(np.int32),
-        out_start=(q_start[s_clip] + idx * lengths[s_clip]).astype(np.int32),
-        out_len=lengths[s_clip].astype(np.int32),
-        first=np.concatenate([coded[i].first[j] for i, j in zip(g_clip, idxs)]).astype(np.int64),
-        group_escapes=(g_off + g_n * residuals).astype(np.int32),
-        group_end=(g_off + g_size).astype(np.int32),
-        group_stream=g_stream.astype(np.int32),
-        group_streams=g_n.astype(np.int32),
-    )
-    return batch, g_clip
+    layout = host_layout(np.array([len(c) for c in contents], np.int64), np.array([len(i) for i in idxs], np.int64),
+                         np.array([coded[i].frames - 1 for i in g_clip], np.int64))
+    if idxs:
+        rank[np.concatenate([stream_start[i] + idx for i, idx in zip(g_clip, idxs)])] = np.arange(len(layout["sym_start"]))
+    arrays = {name: put(name, data, wp.int32) for name, data in layout.items()}
+    content = put("content", np.concatenate(contents) if contents else np.zeros(1, np.uint8), wp.uint8)
+    symbols = decode_escapes(content, arrays["sym_start"], arrays["sym_len"], arrays["group_escapes"], arrays["group_end"],
+                             arrays["group_stream"], arrays["group_streams"], len(layout["sym_start"]), len(g_clip), alloc)
+    if len(g_clip):
+        for g in np.flatnonzero(symbols.group_bad.numpy()[: len(g_clip)]):
+            failed.setdefault(int(g_clip[g]), "damaged escape section in a zstd frame")
+    return Residuals(res, put("rank", rank, wp.int32), put("first", first, wp.int64), symbols, failed)

@@ -1,0 +1,155 @@
+"""Training access: batches of fixed-length windows of decoded frames, as device arrays.
+
+People who train motion models on a library want random windows (say 64 frames) from all its
+clips, batch after batch, on the GPU. :class:`WindowSampler` decodes the selected clips'
+integer streams once, on the device, and keeps their values there (8 bytes a stream a frame:
+about 0.8 KB a frame of a 57-joint CMU clip, 1.6 GB for a thousand of them); each batch is then
+one geometry launch (``kernels.reconstruct``) over just its windows.
+
+Sampling: a window is a clip and a start frame. Clips are drawn with probability proportional
+to their number of windows (``frames - length + 1``), then the start uniformly, so every window
+of the selection is equally likely; clips shorter than ``length`` never come up. A seeded
+``numpy`` generator draws on the host: the same seed, clips and sizes give the same batches, on
+any device.
+
+Every window of a batch has the same shape, so the flat sample arrays are ``(B, L, J)`` views:
+``torch.from_dlpack(batch.positions)`` is a ``(B, L, J, 3)`` float64 tensor on the device.
+With the size issue's segments, a sampler could decode only the segments its windows touch
+instead of keeping whole clips.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+import warp as wp
+
+from mocap_archive.codec import Decoder
+from mocap_archive.codec.decode_batch import StreamBatch, integrate_coded
+from mocap_archive.errors import ClipNotFoundError, CorruptClipError, SettingsError
+from mocap_archive.skeleton import Skeleton
+
+if TYPE_CHECKING:
+    from mocap_archive.archive.reader import Archive
+
+__all__ = ["WindowBatch", "WindowSampler"]
+
+
+@dataclass(eq=False)
+class WindowBatch:
+    """One batch: ``B`` windows of ``L`` frames of a ``J``-joint skeleton, on the sampler's device.
+
+    Sample arrays are Warp arrays of shape ``(B, L, J)`` (float64 ``quatd`` xyzw / ``vec3d``):
+    ``rotations`` and ``translations`` local, ``positions`` and ``world_rotations`` world (when
+    the sampler has ``world=True``). ``clip_ids[b]`` and ``starts[b]`` say where window ``b``
+    comes from (its first frame).
+    """
+
+    rotations: wp.array
+    translations: wp.array
+    positions: wp.array | None
+    world_rotations: wp.array | None
+    clip_ids: list[str]
+    starts: np.ndarray
+
+
+class WindowSampler:
+    """Endless (or ``batches``-long) iterator of :class:`WindowBatch` (see the module docstring).
+
+    Args:
+        archive: the archive to read.
+        length: frames a window (>= 1).
+        batch_size: windows a batch (>= 1).
+        seed: seeds the draws; same seed and arguments, same batches.
+        device: "cpu" or "cuda" (any Warp device).
+        ids: the clips to draw from (default: all); they must share one skeleton.
+        world: also give world positions and rotations (forward kinematics in the same launch).
+        batches: stop after this many batches (default: never).
+    """
+
+    def __init__(
+        self,
+        archive: Archive,
+        length: int,
+        batch_size: int,
+        *,
+        seed: int = 0,
+        device: str = "cpu",
+        ids: Sequence[str] | None = None,
+        world: bool = True,
+        batches: int | None = None,
+    ) -> None:
+        if length < 1 or batch_size < 1:
+            raise SettingsError(f"window length and batch size must be >= 1, got {length} and {batch_size}")
+        if batches is not None and batches < 0:
+            raise SettingsError(f"batches must be >= 0, got {batches}")
+        table = archive.query(None, ["clip_id", "frames", "skeleton_id"]).to_pydict()
+        rows = {cid: (f, sk) for cid, f, sk in zip(table["clip_id"], table["frames"], table["skeleton_id"])}
+        ids = list(table["clip_id"] if ids is None else ids)
+        unknown = [cid for cid in ids if cid not in rows]
+        if unknown:
+            raise ClipNotFoundError(f"no clip {unknown[0]!r} in {archive.root}")
+        frames = np.array([rows[cid][0] for cid in ids], np.int64)
+        windows = np.maximum(frames - length + 1, 0)
+        if not windows.sum():
+            raise SettingsError(f"no clip of the selection has {length} frames")
+        keep = np.flatnonzero(windows)
+        self.clip_ids = [ids[i] for i in keep]
+        self.skeleton = _one_skeleton(archive, {rows[cid][1] for cid in self.clip_ids})
+        self.length, self.batch_size, self.world, self.batches = length, batch_size, world, batches
+        self.seed = seed
+        self._weights = windows[keep] / windows[keep].sum()
+        self._windows = windows[keep]
+        decoder = Decoder()
+        coded = []
+        for cid in self.clip_ids:
+            try:
+                coded.append(decoder.parse(archive.coded_bytes(cid), self.skeleton))
+            except CorruptClipError as exc:
+                raise CorruptClipError(f"{cid}: {exc}") from None
+        self._streams: StreamBatch = integrate_coded(coded, frames[keep], device, None)
+        if self._streams.failed:
+            i, reason = min(self._streams.failed.items())
+            raise CorruptClipError(f"{self.clip_ids[i]}: {reason}")
+
+    @property
+    def device(self) -> wp.Device:
+        return self._streams.device
+
+    def draw(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """(clip positions, start frames) of one batch's windows."""
+        clips = rng.choice(len(self.clip_ids), size=self.batch_size, p=self._weights)
+        starts = np.floor(rng.random(self.batch_size) * self._windows[clips]).astype(np.int64)
+        return clips, starts
+
+    def __iter__(self) -> Iterator[WindowBatch]:
+        rng = np.random.default_rng(self.seed)
+        made = 0
+        while self.batches is None or made < self.batches:
+            clips, starts = self.draw(rng)
+            yield self._batch(clips, starts)
+            made += 1
+
+    def _batch(self, clips: np.ndarray, starts: np.ndarray) -> WindowBatch:
+        b, n, j = self.batch_size, self.length, self.skeleton.num_joints
+        _, lrot, ltrans, grot, gpos, _, _ = self._streams.reconstruct(
+            clips, starts, np.ones(b, np.int64), np.full(b, n, np.int64), self.world
+        )
+        shape = (b, n, j)
+        return WindowBatch(
+            lrot.reshape(shape), ltrans.reshape(shape), gpos.reshape(shape) if gpos is not None else None,
+            grot.reshape(shape) if grot is not None else None, [self.clip_ids[c] for c in clips], starts,
+        )
+
+
+def _one_skeleton(archive: Archive, skeleton_ids: set[str]) -> Skeleton:
+    """The selection's single skeleton (windows of a batch must share one joint layout)."""
+    if len(skeleton_ids) != 1:
+        raise SettingsError(
+            f"the clips use {len(skeleton_ids)} skeletons; windows of one batch need one: pick the clips of one "
+            f"with ids=archive.query(\"skeleton_id == '...'\").column('clip_id').to_pylist()"
+        )
+    return archive.skeleton(skeleton_ids.pop())
