@@ -21,15 +21,14 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any, TextIO
 
-import numpy as np
-
 from mocap_archive import __version__
 from mocap_archive.archive import Archive, PackProgress, PackReport, append, pack
 from mocap_archive.archive.demo import run_demo
-from mocap_archive.bvh import write_bvh
-from mocap_archive.codec import CodecSettings
+from mocap_archive.archive.export import FORMATS, ExportProgress, export_clips, write_decoded
+from mocap_archive.codec import CodecSettings, DecodedClip
 from mocap_archive.codec.settings import METRICS, PREDICTORS, REPRESENTATIONS
 from mocap_archive.errors import ArchiveExistsError, ClipNotFoundError, MocapArchiveError, SettingsError
+from mocap_archive.preview import preview_clip
 
 __all__ = ["main", "build_parser", "command"]
 
@@ -333,21 +332,8 @@ def _get(args: argparse.Namespace) -> int:
         raise SettingsError(f"output must end in .bvh or .npz, got {out.name!r}")
     if out.exists() and not args.overwrite:
         raise ArchiveExistsError(f"{out} exists; pass --overwrite to replace it")
-    archive = Archive.open(args.archive)
-    decoded = archive.decode(args.clip_id, args.frames)
-    if kind == ".bvh":
-        write_bvh(decoded.to_clip(source=args.clip_id), out)
-    else:
-        sk = decoded.skeleton
-        np.savez(
-            out,
-            rotations=decoded.rotations,
-            translations=decoded.translations,
-            world_positions=decoded.world_positions(),
-            joint_names=np.array(sk.names),
-            parents=sk.parents,
-            frame_time=np.float64(decoded.frame_time),
-        )
+    decoded = _decode_one(Archive.open(args.archive), args.clip_id, args.frames, world=kind == ".npz")
+    write_decoded(decoded, out, kind[1:], source=args.clip_id)
     _message(f"{args.clip_id}: {decoded.num_frames} frames -> {out}")
     return EXIT_OK
 
@@ -424,6 +410,99 @@ def _run_demo(out: Path, clips: int) -> int:
         f"{result.roundtrip_max_error:.4g} (bound {result.error_bound})"
     )
     return _report_pack(result.report, as_json=False)
+
+
+# ---- bulk decode: export, preview -----------------------------------------------------------
+
+DECODE_DEVICES = ("auto", "cuda", "cpu")
+
+
+def _decode_device_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--device", choices=DECODE_DEVICES, default="auto",
+                   help="where integration and geometry run: cuda, cpu, or 'auto' (cuda when Warp sees a GPU)")
+
+
+def _decode_one(archive: Archive, clip_id: str, frames: slice | None, *, world: bool) -> DecodedClip:
+    """One clip through the batch path (a batch of one), raising on a damaged clip."""
+    return archive.decode_many([clip_id], frames=frames, world=world).clip(0)
+
+
+class _ClipsBar:
+    """A ``\\r`` bar of clips done, on a terminal only (a log gets just the summary line)."""
+
+    def __init__(self, what: str) -> None:
+        self.stream: TextIO = sys.stderr
+        self.tty = self.stream.isatty()
+        self.what = what
+        self.start = time.monotonic()
+
+    def __call__(self, p: ExportProgress) -> None:
+        if not self.tty:
+            return
+        frac = p.clips_done / p.clips_total if p.clips_total else 1.0
+        filled = int(round(frac * 30))
+        self.stream.write(f"\r{self.what}: [{'#' * filled}{'.' * (30 - filled)}] {frac:4.0%} {p.clips_done}/"
+                          f"{p.clips_total} clips, {p.failed} failed, {time.monotonic() - self.start:.0f}s")
+        if p.clips_done == p.clips_total:
+            self.stream.write("\n")
+        self.stream.flush()
+
+
+def _export_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("archive", metavar="ARCHIVE")
+    p.add_argument("out_dir", metavar="OUT_DIR", help="folder for the files (clip 'a/b' becomes OUT_DIR/a/b.bvh)")
+    p.add_argument("--where", metavar="EXPR", help="only the clips of this query (see 'query'); default all")
+    p.add_argument("--format", choices=FORMATS, default="bvh", help="bvh (default) or npz (arrays, world positions)")
+    p.add_argument("--overwrite", action="store_true", help="replace files that exist")
+    _decode_device_arg(p)
+    p.add_argument("--json", action="store_true", help="print the export report as JSON on stdout")
+
+
+@command("export", "decode all clips (or a query's) to a folder of BVH or NPZ files", _export_args)
+def _export(args: argparse.Namespace) -> int:
+    archive = Archive.open(args.archive)
+    ids = archive.query(args.where, ["clip_id"]).column("clip_id").to_pylist() if args.where else None
+    report = export_clips(archive, args.out_dir, ids, fmt=args.format, overwrite=args.overwrite,
+                          device=_device(args.device), on_progress=_ClipsBar("export"))
+    if args.json:
+        _print_json(report.to_dict())
+    for clip_id, reason in report.failed.items():
+        _message(f"failed: {clip_id}: {reason}")
+    _message(f"{report.out_dir}: {len(report.written)} clips written, {len(report.failed)} failed")
+    return EXIT_OK if report.ok else EXIT_FAILURES
+
+
+def _size(text: str) -> tuple[int, int]:
+    """``WxH`` in pixels."""
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT in pixels, got {text!r}") from None
+    if not (16 <= w <= 8192 and 16 <= h <= 8192):
+        raise argparse.ArgumentTypeError(f"size must be 16..8192 pixels a side, got {text!r}")
+    return w, h
+
+
+def _preview_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("archive", metavar="ARCHIVE")
+    p.add_argument("clip_id", metavar="CLIP_ID")
+    p.add_argument("-o", "--output", required=True, metavar="OUT", help="OUT.png (filmstrip) or OUT.gif (animation)")
+    p.add_argument("--compare", metavar="FILE", help="the original BVH, drawn beside the decoded clip with the error")
+    p.add_argument("--frames", type=int, metavar="N", help="frames shown (default 8 in a filmstrip, 100 in a GIF)")
+    p.add_argument("--size", type=_size, metavar="WxH", help="image size in pixels (default by frames and views)")
+    p.add_argument("--fps", type=float, metavar="F", help="GIF frame rate (default: the clip's speed)")
+    p.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
+
+
+@command("preview", "draw a clip as a filmstrip (.png) or a stick-figure animation (.gif)", _preview_args)
+def _preview(args: argparse.Namespace) -> int:
+    out = Path(args.output)
+    if out.exists() and not args.overwrite:
+        raise ArchiveExistsError(f"{out} exists; pass --overwrite to replace it")
+    preview_clip(Archive.open(args.archive), args.clip_id, out, compare=args.compare, frames=args.frames,
+                 size=args.size, fps=args.fps)
+    _message(f"{args.clip_id} -> {out}")
+    return EXIT_OK
 
 
 # ---- entry point ----------------------------------------------------------------------------
