@@ -191,7 +191,8 @@ class Archive:
 
     def decode(self, clip_id: str, frames: slice | None = None) -> DecodedClip:
         """Decode one clip (optionally only ``frames``); raises :class:`CorruptClipError` if damaged."""
-        return self._decoder.decode(self.coded_bytes(clip_id), self.skeleton(self._location(clip_id)[4]), frames)
+        data = self.coded_bytes(clip_id)  # checked against the index digest: the decoder need not hash again
+        return self._decoder.decode(data, self.skeleton(self._location(clip_id)[4]), frames, checked=True)
 
     def decode_many(
         self,
@@ -219,7 +220,7 @@ class Archive:
                 unreadable[i] = str(exc)
                 items.append((b"", sk))  # parses as damaged: zero frames
         try:
-            batch = self._decoder.decode_many(items, frames, device=device, world=world, errors=errors)
+            batch = self._decoder.decode_many(items, frames, device=device, world=world, errors=errors, checked=True)
         except MocapArchiveError as exc:
             raise type(exc)(_name_clip(str(exc), ids)) from None
         batch.failed.update(unreadable)

@@ -107,7 +107,7 @@ class WindowSampler:
         coded = []
         for cid in self.clip_ids:
             try:
-                coded.append(decoder.parse(archive.coded_bytes(cid), self.skeleton))
+                coded.append(decoder.parse(archive.coded_bytes(cid), self.skeleton, checked=True))
             except CorruptClipError as exc:
                 raise CorruptClipError(f"{cid}: {exc}") from None
         self._streams: StreamBatch = integrate_coded(coded, frames[keep], device, None)

@@ -122,11 +122,15 @@ class CodedClip:
         return _integrate_ik(self, resid)
 
 
-def parse_clip(data: bytes, skeleton: Skeleton, layouts: dict[tuple[str, bytes], Layout] | None = None) -> CodedClip:
+def parse_clip(
+    data: bytes, skeleton: Skeleton, layouts: dict[tuple[str, bytes], Layout] | None = None, *, checked: bool = False
+) -> CodedClip:
     """Stage 1: check a container and read its header. ``layouts`` caches the layout of each
     (skeleton, joint modes): building one (and its per-joint tables) costs more than a short
-    clip's geometry. Raises :class:`CorruptClipError` for damaged or mismatched bytes."""
-    c = unpack_container(data)
+    clip's geometry. ``checked``: the bytes were verified against an archive index's digest
+    (see ``format.unpack_container``). Raises :class:`CorruptClipError` for damaged or
+    mismatched bytes."""
+    c = unpack_container(data, checked=checked)
     if c.representation_id not in REPRESENTATION_IDS.values():
         raise CorruptClipError(f"unknown representation id {c.representation_id}")
     coder = coder_from_id(c.coder_id)
@@ -149,7 +153,7 @@ def parse_clip(data: bytes, skeleton: Skeleton, layouts: dict[tuple[str, bytes],
         p = r.array(len(direction) * 3, "<f4").astype(np.float64).reshape(-1, 3)
         poles[direction] = p / np.linalg.norm(p, axis=1, keepdims=True)
     ik = None
-    chains, modes = _ik_chains(layout, pred_ids)
+    chains, modes = _ik_chains(layout, pred_ids) if pred_ids.max(initial=0) >= PREDICTOR_IDS["ik"] else ([], ())
     if len(modes):
         s_ee = float(r.array(1, "<f8")[0])
         if not s_ee > 0:

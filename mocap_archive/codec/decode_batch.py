@@ -345,7 +345,7 @@ def decode_coded(
 
 def decode_items(
     decoder: Decoder, items: Sequence[tuple[bytes, Skeleton]], frames: slice | Sequence[slice | None] | None,
-    device: str, *, world: bool, errors: str,
+    device: str, *, world: bool, errors: str, checked: bool = False,
 ) -> DecodedBatch:
     """``Decoder.decode_many``: parse every clip, decode the good ones as one batch, and give
     each damaged one (``errors="skip"``) zero frames and its reason in ``failed``."""
@@ -357,7 +357,7 @@ def decode_items(
     coded: list[CodedClip] = []
     keep: list[int] = []
     failed: dict[int, str] = {}
-    for i, parsed in enumerate(host_map(lambda i: decoder.parse(*items[i]), range(len(items)))):
+    for i, parsed in enumerate(host_map(lambda i: decoder.parse(*items[i], checked=checked), range(len(items)))):
         if isinstance(parsed, MocapArchiveError):
             if errors == "raise":
                 raise type(parsed)(f"clip {i}: {parsed}") from None

@@ -38,13 +38,16 @@ class Decoder:
         self._layouts: dict[tuple[str, bytes], Layout] = {}
         self._local = threading.local()  # per-thread reusable CPU buffers (codec.decode_batch)
 
-    def parse(self, data: bytes, skeleton: Skeleton) -> CodedClip:
+    def parse(self, data: bytes, skeleton: Skeleton, *, checked: bool = False) -> CodedClip:
         """:func:`parse_clip` with this decoder's layout cache."""
-        return parse_clip(data, skeleton, self._layouts)
+        return parse_clip(data, skeleton, self._layouts, checked=checked)
 
-    def decode(self, data: bytes, skeleton: Skeleton, frames: slice | None = None) -> DecodedClip:
-        """One clip to local transforms (host numpy arrays); raises :class:`CorruptClipError`."""
-        coded = self.parse(data, skeleton)
+    def decode(
+        self, data: bytes, skeleton: Skeleton, frames: slice | None = None, *, checked: bool = False
+    ) -> DecodedClip:
+        """One clip to local transforms (host numpy arrays); raises :class:`CorruptClipError`.
+        ``checked``: the bytes were verified against an archive index's digest already."""
+        coded = self.parse(data, skeleton, checked=checked)
         if not self.use_kernels:
             return decode_numpy(coded, frames)
         batch = decode_coded([coded], [frames], "cpu", world=False, workspace=self._workspace("cpu"))
@@ -60,6 +63,7 @@ class Decoder:
         device: str = "cpu",
         world: bool = True,
         errors: str = "raise",
+        checked: bool = False,
     ) -> DecodedBatch:
         """Decode many clips into one :class:`~mocap_archive.codec.decode_batch.DecodedBatch`
         of flat arrays on ``device`` ("cpu" or "cuda"): integration, geometry and (with
@@ -68,9 +72,9 @@ class Decoder:
         ``frames``: one slice for every clip, or one per clip. ``errors="raise"`` raises
         :class:`CorruptClipError` naming the first damaged clip (by its position in ``items``);
         ``"skip"`` decodes the others and lists the damaged ones in ``batch.failed``
-        (position -> reason), each with zero frames.
+        (position -> reason), each with zero frames. ``checked``: as in :meth:`decode`.
         """
-        return decode_items(self, items, frames, device, world=world, errors=errors)
+        return decode_items(self, items, frames, device, world=world, errors=errors, checked=checked)
 
     def _workspace(self, device: str) -> Workspace | None:
         """This thread's reusable buffers for ``device`` (CPU only; None elsewhere)."""

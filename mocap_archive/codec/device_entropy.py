@@ -105,8 +105,8 @@ def prepare_residuals(
                 failed[i] = str(exc)
     if res is None:
         res = wp.array(host, dtype=wp.int64, device=device)
-    frames = host_map(lambda i: coded[i].coder.group_frames(coded[i].payload, [coded[i].frames - 1] * coded[i].num_streams),
-                      symbol_clips)
+    frames = host_map(lambda i: coded[i].coder.group_frames(
+        coded[i].payload, np.full(coded[i].num_streams, coded[i].frames - 1, np.int64)), symbol_clips)
     contents, idxs, g_clip = [], [], []
     for i, groups in zip(symbol_clips, frames):
         if isinstance(groups, MocapArchiveError):

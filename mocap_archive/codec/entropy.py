@@ -215,7 +215,7 @@ class ZstdStreamCoder:
 
     def decode_into(self, data: bytes, out: np.ndarray, length: int) -> None:
         cols = out.shape[1]
-        for idx, content in self.group_frames(data, [length] * out.shape[0]):
+        for idx, content in self.group_frames(data, np.full(out.shape[0], length, np.int64)):
             total = len(idx) * length
             out[idx, :] = _small_values(content[:total]).reshape(len(idx), length)[:, :cols]
             esc, big = _escapes(content, total)
@@ -224,18 +224,19 @@ class ZstdStreamCoder:
                 keep = at < cols
                 out[idx[rows[keep]], at[keep]] = big[keep]
 
-    def group_frames(self, data: bytes, lengths: Sequence[int]) -> list[tuple[np.ndarray, np.ndarray]]:
+    def group_frames(self, data: bytes, lengths: Sequence[int] | np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
         """The decompressed frame of each non-empty group: (its streams in coded order, the
         frame's bytes as uint8: ``main`` then the escape section). The host half of a decode;
         ``kernels.symbols`` does the rest on a device."""
-        ls = _check_lengths(lengths)
+        lens = np.asarray(lengths, np.int64).reshape(-1)
+        if lens.size and lens.min() < 0:
+            raise SettingsError("stream lengths must be >= 0")
         rest = bytes(data)
-        nhead = (len(ls) + 3) // 4
+        nhead = (lens.size + 3) // 4
         if len(rest) < nhead:
             raise CorruptClipError("truncated stream group table")
-        groups = _unpack2(rest[:nhead], len(ls))
+        groups = _unpack2(rest[:nhead], lens.size)
         rest = rest[nhead:]
-        lens = np.asarray(ls, np.int64)
         out = []
         for g in range(4):
             idx = np.flatnonzero(groups == g)

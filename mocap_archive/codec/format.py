@@ -78,7 +78,10 @@ def pack_container(c: Container) -> bytes:
     return body + _checksum(body)
 
 
-def unpack_container(data: bytes) -> Container:
+def unpack_container(data: bytes, *, checked: bool = False) -> Container:
+    """Check and split a container. ``checked``: the caller has verified these exact bytes
+    against a stronger digest (an archive index's 16-byte blake2b), so the container's own
+    8-byte one is not computed again (it is the most costly step of reading a header)."""
     if len(data) < _FIXED.size + _CHECK:
         raise CorruptClipError(f"coded clip too short ({len(data)} bytes)")
     magic, version, coder_id, rep_id, _, frames, hlen, plen = _FIXED.unpack_from(data)
@@ -90,7 +93,7 @@ def unpack_container(data: bytes) -> Container:
     if end + _CHECK != len(data):
         raise CorruptClipError(f"coded clip length {len(data)} does not match its header ({end + _CHECK})")
     view = memoryview(data)
-    if _checksum(view[:end]) != bytes(view[end:]):
+    if not checked and _checksum(view[:end]) != bytes(view[end:]):
         raise CorruptClipError("coded clip checksum mismatch")
     raw = bytes(view[_FIXED.size : _FIXED.size + hlen])
     try:
@@ -140,7 +143,14 @@ class ByteReader:
         self._pos = 0
 
     def uint(self) -> int:
-        return int(self._varints(1)[0])
+        """One varint, read in Python: a numpy call costs more than a short varint."""
+        value = 0
+        for k in range(10):
+            b = self._take(1)[0]
+            value |= (b & 0x7F) << (7 * k)
+            if b < 0x80:
+                return value
+        raise CorruptClipError("coded clip header holds an oversized varint")
 
     def ints(self, count: int) -> np.ndarray:
         u = self._varints(count)
@@ -177,15 +187,15 @@ class ByteReader:
         if len(ends) < count:
             raise CorruptClipError("coded clip header is truncated (varints)")
         ends = ends[:count]
-        starts = np.concatenate([[0], ends[:-1] + 1])
+        starts = np.empty(count, np.int64)
+        starts[0] = 0
+        starts[1:] = ends[:-1] + 1
         if np.any(ends - starts > 9):
             raise CorruptClipError("coded clip header holds an oversized varint")
-        out = np.zeros(count, dtype=np.uint64)
-        width = ends - starts + 1
-        for k in range(int(width.max())):
-            sel = width > k
-            out[sel] |= (buf[starts[sel] + k].astype(np.uint64) & np.uint64(0x7F)) << np.uint64(7 * k)
-        self._pos += int(ends[-1]) + 1
+        n = int(ends[-1]) + 1
+        shift = (np.arange(n) - np.repeat(starts, ends - starts + 1)).astype(np.uint64) * np.uint64(7)
+        out = np.bitwise_or.reduceat((buf[:n].astype(np.uint64) & np.uint64(0x7F)) << shift, starts)
+        self._pos += n
         return out
 
 
