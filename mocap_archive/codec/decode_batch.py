@@ -275,7 +275,7 @@ def integrate_coded(
     info[:, K.STREAMS] = streams
     info[:, K.JOINT_START] = joint_start[:-1]
     info[:, K.JOINTS] = joints
-    tables = [joint_tables(c.layout, c.fixed, c.poles) for c in coded]
+    tables = [_joint_tables(c) for c in coded]
     predictor = _cat([c.predictors if c.ik is None else np.zeros(c.num_streams, np.uint8) for c in coded], ())
     arrays = K.DecodeArrays(
         clip_frame_start=put("clip_frame_start", np.zeros(1), wp.int32),
@@ -283,7 +283,7 @@ def integrate_coded(
         stream_clip=put("stream_clip", np.repeat(np.arange(len(coded), dtype=np.int32), streams), wp.int32),
         predictor=put("predictor", predictor, wp.int32),
         step=put("step", _cat([c.stream_steps for c in coded], ()), wp.float64),
-        joint_code=put("joint_code", _cat([K.joint_codes(t) for t in tables], (6,)), K.JointCode),
+        joint_code=put("joint_code", _cat([t.codes for t in tables], (6,)), K.JointCode),
         fixed_rot=put("fixed_rot", _cat([t.fixed_rot for t in tables], (4,)), wp.quatd),
         base_trans=put("base_trans", _cat([t.base_trans for t in tables], (3,)), wp.vec3d),
         pole_frame=put("pole_frame", _cat([t.pole_frame for t in tables], (3, 3)), wp.mat33d),
@@ -297,6 +297,36 @@ def integrate_coded(
     has_direction = np.array([bool(np.any(c.layout.rot_mode == RotMode.DIRECTION)) for c in coded], bool)
     parents = _cat([c.layout.skeleton.parents for c in coded], ()).astype(np.int32)
     return StreamBatch(list(coded), lengths, info, has_direction, parents, arrays, vals, ws, residuals.failed)
+
+
+@dataclass(frozen=True, eq=False)
+class _Tables:
+    """A clip's ``JointTables`` and its :data:`~mocap_archive.kernels.reconstruct.JointCode` rows."""
+
+    fixed_rot: np.ndarray
+    base_trans: np.ndarray
+    pole_frame: np.ndarray
+    rest_axis: np.ndarray
+    codes: np.ndarray
+
+
+_TABLES_ATTR = "_decoder_tables"
+_TABLES_KEPT = 64  # per layout
+
+
+def _joint_tables(c: CodedClip) -> _Tables:
+    """``codec.reconstruct.joint_tables`` of a clip, kept on its (cached) layout by the values
+    they depend on (FIXED channels, poles): clips of one rig mostly share them, and the Euler
+    conversion of the FIXED joints costs more than a short clip's entropy decoding."""
+    cache: dict[bytes, _Tables] = c.layout.__dict__.setdefault(_TABLES_ATTR, {})
+    key = c.fixed.tobytes() + c.poles.tobytes()
+    t = cache.get(key)
+    if t is None:
+        if len(cache) >= _TABLES_KEPT:
+            cache.clear()
+        j = joint_tables(c.layout, c.fixed, c.poles)
+        t = cache[key] = _Tables(j.fixed_rot, j.base_trans, j.pole_frame, j.rest_axis, K.joint_codes(j))
+    return t
 
 
 def _cat(parts: list[np.ndarray], tail: tuple[int, ...]) -> np.ndarray:
