@@ -33,7 +33,7 @@ import warp as wp  # noqa: E402
 from mocap_archive.archive import Archive, pack  # noqa: E402
 from mocap_archive.archive.shards import ShardWriter  # noqa: E402
 from mocap_archive.bvh import parse_bvh_text, write_bvh  # noqa: E402
-from mocap_archive.codec import CodecSettings, Encoder  # noqa: E402
+from mocap_archive.codec import CodecSettings, Decoder, Encoder  # noqa: E402
 from mocap_archive.codec.entropy import get_coder  # noqa: E402
 from mocap_archive.devdata import dev_bvh_files  # noqa: E402
 from mocap_archive.kernels.batch import ClipBatch  # noqa: E402
@@ -42,6 +42,8 @@ from mocap_archive.synthetic import synthetic_humanoid  # noqa: E402
 
 TARGET_GPU_ENCODE_X = 50.0
 TARGET_DECODE_P50_MS = 2.0
+TARGET_DECODE_P99_MS = 4.0
+TARGET_GPU_DECODE_FPS = 20e6
 
 
 class Clock:
@@ -275,25 +277,74 @@ def stage_pack(inputs, counts, backends, settings, clock, tmp: Path, pack_max: i
     return rows, keep
 
 
-def stage_decode(archive_dir: Path, decodes: int) -> dict:
+def _latency(fn, decodes: int) -> dict:
+    fn()  # warm (skeleton, layout, tables, kernels)
+    lat = []
+    for _ in range(decodes):
+        t0 = time.perf_counter()
+        fn()
+        lat.append(time.perf_counter() - t0)
+    ms = np.array(lat) * 1e3
+    return {"decodes": decodes, "p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99)),
+            "min_ms": float(ms.min())}
+
+
+def _decode_bytes(frames: int, joints: int, streams: int, world: bool) -> int:
+    """Memory a batch decode holds: outputs (4 or 2 sample arrays) + the values buffer + symbols."""
+    return frames * (joints * (112 if world else 56) + streams * 9)
+
+
+def stage_decode(archive_dir: Path, decodes: int, backends: list[str], counts: list[int], clock: Clock) -> dict:
+    """Decode by id (p50/p99 a device) and batch decode of replicated clips from coded bytes
+    already in host memory (frames/s a device), with self-time profiles."""
     arc = Archive.open(archive_dir)
     ids = arc.clip_ids
     frames = {cid: arc.row(cid)["frames"] for cid in ids}
     target = min(ids, key=lambda c: abs(frames[c] - 2000))
-    arc.decode(target)  # warm (skeleton, coder)
-    lat = []
-    for _ in range(decodes):
-        t0 = time.perf_counter()
-        arc.decode(target)
-        lat.append(time.perf_counter() - t0)
-    lat_ms = np.array(lat) * 1e3
-    t = _timed(lambda: list(arc.decode_many(ids)))
-    total_frames = sum(frames.values())
     sk = arc.skeleton(arc.row(target)["skeleton_id"])
-    return {"clip": target, "frames": frames[target], "joints": sk.num_joints, "decodes": decodes,
-            "p50_ms": float(np.percentile(lat_ms, 50)), "p99_ms": float(np.percentile(lat_ms, 99)),
-            "batch_clips": len(ids), "batch_seconds": t, "batch_frames_per_s": total_frames / t,
-            "batch_clips_per_s": len(ids) / t, "profile": top_profile(lambda: arc.decode(target), repeats=20)}
+    by_id = [{"device": "cpu", "call": "Archive.decode (host arrays)", **_latency(lambda: arc.decode(target), decodes)}]
+    if "cuda" in backends:
+        by_id.append({"device": "cuda", "call": "Archive.decode_many([id], device='cuda', world=False) + sync",
+                      **_latency(lambda: (arc.decode_many([target], device="cuda", world=False), sync("cuda")), decodes)})
+    items = [(arc.coded_bytes(cid), arc.skeleton(arc.row(cid)["skeleton_id"])) for cid in ids]
+    probe = Decoder()
+    coded = [probe.parse(*it) for it in items]
+    t_parse = min(_timed(lambda: [probe.parse(*it) for it in items]) for _ in range(3))
+    t_zstd = min(_timed(lambda: [c.coder.group_frames(c.payload, np.full(c.num_streams, c.frames - 1)) for c in coded])
+                 for _ in range(3))
+    host = {"parse_us_per_clip": 1e6 * t_parse / len(items), "zstd_us_per_clip": 1e6 * t_zstd / len(items)}
+    streams = max(c.num_streams for c in coded)
+    rows, profile = [], None
+    for backend in backends:
+        dec = Decoder(use_kernels=backend != "numpy")
+        dev = "cpu" if backend == "numpy" else backend
+        budget = 4 << 30 if dev == "cpu" else int(0.5 * (wp.get_device(dev).total_memory or 0))
+        per_clip = None
+        for n in counts[:1] if backend == "numpy" else counts:
+            batch = replicate(items, n)
+            nframes = sum(c.frames for c in replicate(coded, n))
+            row = {"backend": backend, "clips": n, "frames": nframes}
+            need = _decode_bytes(nframes, sk.num_joints, streams, True)
+            ok, why = clock.allows(per_clip, n)
+            if need > budget:
+                ok, why = False, f"skipped: needs about {need / 2**30:.1f} GiB, over {budget / 2**30:.1f} GiB"
+            if not ok:
+                rows.append({**row, "note": why})
+                continue
+            dec.decode_many(batch[:1], device=dev)  # warm
+            sync(dev)
+            t = _timed(lambda: (dec.decode_many(batch, device=dev, world=True, checked=True), sync(dev)))
+            rows.append({**row, "seconds": t, "frames_per_s": nframes / t,
+                         "note": "numpy reference" if backend == "numpy" else "world=True, bytes in host memory"})
+            per_clip = t / n
+        if backend == "cuda":
+            done = [r for r in rows if r["backend"] == "cuda" and "seconds" in r]
+            if done:
+                batch = replicate(items, done[-1]["clips"])
+                profile = {"clips": done[-1]["clips"], "top": top_profile(
+                    lambda: (dec.decode_many(batch, device="cuda", world=True, checked=True), sync("cuda")))}
+    return {"clip": target, "frames": frames[target], "joints": sk.num_joints, "by_id": by_id, "batch": rows,
+            "host": host, "profile": top_profile(lambda: arc.decode(target), repeats=20), "batch_profile": profile}
 
 
 def main() -> None:
@@ -339,7 +390,7 @@ def main() -> None:
         res["shards"] = stage_shards(coded, counts, tmp)
         res["pack"], arch = stage_pack(inputs, counts, backends, settings, clock, tmp, args.pack_max)
         print("pack done", flush=True)
-        res["decode"] = stage_decode(arch, args.decodes) if arch else None
+        res["decode"] = stage_decode(arch, args.decodes, backends, counts, clock) if arch else None
         pack_dev = backends[-1]
         n_prof = min(len(inputs), 3)
         res["pack_profile"] = {"backend": pack_dev, "clips": n_prof, "top": top_profile(
@@ -386,12 +437,23 @@ def targets(res: dict, backends: list[str]) -> list[dict]:
                     f"pack runs {res['parse']['mb_per_s'] / r['bvh_mb_per_s']:.0f}x slower than parsing: the codec limits it"})
     if res.get("decode"):
         d = res["decode"]
-        out.append({"target": f"decode by id < {TARGET_DECODE_P50_MS} ms p50 on the CPU",
-                    "measured": f"p50 {d['p50_ms']:.2f} ms, p99 {d['p99_ms']:.2f} ms ({d['frames']} frames, {d['joints']} joints)",
-                    "met": d["p50_ms"] < TARGET_DECODE_P50_MS,
-                    "gap": None if d["p50_ms"] < TARGET_DECODE_P50_MS else
-                    f"{d['p50_ms'] / TARGET_DECODE_P50_MS:.1f}x over; most self time: "
-                    + "; ".join(line.split("%", 1)[1].strip() for line in d["profile"][:3])})
+        cpu = d["by_id"][0]
+        met = cpu["p50_ms"] < TARGET_DECODE_P50_MS and cpu["p99_ms"] < TARGET_DECODE_P99_MS
+        out.append({"target": f"decode by id < {TARGET_DECODE_P50_MS} ms p50, < {TARGET_DECODE_P99_MS} ms p99 on the CPU",
+                    "measured": f"p50 {cpu['p50_ms']:.2f} ms, p99 {cpu['p99_ms']:.2f} ms ({d['frames']} frames, {d['joints']} joints)",
+                    "met": met,
+                    "gap": None if met else
+                    f"p50 {cpu['p50_ms'] / TARGET_DECODE_P50_MS:.1f}x, p99 {cpu['p99_ms'] / TARGET_DECODE_P99_MS:.1f}x the "
+                    "targets; most self time: " + "; ".join(line.split("%", 1)[1].strip() for line in d["profile"][:3])})
+        gpu = [r for r in d["batch"] if r["backend"] == "cuda" and "frames_per_s" in r]
+        if gpu:
+            best = max(gpu, key=lambda r: r["clips"])
+            fps = best["frames_per_s"]
+            out.append({"target": f"batch decode on cuda >= {TARGET_GPU_DECODE_FPS / 1e6:.0f} M frames/s (1,000 CMU clips, "
+                                  "from bytes in host memory)",
+                        "measured": f"{fps / 1e6:.2f} M frames/s ({best['clips']} clips, {best['frames']} frames)",
+                        "met": fps >= TARGET_GPU_DECODE_FPS,
+                        "gap": None if fps >= TARGET_GPU_DECODE_FPS else f"{TARGET_GPU_DECODE_FPS / fps:.1f}x short"})
     return out
 
 
@@ -429,11 +491,20 @@ def render(res: dict, cuda_note: str) -> str:
                      for r in res["pack"]])]
     d = res.get("decode")
     if d:
-        md += ["", f"## Decode by id (CPU, Warp-CPU decoder kernels): p50 {d['p50_ms']:.2f} ms, p99 {d['p99_ms']:.2f} ms over "
-               f"{d['decodes']} decodes of `{d['clip']}` ({d['frames']} frames, {d['joints']} joints incl. End Sites)", "",
-               f"Batch decode (decode_many over {d['batch_clips']} clips): {d['batch_frames_per_s']:.0f} frames/s, "
-               f"{d['batch_clips_per_s']:.1f} clips/s.", "", "Decode profile (cProfile over 20 decodes; self time):", "", "```",
-               *d["profile"], "```"]
+        md += ["", f"## Decode by id (`{d['clip']}`: {d['frames']} frames, {d['joints']} joints incl. End Sites)", "",
+               md_table(["device", "call", "decodes", "p50 ms", "p99 ms", "min ms"],
+                        [[r["device"], r["call"], r["decodes"], r["p50_ms"], r["p99_ms"], r["min_ms"]] for r in d["by_id"]]),
+               "", "## Batch decode (Decoder.decode_many of replicated clips, coded bytes already in host memory; local "
+               "rotations, translations, world positions and rotations, float64)", "",
+               md_table(["backend", "clips", "frames", "seconds", "frames/s", "note"],
+                        [[r["backend"], r["clips"], r["frames"], f(r.get("seconds")), f(r.get("frames_per_s")), r.get("note", "")]
+                         for r in d["batch"]]),
+               "", f"Host work a clip, one thread: container + header {d['host']['parse_us_per_clip']:.0f} us, zstd "
+               f"{d['host']['zstd_us_per_clip']:.0f} us (decode_many spreads both over a thread pool on large batches).",
+               "", "Decode-by-id profile (cProfile over 20 decodes; self time):", "", "```", *d["profile"], "```"]
+        if d.get("batch_profile"):
+            bp = d["batch_profile"]
+            md += ["", f"Batch decode profile (cuda, {bp['clips']} clips; self time):", "", "```", *bp["top"], "```"]
     p = res.get("pack_profile")
     if p:
         md += ["", f"## Pack profile ({p['backend']}, {p['clips']} clips; cProfile, self time)", "", "```", *p["top"], "```"]
