@@ -12,6 +12,9 @@ frames go to the device as they are, and
    slots, checking what the numpy decoder checks (count, canonical form, width, no trailing
    bytes) and flagging a damaged group instead of raising.
 
+On the CPU, where a launch runs on one thread anyway, :data:`serial_escapes_kernel` does the
+three steps group after group in one launch.
+
 Integration (``kernels.reconstruct``) then reads each value's byte straight from ``content``
 (:func:`symbol_value`) and, at an escape byte, the next slot of its stream: about one byte a
 value crosses the bus and is read, not eight.
@@ -34,6 +37,7 @@ __all__ = [
     "SymbolArrays",
     "count_escapes_kernel",
     "decode_escapes_kernel",
+    "serial_escapes_kernel",
     "decode_escapes",
     "host_layout",
 ]
@@ -71,27 +75,12 @@ def _unzigzag(u: wp.uint64) -> wp.int64:
     return wp.int64(u >> wp.uint64(1)) ^ (wp.int64(0) - wp.int64(u & wp.uint64(1)))
 
 
-@wp.kernel(enable_backward=False)
-def decode_escapes_kernel(
-    content: wp.array(dtype=wp.uint8),
-    group_escapes: wp.array(dtype=wp.int32),
-    group_end: wp.array(dtype=wp.int32),
-    group_stream: wp.array(dtype=wp.int32),
-    group_streams: wp.array(dtype=wp.int32),
-    esc_start: wp.array(dtype=wp.int32),
-    esc_count: wp.array(dtype=wp.int32),
-    # outputs
-    esc_value: wp.array(dtype=wp.int64),
-    group_bad: wp.array(dtype=wp.int32),
-):
-    g = wp.tid()
-    pos = group_escapes[g]
-    end = group_end[g]
-    first = group_stream[g]
-    expected = int(0)
-    for s in range(group_streams[g]):
-        expected += esc_count[first + s]
-    base = esc_start[first]
+@wp.func
+def _decode_section(
+    content: wp.array(dtype=wp.uint8), pos: int, end: int, expected: int, base: int, esc_value: wp.array(dtype=wp.int64)
+) -> int:
+    """Decode one group's escape section ``content[pos:end]`` (``expected`` LEB128 values) into
+    ``esc_value[base:]``; 1 if it is damaged (what the numpy decoder refuses), else 0."""
     bad = int(0)
     if expected > end - pos:  # every escape takes at least one byte of the section
         bad = 1
@@ -118,7 +107,57 @@ def decode_escapes_kernel(
         k += 1
     if pos != end:
         bad = 1
-    group_bad[g] = bad
+    return bad
+
+
+@wp.kernel(enable_backward=False)
+def decode_escapes_kernel(
+    content: wp.array(dtype=wp.uint8),
+    group_escapes: wp.array(dtype=wp.int32),
+    group_end: wp.array(dtype=wp.int32),
+    group_stream: wp.array(dtype=wp.int32),
+    group_streams: wp.array(dtype=wp.int32),
+    esc_start: wp.array(dtype=wp.int32),
+    esc_count: wp.array(dtype=wp.int32),
+    # outputs
+    esc_value: wp.array(dtype=wp.int64),
+    group_bad: wp.array(dtype=wp.int32),
+):
+    """One thread per group, its escapes numbered by the scan of ``esc_count``."""
+    g = wp.tid()
+    first = group_stream[g]
+    expected = int(0)
+    for s in range(group_streams[g]):
+        expected += esc_count[first + s]
+    group_bad[g] = _decode_section(content, group_escapes[g], group_end[g], expected, esc_start[first], esc_value)
+
+
+@wp.kernel(enable_backward=False)
+def serial_escapes_kernel(
+    content: wp.array(dtype=wp.uint8),
+    sym_start: wp.array(dtype=wp.int32),
+    sym_len: wp.array(dtype=wp.int32),
+    group_escapes: wp.array(dtype=wp.int32),
+    group_end: wp.array(dtype=wp.int32),
+    group_stream: wp.array(dtype=wp.int32),
+    group_streams: wp.array(dtype=wp.int32),
+    groups: int,
+    # outputs
+    esc_start: wp.array(dtype=wp.int32),
+    esc_value: wp.array(dtype=wp.int64),
+    group_bad: wp.array(dtype=wp.int32),
+):
+    """Steps 1-3 in one thread, group after group: the CPU's way (one launch, no scan and no
+    read-back); ``esc_value`` holds a slot for every symbol, so no count can overrun it."""
+    base = int(0)
+    for g in range(groups):
+        first = group_stream[g]
+        expected = int(0)
+        for s in range(group_streams[g]):
+            esc_start[first + s] = base + expected
+            expected += _count(content, sym_start[first + s], sym_len[first + s])
+        group_bad[g] = _decode_section(content, group_escapes[g], group_end[g], expected, base, esc_value)
+        base += expected
 
 
 @dataclass(frozen=True, eq=False)
@@ -134,16 +173,24 @@ class SymbolArrays:
 
 def decode_escapes(
     content: wp.array, sym_start: wp.array, sym_len: wp.array, group_escapes: wp.array, group_end: wp.array,
-    group_stream: wp.array, group_streams: wp.array, streams: int, groups: int,
-    alloc: Callable[[str, type, int], wp.array] | None = None,
+    group_stream: wp.array, group_streams: wp.array, streams: int, groups: int, symbols: int,
+    alloc: Callable[[str, type, int], wp.array] | None = None, serial: bool | None = None,
 ) -> SymbolArrays:
-    """Count, number and decode every escape of a batch of ``streams`` streams in ``groups``
-    groups (three launches and a scan; arrays may be longer). ``alloc(name, dtype, rows)``
-    gives scratch arrays (default: new ones)."""
+    """Count, number and decode every escape of a batch of ``streams`` streams (``symbols``
+    bytes in all) in ``groups`` groups; arrays may be longer. On a GPU three launches and a
+    scan, on the CPU :data:`serial_escapes_kernel` (``serial`` chooses; the two give the same
+    slots). ``alloc(name, dtype, rows)`` gives scratch arrays (default: new ones)."""
     dev = content.device
     alloc = alloc or (lambda name, dtype, rows: wp.empty(rows, dtype=dtype, device=dev))
-    esc_count, esc_start = alloc("esc_count", wp.int32, streams), alloc("esc_start", wp.int32, streams)
-    group_bad = alloc("group_bad", wp.int32, groups)
+    esc_start, group_bad = alloc("esc_start", wp.int32, streams), alloc("group_bad", wp.int32, groups)
+    if dev.is_cpu if serial is None else serial:
+        esc_value = alloc("esc_value", wp.int64, max(symbols, 1))
+        if groups:
+            wp.launch(serial_escapes_kernel, dim=1,
+                      inputs=[content, sym_start, sym_len, group_escapes, group_end, group_stream, group_streams, groups],
+                      outputs=[esc_start, esc_value, group_bad], device=dev)
+        return SymbolArrays(content, sym_start, esc_start, esc_value, group_bad)
+    esc_count = alloc("esc_count", wp.int32, streams)
     total = 0
     if streams:
         wp.launch(count_escapes_kernel, dim=streams, inputs=[content, sym_start, sym_len], outputs=[esc_count], device=dev)

@@ -171,8 +171,10 @@ def test_decode_matches_numpy_reference(device, coded_items):
 
 def test_devices_and_task_sizes_agree(coded_items, monkeypatch):
     """The CPU's decomposition (8 streams, 64 frames a task) with residuals decoded by numpy,
-    and a GPU's (1 and 1) reading the zstd symbols, give the same bits on the CPU; CUDA agrees
-    to round-off (it may contract multiply-adds differently)."""
+    and a GPU's (1 and 1, escapes counted, scanned and decoded in parallel) reading the zstd
+    symbols, give the same bits on the CPU; CUDA agrees to round-off (it may contract
+    multiply-adds differently)."""
+    from mocap_archive.codec import device_entropy as DE
     from mocap_archive.kernels import reconstruct as K
 
     dec = Decoder()
@@ -182,6 +184,8 @@ def test_devices_and_task_sizes_agree(coded_items, monkeypatch):
     orig_i, orig_r = K.integrate_clips, K.reconstruct
     monkeypatch.setattr(K, "integrate_clips", lambda *a, width=None: orig_i(*a, width=1))
     monkeypatch.setattr(K, "reconstruct", lambda a, v, *o, block=None: orig_r(a, v, *o, block=1))
+    orig_e = DE.decode_escapes
+    monkeypatch.setattr(DE, "decode_escapes", lambda *a: orig_e(*a, serial=False))
     gpu_like = decode_coded(coded, sels, "cpu", world=True, workspace=None, zstd_symbols=True)
     monkeypatch.undo()
     for name in ("rotations", "translations", "positions", "world_rotations"):
@@ -213,18 +217,30 @@ def _repacked(coded, frames, edit):
     return replace(coded, payload=coded.payload[:nhead] + body)
 
 
-def test_device_symbols_match_host_decode(device):
+@pytest.mark.parametrize("serial", [True, False])
+def test_device_symbols_match_host_decode(device, serial, monkeypatch):
+    from mocap_archive.codec import device_entropy as DE
+
+    orig_e = DE.decode_escapes
+    monkeypatch.setattr(DE, "decode_escapes", lambda *a: orig_e(*a, serial=serial))
     coded, _ = _escaping_clip()
     on_host = integrate_coded([coded], [coded.frames], device, None, zstd_symbols=False)
-    on_device = integrate_coded([coded], [coded.frames], device, None, zstd_symbols=True)
+    on_device = integrate_coded([coded, coded], [coded.frames, 7], device, None, zstd_symbols=True)
     assert not on_host.failed and not on_device.failed
-    np.testing.assert_array_equal(on_device.vals.numpy(), on_host.vals.numpy())
+    values = on_device.vals.numpy()
+    np.testing.assert_array_equal(values[: on_host.vals.shape[0]], on_host.vals.numpy())
+    np.testing.assert_array_equal(values[on_host.vals.shape[0] :], on_host.vals.numpy()[: 7 * coded.num_streams])
 
 
+@pytest.mark.parametrize("serial", [True, False])
 @pytest.mark.parametrize("damage", ["truncated varint", "missing escape", "trailing byte", "overlong varint"])
-def test_damaged_escape_sections_are_flagged(device, damage):
-    """What the numpy decoder refuses, the symbol kernels flag: the clip fails, its batch
-    neighbour decodes as alone."""
+def test_damaged_escape_sections_are_flagged(device, damage, serial, monkeypatch):
+    """What the numpy decoder refuses, the symbol kernels flag (the CPU's serial kernel and the
+    parallel one alike): the clip fails, its batch neighbour decodes as alone."""
+    from mocap_archive.codec import device_entropy as DE
+
+    orig_e = DE.decode_escapes
+    monkeypatch.setattr(DE, "decode_escapes", lambda *a: orig_e(*a, serial=serial))
     coded, frames = _escaping_clip()
     g = next(k for k, (idx, c) in enumerate(frames) if len(c) > len(idx) * (coded.frames - 1))
 

@@ -124,7 +124,8 @@ def prepare_residuals(
     arrays = {name: put(name, data, wp.int32) for name, data in layout.items()}
     content = put("content", np.concatenate(contents) if contents else np.zeros(1, np.uint8), wp.uint8)
     symbols = decode_escapes(content, arrays["sym_start"], arrays["sym_len"], arrays["group_escapes"], arrays["group_end"],
-                             arrays["group_stream"], arrays["group_streams"], len(layout["sym_start"]), len(g_clip), alloc)
+                             arrays["group_stream"], arrays["group_streams"], len(layout["sym_start"]), len(g_clip),
+                             int(layout["sym_len"].sum()), alloc)
     if len(g_clip):
         for g in np.flatnonzero(symbols.group_bad.numpy()[: len(g_clip)]):
             failed.setdefault(int(g_clip[g]), "damaged escape section in a zstd frame")
