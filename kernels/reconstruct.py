@@ -59,6 +59,7 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
+from mocap_archive.kernels.launch import Launcher
 from mocap_archive.kernels.quantize import (
     DIRECTION,
     FIXED,
@@ -405,19 +406,20 @@ def _check(name: str, arr: wp.array, dtype, device: wp.Device) -> None:
 
 def integrate_clips(
     arrays: DecodeArrays, res: wp.array, rank: wp.array, first: wp.array, symbols: SymbolArrays, vals: wp.array,
-    width: int | None = None,
+    width: int | None = None, launch: Launcher = wp.launch,
 ) -> None:
     """Integrate every stream of the batch into ``vals`` (stage 1). Stream ``s`` reads its
     residuals from ``res`` when ``rank[s] < 0``, else from zstd symbols ``rank[s]`` of
     ``symbols`` (``kernels.symbols``), its first value then ``first[s]``. ``width``: streams a
-    task (default: :data:`CPU_WIDTH` on the CPU, 1 on a GPU)."""
+    task (default: :data:`CPU_WIDTH` on the CPU, 1 on a GPU); ``launch``: ``wp.launch`` or a
+    ``kernels.launch.LaunchCache``'s."""
     dev = arrays.device
     for name, arr, dtype in (("res", res, wp.int64), ("rank", rank, wp.int32), ("first", first, wp.int64),
                              ("vals", vals, wp.float64)):
         _check(name, arr, dtype, dev)
     width = width or (CPU_WIDTH if dev.is_cpu else 1)
     if arrays.num_streams:
-        wp.launch(
+        launch(
             integrate_clips_kernel,
             dim=-(-arrays.num_streams // width),
             inputs=[arrays.clip, arrays.stream_clip, arrays.predictor, arrays.step, arrays.num_streams, width, res,
@@ -429,12 +431,13 @@ def integrate_clips(
 
 def reconstruct(
     arrays: DecodeArrays, vals: wp.array, lrot: wp.array, ltrans: wp.array, grot: wp.array, gpos: wp.array,
-    block: int | None = None,
+    block: int | None = None, launch: Launcher = wp.launch,
 ) -> None:
     """Local transforms (and world ones for clips with ``WORLD``) of every output frame, stage 2.
 
     ``grot`` / ``gpos`` may be empty when no clip of the batch sets ``WORLD``. ``block``: frames
-    a task (default: :data:`CPU_BLOCK` on the CPU, 1 on a GPU).
+    a task (default: :data:`CPU_BLOCK` on the CPU, 1 on a GPU); ``launch`` as in
+    :func:`integrate_clips`.
     """
     dev = arrays.device
     _check("vals", vals, wp.float64, dev)
@@ -443,7 +446,7 @@ def reconstruct(
         _check(name, arr, dtype, dev)
     block = block or (CPU_BLOCK if dev.is_cpu else 1)
     if arrays.num_frames:
-        wp.launch(
+        launch(
             reconstruct_kernel,
             dim=-(-arrays.num_frames // block),
             inputs=[arrays.clip_frame_start, arrays.clip, arrays.num_clips, arrays.num_frames, block, vals,

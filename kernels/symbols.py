@@ -32,6 +32,8 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
+from mocap_archive.kernels.launch import Launcher
+
 __all__ = [
     "ESC",
     "SymbolArrays",
@@ -175,18 +177,20 @@ def decode_escapes(
     content: wp.array, sym_start: wp.array, sym_len: wp.array, group_escapes: wp.array, group_end: wp.array,
     group_stream: wp.array, group_streams: wp.array, streams: int, groups: int, symbols: int,
     alloc: Callable[[str, type, int], wp.array] | None = None, serial: bool | None = None,
+    launch: Launcher = wp.launch,
 ) -> SymbolArrays:
     """Count, number and decode every escape of a batch of ``streams`` streams (``symbols``
     bytes in all) in ``groups`` groups; arrays may be longer. On a GPU three launches and a
     scan, on the CPU :data:`serial_escapes_kernel` (``serial`` chooses; the two give the same
-    slots). ``alloc(name, dtype, rows)`` gives scratch arrays (default: new ones)."""
+    slots). ``alloc(name, dtype, rows)`` gives scratch arrays (default: new ones); ``launch``:
+    ``wp.launch`` or a ``kernels.launch.LaunchCache``'s."""
     dev = content.device
     alloc = alloc or (lambda name, dtype, rows: wp.empty(rows, dtype=dtype, device=dev))
     esc_start, group_bad = alloc("esc_start", wp.int32, streams), alloc("group_bad", wp.int32, groups)
     if dev.is_cpu if serial is None else serial:
         esc_value = alloc("esc_value", wp.int64, max(symbols, 1))
         if groups:
-            wp.launch(serial_escapes_kernel, dim=1,
+            launch(serial_escapes_kernel, dim=1,
                       inputs=[content, sym_start, sym_len, group_escapes, group_end, group_stream, group_streams, groups],
                       outputs=[esc_start, esc_value, group_bad], device=dev)
         return SymbolArrays(content, sym_start, esc_start, esc_value, group_bad)

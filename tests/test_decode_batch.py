@@ -182,10 +182,10 @@ def test_devices_and_task_sizes_agree(coded_items, monkeypatch):
     sels = [None] * len(coded)
     cpu = decode_coded(coded, sels, "cpu", world=True, workspace=None, zstd_symbols=False)
     orig_i, orig_r = K.integrate_clips, K.reconstruct
-    monkeypatch.setattr(K, "integrate_clips", lambda *a, width=None: orig_i(*a, width=1))
-    monkeypatch.setattr(K, "reconstruct", lambda a, v, *o, block=None: orig_r(a, v, *o, block=1))
+    monkeypatch.setattr(K, "integrate_clips", lambda *a, width=None, **k: orig_i(*a, width=1, **k))
+    monkeypatch.setattr(K, "reconstruct", lambda a, v, *o, block=None, **k: orig_r(a, v, *o, block=1, **k))
     orig_e = DE.decode_escapes
-    monkeypatch.setattr(DE, "decode_escapes", lambda *a: orig_e(*a, serial=False))
+    monkeypatch.setattr(DE, "decode_escapes", lambda *a, **k: orig_e(*a, serial=False, **k))
     gpu_like = decode_coded(coded, sels, "cpu", world=True, workspace=None, zstd_symbols=True)
     monkeypatch.undo()
     for name in ("rotations", "translations", "positions", "world_rotations"):
@@ -222,7 +222,7 @@ def test_device_symbols_match_host_decode(device, serial, monkeypatch):
     from mocap_archive.codec import device_entropy as DE
 
     orig_e = DE.decode_escapes
-    monkeypatch.setattr(DE, "decode_escapes", lambda *a: orig_e(*a, serial=serial))
+    monkeypatch.setattr(DE, "decode_escapes", lambda *a, **k: orig_e(*a, serial=serial, **k))
     coded, _ = _escaping_clip()
     on_host = integrate_coded([coded], [coded.frames], device, None, zstd_symbols=False)
     on_device = integrate_coded([coded, coded], [coded.frames, 7], device, None, zstd_symbols=True)
@@ -240,7 +240,7 @@ def test_damaged_escape_sections_are_flagged(device, damage, serial, monkeypatch
     from mocap_archive.codec import device_entropy as DE
 
     orig_e = DE.decode_escapes
-    monkeypatch.setattr(DE, "decode_escapes", lambda *a: orig_e(*a, serial=serial))
+    monkeypatch.setattr(DE, "decode_escapes", lambda *a, **k: orig_e(*a, serial=serial, **k))
     coded, frames = _escaping_clip()
     g = next(k for k, (idx, c) in enumerate(frames) if len(c) > len(idx) * (coded.frames - 1))
 

@@ -28,6 +28,7 @@ from mocap_archive.codec.reconstruct import joint_tables
 from mocap_archive.errors import CorruptClipError, MocapArchiveError
 from mocap_archive.kernels import reconstruct as K
 from mocap_archive.kernels.fk import fk_numpy
+from mocap_archive.kernels.launch import LaunchCache, Launcher
 from mocap_archive.skeleton import Skeleton
 
 if TYPE_CHECKING:
@@ -125,12 +126,14 @@ class Workspace:
 
     Constructing a Warp array costs 10-20 us and a launch about 16 us: for one clip that is more
     than its geometry. So the CPU decoder keeps its input arrays (grown by doubling), fills them
-    through numpy views, and the kernels read only the rows of the current batch. Outputs are
-    new arrays every call: they belong to the caller.
+    through numpy views, and the kernels read only the rows of the current batch; its launches
+    are recorded once (``kernels.launch``). Outputs are new arrays every call: they belong to
+    the caller.
     """
 
     def __init__(self) -> None:
         self._arrays: dict[str, tuple[wp.array, np.ndarray]] = {}
+        self.launches = LaunchCache()
 
     @staticmethod
     def for_device(device: str) -> Workspace | None:
@@ -237,8 +240,12 @@ class StreamBatch:
             grot, gpos = _scratch(ws, "grot", wp.quatd, n, dev), _scratch(ws, "gpos", wp.vec3d, n, dev)
         else:
             grot, gpos = _scratch(ws, "grot", wp.quatd, 0, dev), _scratch(ws, "gpos", wp.vec3d, 0, dev)
-        K.reconstruct(arrays, self.vals, lrot, ltrans, grot, gpos)
+        K.reconstruct(arrays, self.vals, lrot, ltrans, grot, gpos, launch=_launcher(ws))
         return arrays, lrot, ltrans, (grot if world else None), (gpos if world else None), frame_start, sample_start
+
+
+def _launcher(ws: Workspace | None) -> Launcher:
+    return ws.launches.launch if ws is not None else wp.launch
 
 
 def _scratch(ws: Workspace | None, name: str, dtype, rows: int, device: wp.Device) -> wp.array:
@@ -291,9 +298,9 @@ def integrate_coded(
         num_clips=len(coded), num_streams=int(stream_start[-1]), num_frames=0,
     )
     residuals = prepare_residuals(coded, lengths, res_start, stream_start, dev, put, alloc, _host_rows,
-                                  symbols=zstd_symbols)
+                                  symbols=zstd_symbols, launch=_launcher(ws))
     vals = alloc("vals", wp.float64, int(q_start[-1]))
-    K.integrate_clips(arrays, residuals.res, residuals.rank, residuals.first, residuals.symbols, vals)
+    K.integrate_clips(arrays, residuals.res, residuals.rank, residuals.first, residuals.symbols, vals, launch=_launcher(ws))
     has_direction = np.array([bool(np.any(c.layout.rot_mode == RotMode.DIRECTION)) for c in coded], bool)
     parents = _cat([c.layout.skeleton.parents for c in coded], ()).astype(np.int32)
     return StreamBatch(list(coded), lengths, info, has_direction, parents, arrays, vals, ws, residuals.failed)

@@ -24,6 +24,7 @@ import warp as wp
 from mocap_archive.codec.clips import CodedClip
 from mocap_archive.codec.entropy import ZstdStreamCoder
 from mocap_archive.errors import MocapArchiveError
+from mocap_archive.kernels.launch import Launcher
 from mocap_archive.kernels.symbols import SymbolArrays, decode_escapes, host_layout
 
 __all__ = ["Residuals", "prepare_residuals", "res_lengths", "as_symbols", "host_map"]
@@ -83,6 +84,7 @@ def res_lengths(coded: Sequence[CodedClip], lengths: np.ndarray, symbols: bool =
 def prepare_residuals(
     coded: Sequence[CodedClip], lengths: np.ndarray, res_start: np.ndarray, stream_start: np.ndarray,
     device: wp.Device, put: Put, alloc: Alloc, host_rows: HostRows, *, symbols: bool = True,
+    launch: Launcher = wp.launch,
 ) -> Residuals:
     """Stage 2 for a batch: clip ``c``'s first ``lengths[c]`` frames of residuals, as rows of
     ``res`` at ``res_start[c]`` (stream-major) or as zstd symbols (all rows with
@@ -125,7 +127,7 @@ def prepare_residuals(
     content = put("content", np.concatenate(contents) if contents else np.zeros(1, np.uint8), wp.uint8)
     symbols = decode_escapes(content, arrays["sym_start"], arrays["sym_len"], arrays["group_escapes"], arrays["group_end"],
                              arrays["group_stream"], arrays["group_streams"], len(layout["sym_start"]), len(g_clip),
-                             int(layout["sym_len"].sum()), alloc)
+                             int(layout["sym_len"].sum()), alloc, launch=launch)
     if len(g_clip):
         for g in np.flatnonzero(symbols.group_bad.numpy()[: len(g_clip)]):
             failed.setdefault(int(g_clip[g]), "damaged escape section in a zstd frame")
