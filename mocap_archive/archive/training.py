@@ -135,13 +135,13 @@ class WindowSampler:
 
     def _batch(self, clips: np.ndarray, starts: np.ndarray) -> WindowBatch:
         b, n, j = self.batch_size, self.length, self.skeleton.num_joints
-        _, lrot, ltrans, grot, gpos, _, _ = self._streams.reconstruct(
-            clips, starts, np.ones(b, np.int64), np.full(b, n, np.int64), self.world
-        )
+        out = self._streams.reconstruct(clips, starts, np.ones(b, np.int64), np.full(b, n, np.int64), self.world)
         shape = (b, n, j)
         return WindowBatch(
-            lrot.reshape(shape), ltrans.reshape(shape), gpos.reshape(shape) if gpos is not None else None,
-            grot.reshape(shape) if grot is not None else None, [self.clip_ids[c] for c in clips], starts,
+            out.rotations.reshape(shape), out.translations.reshape(shape),
+            out.positions.reshape(shape) if out.positions is not None else None,
+            out.world_rotations.reshape(shape) if out.world_rotations is not None else None,
+            [self.clip_ids[c] for c in clips], starts,
         )
 
 

@@ -34,7 +34,7 @@ from mocap_archive.skeleton import Skeleton
 if TYPE_CHECKING:
     from mocap_archive.codec.decoder import Decoder
 
-__all__ = ["DecodedBatch", "StreamBatch", "Workspace", "decode_items", "decode_coded", "integrate_coded"]
+__all__ = ["DecodedBatch", "StreamBatch", "Frames", "Workspace", "decode_items", "decode_coded", "integrate_coded"]
 
 _INT32_MAX = np.iinfo(np.int32).max
 ERRORS = ("raise", "skip")
@@ -159,11 +159,27 @@ def _put(ws: Workspace | None, name: str, data: np.ndarray, dtype, device: wp.De
     return arr
 
 
-def _new(shape_rows: int, dtype, width: int, device: wp.Device) -> wp.array:
-    """A fresh output array (numpy-backed on the CPU, so host views need no Warp round trip)."""
+def _new(rows: int, dtype, width: int, device: wp.Device, host: dict[str, np.ndarray], name: str) -> wp.array:
+    """A fresh output array; on the CPU numpy-backed, the numpy array kept in ``host`` (a Warp
+    array's ``.numpy()`` view costs tens of microseconds)."""
     if device.is_cpu:
-        return wp.array(np.empty((shape_rows, width)), dtype=dtype, device=device, copy=False)
-    return wp.empty(shape_rows, dtype=dtype, device=device)
+        host[name] = np.empty((rows, width))
+        return wp.array(host[name], dtype=dtype, device=device, copy=False)
+    return wp.empty(rows, dtype=dtype, device=device)
+
+
+@dataclass(frozen=True, eq=False)
+class Frames:
+    """What :meth:`StreamBatch.reconstruct` gives: the sample arrays (world ones only when
+    asked), their host views on the CPU, and the output clips' frame and sample starts."""
+
+    rotations: wp.array
+    translations: wp.array
+    positions: wp.array | None
+    world_rotations: wp.array | None
+    host: dict[str, np.ndarray]
+    frame_start: np.ndarray
+    sample_start: np.ndarray
 
 
 def _starts(counts: np.ndarray, what: str) -> np.ndarray:
@@ -211,11 +227,9 @@ class StreamBatch:
     def device(self) -> wp.Device:
         return self.vals.device
 
-    def reconstruct(
-        self, clips: np.ndarray, first: np.ndarray, step: np.ndarray, count: np.ndarray, world: bool
-    ) -> tuple[K.DecodeArrays, wp.array, wp.array, wp.array | None, wp.array | None, np.ndarray, np.ndarray]:
+    def reconstruct(self, clips: np.ndarray, first: np.ndarray, step: np.ndarray, count: np.ndarray, world: bool) -> Frames:
         """Frames ``first[i] + k * step[i]`` (``k < count[i]``) of clips ``clips[i]``, each an
-        output clip of their own: (arrays, lrot, ltrans, grot, gpos, frame starts, sample starts)."""
+        output clip of their own (stage 4)."""
         if np.any(first + np.maximum(count - 1, 0) * step >= np.maximum(self.lengths[clips], 1)) and count.any():
             raise ValueError("frames beyond what the streams were integrated to")
         ws, dev = self.workspace, self.device
@@ -233,15 +247,17 @@ class StreamBatch:
             num_clips=len(clips), num_frames=int(frame_start[-1]),
         )
         n = int(sample_start[-1])
-        lrot, ltrans = _new(n, wp.quatd, 4, dev), _new(n, wp.vec3d, 3, dev)
+        host: dict[str, np.ndarray] = {}
+        lrot, ltrans = _new(n, wp.quatd, 4, dev, host, "rotations"), _new(n, wp.vec3d, 3, dev, host, "translations")
         if world:
-            grot, gpos = _new(n, wp.quatd, 4, dev), _new(n, wp.vec3d, 3, dev)
+            grot = _new(n, wp.quatd, 4, dev, host, "world_rotations")
+            gpos = _new(n, wp.vec3d, 3, dev, host, "positions")
         elif need_world.any():  # DIRECTION joints need their parents' world rotations: scratch
             grot, gpos = _scratch(ws, "grot", wp.quatd, n, dev), _scratch(ws, "gpos", wp.vec3d, n, dev)
         else:
             grot, gpos = _scratch(ws, "grot", wp.quatd, 0, dev), _scratch(ws, "gpos", wp.vec3d, 0, dev)
         K.reconstruct(arrays, self.vals, lrot, ltrans, grot, gpos, launch=_launcher(ws))
-        return arrays, lrot, ltrans, (grot if world else None), (gpos if world else None), frame_start, sample_start
+        return Frames(lrot, ltrans, gpos if world else None, grot if world else None, host, frame_start, sample_start)
 
 
 def _launcher(ws: Workspace | None) -> Launcher:
@@ -370,13 +386,12 @@ def decode_coded(
     spans = np.array([_span(c.frames, f) for c, f in zip(coded, frames)], np.int64).reshape(-1, 3)
     streams = integrate_coded(coded, [_needed(tuple(s)) for s in spans], device, workspace, zstd_symbols=zstd_symbols)
     spans[list(streams.failed), 2] = 0
-    _, lrot, ltrans, grot, gpos, frame_start, sample_start = streams.reconstruct(
-        np.arange(len(coded)), spans[:, 0], spans[:, 1], spans[:, 2], world
-    )
+    out = streams.reconstruct(np.arange(len(coded)), spans[:, 0], spans[:, 1], spans[:, 2], world)
     return DecodedBatch(
         [c.layout.skeleton for c in coded], [c.frame_time for c in coded], [c.frame_time_text for c in coded],
-        frame_start, _starts(streams.info[:, K.JOINTS].astype(np.int64), "joints"), sample_start, streams.parents,
-        lrot, ltrans, gpos, grot, failed=dict(streams.failed),
+        out.frame_start, _starts(streams.info[:, K.JOINTS].astype(np.int64), "joints"), out.sample_start,
+        streams.parents, out.rotations, out.translations, out.positions, out.world_rotations,
+        failed=dict(streams.failed), _host=dict(out.host),
     )
 
 

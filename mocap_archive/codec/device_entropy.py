@@ -95,9 +95,8 @@ def prepare_residuals(
     symbol_clips = [i for i, c in enumerate(coded) if symbols and as_symbols(c, int(lengths[i]))]
     chosen = set(symbol_clips)
     total = int(res_start[-1])
-    host = np.empty(total, np.int64) if not device.is_cpu else None
     res = alloc("res", wp.int64, total) if device.is_cpu else None
-    rows_of = res.numpy() if res is not None else host
+    rows_of = (res.numpy() if res is not None else np.empty(total, np.int64)) if total else np.zeros(0, np.int64)
     for i, c in enumerate(coded):
         n = int(lengths[i])
         if n and i not in chosen:
@@ -106,7 +105,7 @@ def prepare_residuals(
             except MocapArchiveError as exc:
                 failed[i] = str(exc)
     if res is None:
-        res = wp.array(host, dtype=wp.int64, device=device)
+        res = wp.array(rows_of, dtype=wp.int64, device=device)
     frames = host_map(lambda i: coded[i].coder.group_frames(
         coded[i].payload, np.full(coded[i].num_streams, coded[i].frames - 1, np.int64)), symbol_clips)
     contents, idxs, g_clip = [], [], []
