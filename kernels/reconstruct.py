@@ -44,8 +44,8 @@ streams: one per (stream, segment), each with its own first value.
 Rotation vectors become quaternions without trigonometric calls (two libm calls a joint a frame
 were the decoder's costliest maths): with ``h = angle / 4`` and ``x = h**2``, ``sin(h) / h``
 and ``cos(h)`` are even Taylor series in ``x``; on ``angle <= 8`` their first 12 and 13 terms
-leave a remainder below 1e-18, and two double-angle steps give ``sin(angle / 2) / angle = S C / 2``
-and ``cos(angle / 2) = C**2 - x S**2``. That matches the libm form of
+leave a remainder below 1e-18 (7 and 8 terms below 5e-17 on ``angle <= 2``, most joints), and
+two double-angle steps give ``sin(angle / 2) / angle = S C / 2`` and ``cos(angle / 2) = C**2 - x S**2``. That matches the libm form of
 ``kernels.quantize.rotvec_to_quat`` to a few ulps (tests: 1e-15). Decoded rotation vectors stay
 below 2 pi plus a step; longer ones (only from hostile bytes) take the libm form.
 """
@@ -103,17 +103,21 @@ CPU_WIDTH, CPU_BLOCK = 8, 64
 def _poly(coefficients: list[float], x: str, x2: str, x4: str, x8: str) -> str:
     """C text of ``sum c_n x**n`` (n < 16) in Estrin form: short dependency chains, so the
     rotations of consecutive joints overlap in the CPU's pipelines."""
-    c = [repr(v) for v in coefficients] + ["0.0"] * (16 - len(coefficients))
-    pairs = [f"({c[2 * i]} + {c[2 * i + 1]} * {x})" for i in range(8)]
-    quads = [f"({pairs[2 * i]} + {pairs[2 * i + 1]} * {x2})" for i in range(4)]
-    return f"(({quads[0]} + {quads[1]} * {x4}) + ({quads[2]} + {quads[3]} * {x4}) * {x8})"
+    terms = [repr(v) for v in coefficients]
+    level = [f"({terms[i]} + {terms[i + 1]} * {x})" if i + 1 < len(terms) else terms[i] for i in range(0, len(terms), 2)]
+    for power in (x2, x4, x8):
+        level = [f"({level[i]} + {level[i + 1]} * {power})" if i + 1 < len(level) else level[i]
+                 for i in range(0, len(level), 2)]
+    assert len(level) == 1, "at most 16 coefficients"
+    return level[0]
 
 
 _ROTVEC = string.Template("""{
     const double a2_ = $x0 * $x0 + $x1 * $x1 + $x2 * $x2;
     if (a2_ <= 64.0) {
         const double x_ = a2_ * 0.0625, x2_ = x_ * x_, x4_ = x2_ * x2_, x8_ = x4_ * x4_;
-        const double s_ = $S, c_ = $C;
+        const bool small_ = a2_ <= 4.0;  // most joints: fewer terms reach the same accuracy
+        const double s_ = small_ ? $S_SMALL : $S, c_ = small_ ? $C_SMALL : $C;
         const double k_ = 0.5 * s_ * c_;
         $out[0] = $x0 * k_; $out[1] = $x1 * k_; $out[2] = $x2 * k_; $out[3] = c_ * c_ - x_ * s_ * s_;
     } else {
@@ -121,8 +125,11 @@ _ROTVEC = string.Template("""{
         $out[0] = $x0 * k_; $out[1] = $x1 * k_; $out[2] = $x2 * k_; $out[3] = wp::cos(0.5 * a_);
     }
 }""").safe_substitute(
+    # angle <= 8 (x <= 4): remainders below 1e-18; angle <= 2 (x <= 1/4): below 5e-17 with 7 and 8 terms
     S=_poly([(-1) ** n / math.factorial(2 * n + 1) for n in range(12)], "x_", "x2_", "x4_", "x8_"),
     C=_poly([(-1) ** n / math.factorial(2 * n) for n in range(13)], "x_", "x2_", "x4_", "x8_"),
+    S_SMALL=_poly([(-1) ** n / math.factorial(2 * n + 1) for n in range(7)], "x_", "x2_", "x4_", "x8_"),
+    C_SMALL=_poly([(-1) ** n / math.factorial(2 * n) for n in range(8)], "x_", "x2_", "x4_", "x8_"),
 )
 
 
