@@ -122,25 +122,28 @@ class DecodedBatch:
 
 
 class Workspace:
-    """Reusable input buffers of one CPU decoding thread.
+    """Reusable buffers of one decoding thread on one device.
 
     Constructing a Warp array costs 10-20 us and a launch about 16 us: for one clip that is more
-    than its geometry. So the CPU decoder keeps its input arrays (grown by doubling), fills them
-    through numpy views, and the kernels read only the rows of the current batch; its launches
-    are recorded once (``kernels.launch``). Outputs are new arrays every call: they belong to
-    the caller.
+    than its geometry. So on the CPU the decoder keeps its input arrays (grown by doubling),
+    fills them through numpy views, and the kernels read only the rows of the current batch; on
+    a GPU it keeps the pinned host buffer the zstd symbols are staged in (pinning hundreds of
+    megabytes costs more than copying them). Launches are recorded once (``kernels.launch``).
+    Outputs are new arrays every call: they belong to the caller.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, device: wp.Device) -> None:
+        self.device = device
         self._arrays: dict[str, tuple[wp.array, np.ndarray]] = {}
+        self._pinned: tuple[wp.array, np.ndarray] | None = None
         self.launches = LaunchCache()
 
     @staticmethod
-    def for_device(device: str) -> Workspace | None:
-        return Workspace() if wp.get_device(device).is_cpu else None
+    def for_device(device: str) -> Workspace:
+        return Workspace(wp.get_device(device))
 
     def take(self, name: str, dtype, rows: int) -> tuple[wp.array, np.ndarray]:
-        """The buffer ``name`` with room for ``rows`` rows, and its numpy view."""
+        """The CPU buffer ``name`` with room for ``rows`` rows, and its numpy view."""
         arr, view = self._arrays.get(name, (None, None))
         if arr is None or arr.shape[0] < rows or arr.dtype != dtype:
             size = max(rows, 16, 2 * arr.shape[0] if arr is not None else 0)
@@ -149,14 +152,58 @@ class Workspace:
             self._arrays[name] = (arr, view)
         return arr, view
 
+    def pinned(self, rows: int) -> tuple[wp.array, np.ndarray]:
+        """A pinned host uint8 buffer of at least ``rows`` bytes, and its numpy view."""
+        if self._pinned is None or self._pinned[0].shape[0] < rows:
+            size = max(rows, 1 << 20, 2 * self._pinned[0].shape[0] if self._pinned is not None else 0)
+            arr = wp.empty(size, dtype=wp.uint8, device="cpu", pinned=True)
+            self._pinned = (arr, arr.numpy())
+        return self._pinned
 
-def _put(ws: Workspace | None, name: str, data: np.ndarray, dtype, device: wp.Device) -> wp.array:
-    """``data`` as a Warp array on ``device``: copied into the workspace on the CPU, uploaded else."""
-    if ws is None:
-        return wp.array(np.ascontiguousarray(data), dtype=dtype, device=device)
-    arr, view = ws.take(name, dtype, len(data))
-    view[: len(data)] = data
-    return arr
+
+class Buffers:
+    """Where a batch's arrays come from (``device_entropy.Buffers``): a workspace's reusable
+    ones on the CPU, new device arrays on a GPU (symbol bytes staged in its pinned buffer);
+    without a workspace (arrays kept beyond the call, as the training windows do) new ones."""
+
+    def __init__(self, device: wp.Device, workspace: Workspace | None) -> None:
+        self.device = device
+        self.ws = workspace
+        self.reuse = workspace is not None and device.is_cpu
+        self.launch: Launcher = workspace.launches.launch if workspace is not None else wp.launch
+        self._staged: wp.array | None = None
+
+    def put(self, name: str, data: np.ndarray, dtype) -> wp.array:
+        """``data`` as a Warp array: copied into the workspace on the CPU, uploaded else."""
+        if not self.reuse:
+            return wp.array(np.ascontiguousarray(data), dtype=dtype, device=self.device)
+        arr, view = self.ws.take(name, dtype, len(data))
+        view[: len(data)] = data
+        return arr
+
+    def alloc(self, name: str, dtype, rows: int) -> wp.array:
+        """A scratch array of at least ``rows`` rows."""
+        return self.ws.take(name, dtype, rows)[0] if self.reuse else wp.empty(rows, dtype=dtype, device=self.device)
+
+    def staging(self, rows: int) -> np.ndarray:
+        """Host bytes to fill with the symbol frames, then :meth:`upload_staged`."""
+        if self.reuse:
+            self._staged, view = self.ws.take("content", wp.uint8, rows)
+        elif self.ws is not None:
+            self._staged, view = self.ws.pinned(rows)
+        else:
+            view = np.empty(rows, np.uint8)
+            self._staged = wp.array(view, dtype=wp.uint8, device="cpu", copy=False)
+        return view[:rows]
+
+    def upload_staged(self, rows: int) -> wp.array:
+        """The bytes last staged, on the device (no copy on the CPU)."""
+        if self.device.is_cpu:
+            return self._staged
+        dev = wp.empty(max(rows, 1), dtype=wp.uint8, device=self.device)
+        if rows:
+            wp.copy(dev, self._staged, count=rows)
+        return dev
 
 
 def _new(rows: int, dtype, width: int, device: wp.Device, host: dict[str, np.ndarray], name: str) -> wp.array:
@@ -220,7 +267,7 @@ class StreamBatch:
     parents: np.ndarray  # int32 (total joints,)
     arrays: K.DecodeArrays
     vals: wp.array  # float64 stream values, frame-major (kernels.reconstruct)
-    workspace: Workspace | None
+    buffers: Buffers
     failed: dict[int, str] = field(default_factory=dict)  # position -> reason: rows not decoded
 
     @property
@@ -232,7 +279,7 @@ class StreamBatch:
         output clip of their own (stage 4)."""
         if np.any(first + np.maximum(count - 1, 0) * step >= np.maximum(self.lengths[clips], 1)) and count.any():
             raise ValueError("frames beyond what the streams were integrated to")
-        ws, dev = self.workspace, self.device
+        buf, dev = self.buffers, self.device
         info = self.info[clips].copy()
         info[:, K.FRAME0] = first
         info[:, K.FRAME_STEP] = step
@@ -242,8 +289,8 @@ class StreamBatch:
         need_world = world | self.has_direction[clips]
         info[:, K.WORLD] = need_world
         arrays = replace(
-            self.arrays, clip=_put(ws, "clip_out", info, K.ClipInfo, dev),
-            clip_frame_start=_put(ws, "clip_frame_start", frame_start, wp.int32, dev),
+            self.arrays, clip=buf.put("clip_out", info, K.ClipInfo),
+            clip_frame_start=buf.put("clip_frame_start", frame_start, wp.int32),
             num_clips=len(clips), num_frames=int(frame_start[-1]),
         )
         n = int(sample_start[-1])
@@ -253,19 +300,11 @@ class StreamBatch:
             grot = _new(n, wp.quatd, 4, dev, host, "world_rotations")
             gpos = _new(n, wp.vec3d, 3, dev, host, "positions")
         elif need_world.any():  # DIRECTION joints need their parents' world rotations: scratch
-            grot, gpos = _scratch(ws, "grot", wp.quatd, n, dev), _scratch(ws, "gpos", wp.vec3d, n, dev)
+            grot, gpos = buf.alloc("grot", wp.quatd, n), buf.alloc("gpos", wp.vec3d, n)
         else:
-            grot, gpos = _scratch(ws, "grot", wp.quatd, 0, dev), _scratch(ws, "gpos", wp.vec3d, 0, dev)
-        K.reconstruct(arrays, self.vals, lrot, ltrans, grot, gpos, launch=_launcher(ws))
+            grot, gpos = buf.alloc("grot", wp.quatd, 0), buf.alloc("gpos", wp.vec3d, 0)
+        K.reconstruct(arrays, self.vals, lrot, ltrans, grot, gpos, launch=buf.launch)
         return Frames(lrot, ltrans, gpos if world else None, grot if world else None, host, frame_start, sample_start)
-
-
-def _launcher(ws: Workspace | None) -> Launcher:
-    return ws.launches.launch if ws is not None else wp.launch
-
-
-def _scratch(ws: Workspace | None, name: str, dtype, rows: int, device: wp.Device) -> wp.array:
-    return ws.take(name, dtype, rows)[0] if ws is not None else wp.empty(rows, dtype=dtype, device=device)
 
 
 def integrate_coded(
@@ -280,9 +319,8 @@ def integrate_coded(
     ``StreamBatch.failed``.
     """
     dev = wp.get_device(device)
-    ws = workspace
-    put = lambda name, data, dtype: _put(ws, name, data, dtype, dev)  # noqa: E731
-    alloc = lambda name, dtype, rows: _scratch(ws, name, dtype, rows, dev)  # noqa: E731
+    buf = Buffers(dev, workspace)
+    put = buf.put
     lengths = np.asarray(lengths, np.int64)
     streams = np.array([c.num_streams for c in coded], np.int64)
     joints = np.array([c.layout.skeleton.num_joints for c in coded], np.int64)
@@ -313,13 +351,12 @@ def integrate_coded(
         rest_axis=put("rest_axis", _cat([t.rest_axis for t in tables], (3,)), wp.vec3d),
         num_clips=len(coded), num_streams=int(stream_start[-1]), num_frames=0,
     )
-    residuals = prepare_residuals(coded, lengths, res_start, stream_start, dev, put, alloc, _host_rows,
-                                  symbols=zstd_symbols, launch=_launcher(ws))
-    vals = alloc("vals", wp.float64, int(q_start[-1]))
-    K.integrate_clips(arrays, residuals.res, residuals.rank, residuals.first, residuals.symbols, vals, launch=_launcher(ws))
+    residuals = prepare_residuals(coded, lengths, res_start, stream_start, buf, _host_rows, symbols=zstd_symbols)
+    vals = buf.alloc("vals", wp.float64, int(q_start[-1]))
+    K.integrate_clips(arrays, residuals.res, residuals.rank, residuals.first, residuals.symbols, vals, launch=buf.launch)
     has_direction = np.array([bool(np.any(c.layout.rot_mode == RotMode.DIRECTION)) for c in coded], bool)
     parents = _cat([c.layout.skeleton.parents for c in coded], ()).astype(np.int32)
-    return StreamBatch(list(coded), lengths, info, has_direction, parents, arrays, vals, ws, residuals.failed)
+    return StreamBatch(list(coded), lengths, info, has_direction, parents, arrays, vals, buf, residuals.failed)
 
 
 @dataclass(frozen=True, eq=False)

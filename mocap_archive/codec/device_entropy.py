@@ -16,7 +16,7 @@ import os
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import TypeVar
+from typing import Protocol, TypeVar
 
 import numpy as np
 import warp as wp
@@ -33,12 +33,31 @@ T = TypeVar("T")
 _SERIAL_BELOW = 16  # clips: fewer are not worth a thread hand-off
 _pool: ThreadPoolExecutor | None = None
 
-#: (name, host data, Warp dtype) -> the data as an array on the batch's device
-Put = Callable[[str, np.ndarray, type], wp.array]
-#: (name, Warp dtype, rows) -> a scratch array on the batch's device
-Alloc = Callable[[str, type, int], wp.array]
 #: (clip, frames, rows (S, frames) int64) -> None: a clip's first values and residuals, on the host
 HostRows = Callable[[CodedClip, int, np.ndarray], None]
+
+
+class Buffers(Protocol):
+    """Where stage 2 gets its arrays (``codec.decode_batch.Buffers``)."""
+
+    device: wp.Device
+    launch: Launcher
+
+    def put(self, name: str, data: np.ndarray, dtype: type) -> wp.array:
+        """``data`` as an array on the device."""
+        ...
+
+    def alloc(self, name: str, dtype: type, rows: int) -> wp.array:
+        """A scratch array of at least ``rows`` rows on the device."""
+        ...
+
+    def staging(self, rows: int) -> np.ndarray:
+        """Host bytes to fill, then :meth:`upload_staged`."""
+        ...
+
+    def upload_staged(self, rows: int) -> wp.array:
+        """The staged bytes on the device."""
+        ...
 
 
 def host_map(fn: Callable[[int], T], indices: Sequence[int]) -> list[T | MocapArchiveError]:
@@ -83,19 +102,19 @@ def res_lengths(coded: Sequence[CodedClip], lengths: np.ndarray, symbols: bool =
 
 def prepare_residuals(
     coded: Sequence[CodedClip], lengths: np.ndarray, res_start: np.ndarray, stream_start: np.ndarray,
-    device: wp.Device, put: Put, alloc: Alloc, host_rows: HostRows, *, symbols: bool = True,
-    launch: Launcher = wp.launch,
+    buffers: Buffers, host_rows: HostRows, *, symbols: bool = True,
 ) -> Residuals:
     """Stage 2 for a batch: clip ``c``'s first ``lengths[c]`` frames of residuals, as rows of
     ``res`` at ``res_start[c]`` (stream-major) or as zstd symbols (all rows with
     ``symbols=False``: numpy's decode, the reference)."""
+    device = buffers.device
     failed: dict[int, str] = {}
     rank = np.full(int(stream_start[-1]), -1, np.int32)
     first = np.concatenate([c.first for c in coded] or [np.zeros(0, np.int64)]).astype(np.int64)
     symbol_clips = [i for i, c in enumerate(coded) if symbols and as_symbols(c, int(lengths[i]))]
     chosen = set(symbol_clips)
     total = int(res_start[-1])
-    res = alloc("res", wp.int64, total) if device.is_cpu else None
+    res = buffers.alloc("res", wp.int64, total) if device.is_cpu else None
     rows_of = (res.numpy() if res is not None else np.empty(total, np.int64)) if total else np.zeros(0, np.int64)
     for i, c in enumerate(coded):
         n = int(lengths[i])
@@ -108,26 +127,42 @@ def prepare_residuals(
         res = wp.array(rows_of, dtype=wp.int64, device=device)
     frames = host_map(lambda i: coded[i].coder.group_frames(
         coded[i].payload, np.full(coded[i].num_streams, coded[i].frames - 1, np.int64)), symbol_clips)
-    contents, idxs, g_clip = [], [], []
-    for i, groups in zip(symbol_clips, frames):
-        if isinstance(groups, MocapArchiveError):
-            failed[i] = str(groups)
-            continue
-        for idx, content in groups:
-            contents.append(content)
-            idxs.append(idx)
-            g_clip.append(i)
-    g_clip = np.array(g_clip, np.int64)
-    layout = host_layout(np.array([len(c) for c in contents], np.int64), np.array([len(i) for i in idxs], np.int64),
+    good = [(i, groups) for i, groups in zip(symbol_clips, frames) if not isinstance(groups, MocapArchiveError)]
+    failed.update({i: str(groups) for i, groups in zip(symbol_clips, frames) if isinstance(groups, MocapArchiveError)})
+    idxs = [idx for _, groups in good for idx, _ in groups]
+    g_clip = np.array([i for i, groups in good for _ in groups], np.int64)
+    sizes = np.array([len(content) for _, groups in good for _, content in groups], np.int64)
+    layout = host_layout(sizes, np.array([len(i) for i in idxs], np.int64),
                          np.array([coded[i].frames - 1 for i in g_clip], np.int64))
     if idxs:
         rank[np.concatenate([stream_start[i] + idx for i, idx in zip(g_clip, idxs)])] = np.arange(len(layout["sym_start"]))
-    arrays = {name: put(name, data, wp.int32) for name, data in layout.items()}
-    content = put("content", np.concatenate(contents) if contents else np.zeros(1, np.uint8), wp.uint8)
-    symbols = decode_escapes(content, arrays["sym_start"], arrays["sym_len"], arrays["group_escapes"], arrays["group_end"],
+    content = _stage(buffers, good, sizes)
+    arrays = {name: buffers.put(name, data, wp.int32) for name, data in layout.items()}
+    escapes = decode_escapes(content, arrays["sym_start"], arrays["sym_len"], arrays["group_escapes"], arrays["group_end"],
                              arrays["group_stream"], arrays["group_streams"], len(layout["sym_start"]), len(g_clip),
-                             int(layout["sym_len"].sum()), alloc, launch=launch)
+                             int(layout["sym_len"].sum()), buffers.alloc, launch=buffers.launch)
     if len(g_clip):
-        for g in np.flatnonzero(symbols.group_bad.numpy()[: len(g_clip)]):
+        for g in np.flatnonzero(escapes.group_bad.numpy()[: len(g_clip)]):
             failed.setdefault(int(g_clip[g]), "damaged escape section in a zstd frame")
-    return Residuals(res, put("rank", rank, wp.int32), put("first", first, wp.int64), symbols, failed)
+    return Residuals(res, buffers.put("rank", rank, wp.int32), buffers.put("first", first, wp.int64), escapes, failed)
+
+
+def _stage(buffers: Buffers, clips: list[tuple[int, list]], sizes: np.ndarray) -> wp.array:
+    """Every clip's frames back to back in the staging bytes (clip by clip on the thread pool:
+    numpy copies release the GIL), then on the device in one copy."""
+    total = int(sizes.sum())
+    host = buffers.staging(total)
+    ends = np.cumsum(sizes)
+    bounds, g = [], 0
+    for _, groups in clips:
+        bounds.append((g, g + len(groups)))
+        g += len(groups)
+
+    def copy(k: int) -> None:
+        lo, hi = bounds[k]
+        _, groups = clips[k]
+        for (_, content), end in zip(groups, ends[lo:hi]):
+            host[end - len(content) : end] = content
+
+    host_map(copy, range(len(clips)))
+    return buffers.upload_staged(total)
