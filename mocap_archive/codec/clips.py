@@ -80,9 +80,10 @@ class IKHeader:
     ee_first: np.ndarray  # int64 (chains, 3)
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(eq=False, slots=True)
 class CodedClip:
-    """One clip's container, checked and read: the header fields and the still-coded payload."""
+    """One clip's container, checked and read: the header fields and the still-coded payload.
+    (Not frozen: a frozen dataclass's ``__init__`` costs microseconds a field, per clip.)"""
 
     layout: Layout
     frames: int

@@ -237,19 +237,21 @@ class ZstdStreamCoder:
             raise CorruptClipError("truncated stream group table")
         groups = _unpack2(rest[:nhead], lens.size)
         rest = rest[nhead:]
+        dctx = self._dctx
         out = []
         for g in range(4):
             idx = np.flatnonzero(groups == g)
             total = int(lens[idx].sum())
             if not total:
                 continue
-            raw, rest = self._decompress(rest, total, total + _MAX_VARINT * total)
+            raw, rest = self._decompress(dctx, rest, total, total + _MAX_VARINT * total)
             out.append((idx, np.frombuffer(raw, np.uint8)))
         if rest:
             raise CorruptClipError("trailing bytes after the last zstd frame")
         return out
 
-    def _decompress(self, data: bytes, min_size: int, max_size: int) -> tuple[bytes, bytes]:
+    @staticmethod
+    def _decompress(dctx: zstandard.ZstdDecompressor, data: bytes, min_size: int, max_size: int) -> tuple[bytes, bytes]:
         """One whole frame off the front of ``data``: (content, remaining bytes)."""
         try:
             size = zstandard.frame_content_size(data)
@@ -257,7 +259,7 @@ class ZstdStreamCoder:
             raise CorruptClipError(f"not a zstd frame: {e}") from None
         if size < 0 or not min_size <= size <= max_size:
             raise CorruptClipError(f"zstd frame content size {size} outside {min_size}..{max_size}")
-        obj = self._dctx.decompressobj()
+        obj = dctx.decompressobj()
         try:
             raw = obj.decompress(data)
         except zstandard.ZstdError as e:
