@@ -34,3 +34,17 @@ def warp_cpu():
     wp.config.quiet = True
     wp.init()
     return "cpu"
+
+
+def _warp_devices() -> list[str]:
+    import warp as wp
+
+    wp.config.quiet = True
+    wp.init()
+    return ["cpu"] + (["cuda"] if wp.get_cuda_device_count() > 0 else [])
+
+
+@pytest.fixture(params=_warp_devices())
+def device(request) -> str:
+    """Each Warp device a kernel test runs on: "cpu" always, "cuda" too when a GPU is present."""
+    return request.param

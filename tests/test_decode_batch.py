@@ -26,19 +26,6 @@ from mocap_archive.kernels.predict import integrate_numpy
 from mocap_archive.synthetic import humanoid_skeleton, synthetic_humanoid, synthetic_library
 
 
-def _devices() -> list[str]:
-    import warp as wp
-
-    wp.config.quiet = True
-    wp.init()
-    return ["cpu"] + (["cuda"] if wp.get_cuda_device_count() > 0 else [])
-
-
-@pytest.fixture(params=_devices())
-def device(request) -> str:
-    return request.param
-
-
 def _clips():
     """Different skeletons, lengths and modes: local, two-angle, FIXED joints, 1 and 2 frames."""
     clips = synthetic_library(3, seed=11, seconds=(0.3, 0.7))
@@ -190,7 +177,9 @@ def test_devices_and_task_sizes_agree(coded_items, monkeypatch):
     monkeypatch.undo()
     for name in ("rotations", "translations", "positions", "world_rotations"):
         np.testing.assert_array_equal(cpu.host(name), gpu_like.host(name))
-    if "cuda" in _devices():
+    import warp as wp
+
+    if wp.get_cuda_device_count() > 0:
         cuda = decode_coded(coded, sels, "cuda", world=True, workspace=None)
         for name in ("rotations", "translations", "positions", "world_rotations"):
             np.testing.assert_allclose(cuda.host(name), cpu.host(name), rtol=0, atol=1e-9)

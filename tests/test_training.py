@@ -15,19 +15,6 @@ LENGTH = 16
 FRAMES = {"short": 10, "mid": 40, "long": 120}  # windows of 16 frames: 0, 25, 105
 
 
-def _devices() -> list[str]:
-    import warp as wp
-
-    wp.config.quiet = True
-    wp.init()
-    return ["cpu"] + (["cuda"] if wp.get_cuda_device_count() > 0 else [])
-
-
-@pytest.fixture(params=_devices())
-def device(request) -> str:
-    return request.param
-
-
 @pytest.fixture(scope="module")
 def archive(tmp_path_factory) -> Archive:
     tmp = tmp_path_factory.mktemp("windows")
