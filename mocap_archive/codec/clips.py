@@ -134,7 +134,7 @@ def parse_clip(
     c = unpack_container(data, checked=checked)
     if c.representation_id not in REPRESENTATION_IDS.values():
         raise CorruptClipError(f"unknown representation id {c.representation_id}")
-    coder = coder_from_id(c.coder_id)
+    coder = _coders.get(c.coder_id) or _coders.setdefault(c.coder_id, coder_from_id(c.coder_id))
     r = ByteReader(c.header)
     frame_time_text = r.text()
     try:
@@ -165,6 +165,11 @@ def parse_clip(
         layout, c.frames, frame_time, frame_time_text, fixed, steps, steps[_stream_groups(layout)], pred_ids,
         first, poles, coder, c.payload, ik,
     )
+
+
+#: one decoding coder a coder id: they keep their (zstd) contexts per thread, so sharing is safe,
+#: and a fresh one a clip would build fresh contexts a clip
+_coders: dict[int, StreamCoder] = {}
 
 
 def _layout(skeleton: Skeleton, modes: np.ndarray, cache: dict[tuple[str, bytes], Layout]) -> Layout:

@@ -1,12 +1,10 @@
 """Flat batches of clips through the decoder's stages, on the CPU or a GPU.
 
-For a batch of parsed clips (:class:`~mocap_archive.codec.clips.CodedClip`):
-entropy decoding into one stream buffer -> ``kernels.reconstruct.integrate_clips`` (one launch)
--> ``kernels.reconstruct.reconstruct`` with forward kinematics (one launch), giving a
-:class:`DecodedBatch` of flat Warp arrays on the device. On the CPU the entropy decoding
-writes straight into the stream buffer (numpy); on a GPU the zstd coder's frames are
-decompressed on the host and their one-byte symbols expanded on the device
-(``kernels.symbols``), so one byte a value crosses the bus. Other coders decode on the host.
+For a batch of parsed clips (:class:`~mocap_archive.codec.clips.CodedClip`): their residual
+streams (``codec.device_entropy``: the zstd coder's frames decompressed on the host and read by
+the kernels as one byte a value, other coders as int64 rows) -> ``kernels.reconstruct.
+integrate_clips`` (one launch) -> ``kernels.reconstruct.reconstruct`` with forward kinematics
+(one launch), giving a :class:`DecodedBatch` of flat Warp arrays on the device.
 
 :class:`StreamBatch` is the state after integration: any frames of its clips can be rebuilt
 from it, many times (the training windows do that).
@@ -277,8 +275,9 @@ class StreamBatch:
     def reconstruct(self, clips: np.ndarray, first: np.ndarray, step: np.ndarray, count: np.ndarray, world: bool) -> Frames:
         """Frames ``first[i] + k * step[i]`` (``k < count[i]``) of clips ``clips[i]``, each an
         output clip of their own (stage 4)."""
-        if np.any(first + np.maximum(count - 1, 0) * step >= np.maximum(self.lengths[clips], 1)) and count.any():
-            raise ValueError("frames beyond what the streams were integrated to")
+        last = first + np.maximum(count - 1, 0) * step
+        if np.any((count > 0) & ((np.maximum(first, last) >= self.lengths[clips]) | (np.minimum(first, last) < 0))):
+            raise ValueError("frames outside what the streams were integrated to")
         buf, dev = self.buffers, self.device
         info = self.info[clips].copy()
         info[:, K.FRAME0] = first
