@@ -219,10 +219,7 @@ class Archive:
                     raise CorruptClipError(f"{cid}: {exc}") from None
                 unreadable[i] = str(exc)
                 items.append((b"", sk))  # parses as damaged: zero frames
-        try:
-            batch = self._decoder.decode_many(items, frames, device=device, world=world, errors=errors, checked=True)
-        except MocapArchiveError as exc:
-            raise type(exc)(_name_clip(str(exc), ids)) from None
+        batch = self._decoder.decode_many(items, frames, device=device, world=world, errors=errors, checked=True, names=ids)
         batch.failed.update(unreadable)
         batch.clip_ids = ids
         return batch
@@ -258,10 +255,3 @@ class Archive:
     def __repr__(self) -> str:
         return f"Archive({str(self.root)!r}: {len(self)} clips, generation {self.manifest.generation})"
 
-
-def _name_clip(message: str, ids: list[str]) -> str:
-    """``Decoder.decode_many`` names a clip by its position ("clip 3: ..."): name it by id."""
-    head, sep, rest = message.partition(": ")
-    if sep and head.startswith("clip ") and head[5:].isdigit() and int(head[5:]) < len(ids):
-        return f"{ids[int(head[5:])]}: {rest}"
-    return message

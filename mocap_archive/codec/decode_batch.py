@@ -433,7 +433,7 @@ def decode_coded(
 
 def decode_items(
     decoder: Decoder, items: Sequence[tuple[bytes, Skeleton]], frames: slice | Sequence[slice | None] | None,
-    device: str, *, world: bool, errors: str, checked: bool = False,
+    device: str, *, world: bool, errors: str, checked: bool = False, names: Sequence[str] | None = None,
 ) -> DecodedBatch:
     """``Decoder.decode_many``: parse every clip, decode the good ones as one batch, and give
     each damaged one (``errors="skip"``) zero frames and its reason in ``failed``."""
@@ -442,13 +442,14 @@ def decode_items(
     sels = list(frames) if isinstance(frames, Sequence) else [frames] * len(items)
     if len(sels) != len(items):
         raise ValueError(f"{len(sels)} frame selections for {len(items)} clips")
+    name = (lambda i: names[i]) if names is not None else (lambda i: f"clip {i}")  # noqa: E731
     coded: list[CodedClip] = []
     keep: list[int] = []
     failed: dict[int, str] = {}
     for i, parsed in enumerate(host_map(lambda i: decoder.parse(*items[i], checked=checked), range(len(items)))):
         if isinstance(parsed, MocapArchiveError):
             if errors == "raise":
-                raise type(parsed)(f"clip {i}: {parsed}") from None
+                raise type(parsed)(f"{name(i)}: {parsed}") from None
             failed[i] = str(parsed)
         else:
             coded.append(parsed)
@@ -459,7 +460,7 @@ def decode_items(
         late = {keep[p]: reason for p, reason in good.failed.items()}
         if late and errors == "raise":
             i = min(late)
-            raise CorruptClipError(f"clip {i}: {late[i]}")
+            raise CorruptClipError(f"{name(i)}: {late[i]}")
         failed.update(late)
     else:
         good = _numpy_batch(coded, kept_sels, device, world)

@@ -64,6 +64,7 @@ class Decoder:
         world: bool = True,
         errors: str = "raise",
         checked: bool = False,
+        names: Sequence[str] | None = None,
     ) -> DecodedBatch:
         """Decode many clips into one :class:`~mocap_archive.codec.decode_batch.DecodedBatch`
         of flat arrays on ``device`` ("cpu" or "cuda"): integration, geometry and (with
@@ -72,9 +73,10 @@ class Decoder:
         ``frames``: one slice for every clip, or one per clip. ``errors="raise"`` raises
         :class:`CorruptClipError` naming the first damaged clip (by its position in ``items``);
         ``"skip"`` decodes the others and lists the damaged ones in ``batch.failed``
-        (position -> reason), each with zero frames. ``checked``: as in :meth:`decode`.
+        (position -> reason), each with zero frames. ``checked``: as in :meth:`decode`. ``names``:
+        what messages call the clips (default "clip <position>").
         """
-        return decode_items(self, items, frames, device, world=world, errors=errors, checked=checked)
+        return decode_items(self, items, frames, device, world=world, errors=errors, checked=checked, names=names)
 
     def _workspace(self, device: str) -> Workspace | None:
         """This thread's reusable buffers for ``device`` (CPU only; None elsewhere)."""
