@@ -9,6 +9,7 @@ call to call.
 
 from __future__ import annotations
 
+import weakref
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -20,10 +21,16 @@ __all__ = ["Launcher", "LaunchCache"]
 Launcher = Callable[..., Any]
 
 
-def _same(a: Any, b: Any) -> bool:
-    if isinstance(a, wp.array) or isinstance(b, wp.array):
-        return a is b
-    return type(a) is type(b) and a == b
+def _token(a: Any) -> Any:
+    """What a later call's argument is compared with: arrays by a weak reference (the cache must
+    not keep a caller's outputs alive, and a freed array's address may come back), values as is."""
+    return weakref.ref(a) if isinstance(a, wp.array) else a
+
+
+def _same(new: Any, token: Any) -> bool:
+    if isinstance(token, weakref.ref):
+        return token() is new
+    return not isinstance(new, wp.array) and type(new) is type(token) and new == token
 
 
 class LaunchCache:
@@ -40,10 +47,10 @@ class LaunchCache:
             cmd = wp.launch(kernel, dim=dim, inputs=list(inputs), outputs=list(outputs), device=device, record_cmd=True)
         else:
             cmd, old, old_dim = entry
-            for i, (new, prev) in enumerate(zip(args, old)):
-                if not _same(new, prev):
+            for i, (new, token) in enumerate(zip(args, old)):
+                if not _same(new, token):
                     cmd.set_param_at_index(i, new)
             if dim != old_dim:
                 cmd.set_dim(dim)
         cmd.launch()
-        self._recorded[key] = (cmd, args, dim)
+        self._recorded[key] = (cmd, [_token(a) for a in args], dim)

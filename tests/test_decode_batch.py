@@ -308,3 +308,22 @@ def test_errors_skip_names_damaged_clips(coded_items):
     alone = Decoder().decode(*items[2])
     np.testing.assert_array_equal(batch.clip(2).rotations, alone.rotations)
     assert batch.clip(1).num_frames == 0
+
+
+def test_reused_decoder_buffers_and_launches(coded_items):
+    """One CPU decoder keeps its buffers and recorded launches across clips of other sizes and
+    layouts: each decode equals a fresh decoder's, and no output outlives its caller."""
+    import gc
+    import weakref
+
+    dec = Decoder()
+    order = [0, 5, 3, 0, len(coded_items) - 1, 2]
+    for i in order:
+        got = dec.decode(*coded_items[i])
+        want = Decoder().decode(*coded_items[i])
+        np.testing.assert_array_equal(got.rotations, want.rotations)
+        np.testing.assert_array_equal(got.translations, want.translations)
+    alive = weakref.ref(got.rotations)
+    del got
+    gc.collect()
+    assert alive() is None

@@ -126,8 +126,8 @@ class Workspace:
     than its geometry. So on the CPU the decoder keeps its input arrays (grown by doubling),
     fills them through numpy views, and the kernels read only the rows of the current batch; on
     a GPU it keeps the pinned host buffer the zstd symbols are staged in (pinning hundreds of
-    megabytes costs more than copying them). Launches are recorded once (``kernels.launch``).
-    Outputs are new arrays every call: they belong to the caller.
+    megabytes costs more than copying them). CPU launches are recorded once
+    (``kernels.launch``). Outputs are new arrays every call: they belong to the caller.
     """
 
     def __init__(self, device: wp.Device) -> None:
@@ -168,7 +168,7 @@ class Buffers:
         self.device = device
         self.ws = workspace
         self.reuse = workspace is not None and device.is_cpu
-        self.launch: Launcher = workspace.launches.launch if workspace is not None else wp.launch
+        self.launch: Launcher = workspace.launches.launch if self.reuse else wp.launch
         self._staged: wp.array | None = None
 
     def put(self, name: str, data: np.ndarray, dtype) -> wp.array:
