@@ -35,7 +35,8 @@ def _clips():
 
 
 CASES = [CodecSettings(representation="local"), CodecSettings(representation="two-angle"),
-         CodecSettings(representation="two-angle", predictor="ik"), CodecSettings(predictor="damped")]
+         CodecSettings(representation="two-angle", predictor="ik"), CodecSettings(predictor="damped"),
+         CodecSettings(coder="rans")]  # rANS clips reach the kernels as int64 rows, zstd ones as symbols
 
 
 @pytest.fixture(scope="module")
