@@ -38,15 +38,17 @@ Flat layout (see :mod:`mocap_archive.kernels.batch` for the sample layout):
   clips with ``WORLD`` (DIRECTION joints need their parents' world rotations, so their clips
   always set it), ``grot``, ``gpos``.
 
-Segments (a clip's streams restarting at segment boundaries) map onto this layout as more
-streams: one per (stream, segment), each with its own first value.
+Segments (a clip's streams restarting at segment boundaries, each with its own first value)
+fit as integration tasks over frame ranges: a task's recursion starts at its segment's first
+frame, the values layout stays as it is, and a window needs only the segments it touches.
 
 Rotation vectors become quaternions without trigonometric calls (two libm calls a joint a frame
 were the decoder's costliest maths): with ``h = angle / 4`` and ``x = h**2``, ``sin(h) / h``
 and ``cos(h)`` are even Taylor series in ``x``; on ``angle <= 8`` their first 12 and 13 terms
 leave a remainder below 1e-18 (7 and 8 terms below 5e-17 on ``angle <= 2``, most joints), and
-two double-angle steps give ``sin(angle / 2) / angle = S C / 2`` and ``cos(angle / 2) = C**2 - x S**2``. That matches the libm form of
-``kernels.quantize.rotvec_to_quat`` to a few ulps (tests: 1e-15). Decoded rotation vectors stay
+two double-angle steps give ``sin(angle / 2) / angle = S C / 2`` and
+``cos(angle / 2) = C**2 - x S**2``. That matches the libm form of
+``kernels.quantize.rotvec_to_quat`` to a few ulps (tests: 2e-15). Decoded rotation vectors stay
 below 2 pi plus a step; longer ones (only from hostile bytes) take the libm form.
 """
 
