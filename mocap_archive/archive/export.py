@@ -33,7 +33,7 @@ if TYPE_CHECKING:
 __all__ = ["FORMATS", "ExportProgress", "ExportReport", "export_clips", "write_decoded", "export_path", "atomic_file"]
 
 FORMATS = ("bvh", "npz")
-_BATCH_FRAMES = 200_000  # frames decoded a batch: bounds memory (about 25 MB a 10k frames of 57 joints)
+_BATCH_FRAMES = 10_000  # frames decoded a batch: each output array stays under 32 MB, so malloc reuses it (no page faults)
 
 
 @dataclass(frozen=True)
