@@ -20,7 +20,7 @@ import numpy as np
 import warp as wp
 
 from mocap_archive.codec.clips import CodedClip, DecodedClip, decode_numpy
-from mocap_archive.codec.device_entropy import host_map, prepare_residuals, res_lengths
+from mocap_archive.codec.device_entropy import prepare_residuals, res_lengths
 from mocap_archive.codec.layout import RotMode
 from mocap_archive.codec.reconstruct import joint_tables
 from mocap_archive.errors import CorruptClipError, MocapArchiveError
@@ -446,14 +446,14 @@ def decode_items(
     coded: list[CodedClip] = []
     keep: list[int] = []
     failed: dict[int, str] = {}
-    for i, parsed in enumerate(host_map(lambda i: decoder.parse(*items[i], checked=checked), range(len(items)))):
-        if isinstance(parsed, MocapArchiveError):
-            if errors == "raise":
-                raise type(parsed)(f"{name(i)}: {parsed}") from None
-            failed[i] = str(parsed)
-        else:
-            coded.append(parsed)
+    for i, (data, skeleton) in enumerate(items):  # serial: headers are Python work, a thread pool only adds GIL traffic
+        try:
+            coded.append(decoder.parse(data, skeleton, checked=checked))
             keep.append(i)
+        except MocapArchiveError as exc:
+            if errors == "raise":
+                raise type(exc)(f"{name(i)}: {exc}") from None
+            failed[i] = str(exc)
     kept_sels = [sels[i] for i in keep]
     if decoder.use_kernels:
         good = decode_coded(coded, kept_sels, device, world=world, workspace=decoder._workspace(device))

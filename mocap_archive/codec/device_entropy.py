@@ -62,7 +62,9 @@ class Buffers(Protocol):
 
 def host_map(fn: Callable[[int], T], indices: Sequence[int]) -> list[T | MocapArchiveError]:
     """``fn(i)`` for each index, on a thread pool for large batches; a clip's
-    :class:`MocapArchiveError` is returned in its place, so one bad clip stops nothing."""
+    :class:`MocapArchiveError` is returned in its place, so one bad clip stops nothing. For work
+    that spends its time outside the GIL (zstd, large copies): on Python-bound work the pool's
+    GIL hand-offs made headers 2-3x slower than a plain loop (2-core CPU)."""
     global _pool
 
     def safe(i: int) -> T | MocapArchiveError:
