@@ -132,3 +132,12 @@ def test_preview_refuses_a_mismatched_original(archive, src, tmp_path):
     write_bvh(replace(clip, motion=clip.motion[:3]), tmp_path / "short.bvh")
     assert main(["preview", str(archive), cid, "-o", str(tmp_path / "x.png"), "--compare", str(tmp_path / "short.bvh")]) == 2
     assert not (tmp_path / "x.png").exists()
+
+
+def test_export_library_names_unknown_ids(archive, tmp_path):
+    from mocap_archive.archive.export import export_clips
+
+    lib = Archive.open(archive)
+    report = export_clips(lib, tmp_path / "out", [lib.clip_ids[0], "no/such", "../up"], fmt="npz")
+    assert list(report.written) == [lib.clip_ids[0]]
+    assert sorted(report.failed) == ["../up", "no/such"]

@@ -119,6 +119,9 @@ def export_clips(
     report = ExportReport(str(out))
     targets: dict[str, Path] = {}
     for cid in ids:
+        if cid not in archive:
+            report.failed[cid] = f"no clip {cid!r} in {archive.root}"
+            continue
         try:
             targets[cid] = export_path(out, cid, fmt)
         except SettingsError as exc:
@@ -127,7 +130,7 @@ def export_clips(
         existing = [p for p in targets.values() if p.exists()]
         if existing:
             more = f" and {len(existing) - 1} more" if len(existing) > 1 else ""
-            raise ArchiveExistsError(f"{existing[0]}{more} exist; pass overwrite to replace them")
+            raise ArchiveExistsError(f"{existing[0]}{more} exist; pass --overwrite (overwrite=True) to replace them")
     todo = list(targets)
     frames = dict(zip(*archive.query(None, ["clip_id", "frames"]).to_pydict().values()))
     done = 0
