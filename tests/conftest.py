@@ -48,3 +48,14 @@ def _warp_devices() -> list[str]:
 def device(request) -> str:
     """Each Warp device a kernel test runs on: "cpu" always, "cuda" too when a GPU is present."""
     return request.param
+
+
+def write_library(folder: Path, clips) -> Path:
+    """Each clip as ``folder/<clip.source>.bvh`` (sub-folders as the source names them)."""
+    from mocap_archive.bvh import write_bvh
+
+    for clip in clips:
+        path = folder / f"{clip.source}.bvh"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        write_bvh(clip, path)
+    return folder

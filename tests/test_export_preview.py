@@ -16,17 +16,14 @@ from mocap_archive.bvh import read_bvh, write_bvh
 from mocap_archive.cli.main import main
 from mocap_archive.synthetic import synthetic_library
 
+from conftest import write_library
+
 EPS = 0.01
 
 
 @pytest.fixture(scope="module")
 def src(tmp_path_factory) -> Path:
-    folder = tmp_path_factory.mktemp("export") / "src"
-    for clip in synthetic_library(4, seed=3, seconds=(0.5, 1.5)):
-        path = folder / f"{clip.source}.bvh"
-        path.parent.mkdir(parents=True, exist_ok=True)
-        write_bvh(clip, path)
-    return folder
+    return write_library(tmp_path_factory.mktemp("export") / "src", synthetic_library(4, seed=3, seconds=(0.5, 1.5)))
 
 
 @pytest.fixture(scope="module")
