@@ -27,11 +27,14 @@ from mocap_archive.synthetic import humanoid_skeleton, synthetic_humanoid, synth
 
 
 def _clips():
-    """Different skeletons, lengths and modes: local, two-angle, FIXED joints, 1 and 2 frames."""
+    """Different skeletons, lengths and modes: local, two-angle, FIXED joints, 1 and 2 frames,
+    and a clip with no coded stream at all (every joint constant)."""
     clips = synthetic_library(3, seed=11, seconds=(0.3, 0.7))
     fixed = synthetic_humanoid(seed=4, frames=30, skeleton=humanoid_skeleton(six_channel=("Spine",)))
     fixed.motion[:, 9:12] = 7.0
-    return clips + [fixed, synthetic_humanoid(seed=5, frames=1), synthetic_humanoid(seed=6, frames=2)]
+    still = synthetic_humanoid(seed=7, frames=25)
+    still.motion[:] = still.motion[0]
+    return clips + [fixed, synthetic_humanoid(seed=5, frames=1), synthetic_humanoid(seed=6, frames=2), still]
 
 
 CASES = [CodecSettings(representation="local"), CodecSettings(representation="two-angle"),
@@ -149,6 +152,7 @@ def test_decode_matches_numpy_reference(device, coded_items):
     ref = Decoder(use_kernels=False)
     for (data, sk), got in zip(coded_items, batch):
         want = ref.decode(data, sk)
+        assert got.num_frames == parse_clip(data, sk).frames
         assert got.rotations.shape == want.rotations.shape
         np.testing.assert_allclose(got.rotations, want.rotations, rtol=0, atol=1e-10)
         np.testing.assert_allclose(got.translations, want.translations, rtol=0, atol=1e-12)
