@@ -34,9 +34,11 @@ from mocap_archive.codec.settings import METRICS, PREDICTORS, REPRESENTATIONS, C
 from mocap_archive.errors import ArchiveExistsError, ClipNotFoundError, MocapArchiveError, SettingsError
 
 if TYPE_CHECKING:
-    from mocap_archive.archive import PackProgress, PackReport
+    from mocap_archive.archive import Archive, PackProgress, PackReport
+    from mocap_archive.archive.export import ExportProgress
+    from mocap_archive.codec import DecodedClip
 
-__all__ = ["main", "build_parser", "command", "warp_device", "output_path", "write_atomically", "frame_range"]
+__all__ = ["main", "build_parser", "command", "warp_device", "output_path", "frame_range"]
 
 EXIT_OK, EXIT_FAILURES, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
 DEVICES = ("auto", "cuda", "cpu", "numpy")
@@ -570,19 +572,6 @@ def output_path(text: str, overwrite: bool, suffixes: Sequence[str]) -> Path | N
     return out
 
 
-def write_atomically(out: Path, write: Callable[[IO[bytes]], None]) -> None:
-    """``write`` into a temporary file beside ``out``, then rename it over ``out``: a failed or
-    interrupted write never leaves half a file, and a symlink at ``out`` is replaced itself."""
-    tmp = out.with_name(f".{out.name}.{secrets.token_hex(4)}.tmp")
-    try:
-        with open(tmp, "xb") as f:
-            write(f)
-        os.replace(tmp, out)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-
-
 def _get_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("archive", metavar="ARCHIVE")
     p.add_argument("clip_id", metavar="CLIP_ID")
@@ -596,6 +585,7 @@ def _get_args(p: argparse.ArgumentParser) -> None:
 
 @command("get", "decode one clip to BVH or .npz", _get_args)
 def _get(args: argparse.Namespace) -> int:
+    from mocap_archive.archive.export import write_decoded
     from mocap_archive.archive.reader import Archive
     from mocap_archive.bvh import write_bvh
 
@@ -603,26 +593,13 @@ def _get(args: argparse.Namespace) -> int:
     archive = Archive.open(args.archive)
     frames = _frames_of(args.frames, archive.row(args.clip_id)["frames"], args.clip_id)
     warp_device("cpu")  # the decoder's kernels run on the CPU
-    decoded = archive.decode(args.clip_id, frames)
+    fmt = "bvh" if out is None else out.suffix.lower()[1:]
+    decoded = _decode_one(archive, args.clip_id, frames, world=fmt == "npz")
     if out is None:
         sys.stdout.write(write_bvh(decoded.to_clip(source=args.clip_id), None))
         sys.stdout.flush()
-    elif out.suffix.lower() == ".bvh":
-        text = write_bvh(decoded.to_clip(source=args.clip_id), None).encode("utf-8")
-        write_atomically(out, lambda f: f.write(text))
     else:
-        import numpy as np
-
-        sk = decoded.skeleton
-        arrays = dict(
-            rotations=decoded.rotations,
-            translations=decoded.translations,
-            world_positions=decoded.world_positions(),
-            joint_names=np.array(sk.names),
-            parents=sk.parents,
-            frame_time=np.float64(decoded.frame_time),
-        )
-        write_atomically(out, lambda f: np.savez(f, **arrays))  # a file object: no '.npz' appended
+        write_decoded(decoded, out, fmt, source=args.clip_id)  # atomic: a symlink at OUT is replaced
     span = "" if frames is None else f" (frames {frames.start}:{frames.stop})"
     _message(f"{args.clip_id}: {decoded.num_frames} frames{span} -> {'stdout' if out is None else out}")
     return EXIT_OK
@@ -713,6 +690,95 @@ def _run_demo(out: Path, clips: int, *, kept: bool) -> int:
         f"{result.roundtrip_max_error:.3g} (bound {result.error_bound:g}; {_ERROR_NOTE})"
     )
     return _report_pack(result.report, as_json=False)
+
+
+# ---- bulk decode: export, preview -----------------------------------------------------------
+
+DECODE_DEVICES = ("auto", "cuda", "cpu")
+
+
+def _decode_device_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--device", choices=DECODE_DEVICES, default="auto",
+                   help="where integration and geometry run: cuda, cpu, or 'auto' (cuda when Warp sees a GPU)")
+
+
+def _decode_one(archive: "Archive", clip_id: str, frames: slice | None, *, world: bool) -> "DecodedClip":
+    """One clip through the batch path (a batch of one), raising on a damaged clip."""
+    return archive.decode_many([clip_id], frames=frames, world=world).clip(0)
+
+
+def _export_args(p: argparse.ArgumentParser) -> None:
+    from mocap_archive.archive.export import FORMATS
+
+    p.add_argument("archive", metavar="ARCHIVE")
+    p.add_argument("out_dir", metavar="OUT_DIR", help="folder for the files (clip 'a/b' becomes OUT_DIR/a/b.bvh)")
+    p.add_argument("--where", metavar="EXPR", help="only the clips of this query (see 'query'); default all")
+    p.add_argument("--format", choices=FORMATS, default="bvh", help="bvh (default) or npz (arrays, world positions)")
+    p.add_argument("--overwrite", action="store_true", help="replace files that exist")
+    _decode_device_arg(p)
+    p.add_argument("--json", action="store_true", help="print the export report as JSON on stdout")
+
+
+@command("export", "decode all clips (or a query's) to a folder of BVH or NPZ files", _export_args)
+def _export(args: argparse.Namespace) -> int:
+    from mocap_archive.archive.export import export_clips
+    from mocap_archive.archive.reader import Archive
+
+    archive = Archive.open(args.archive)
+    ids = archive.query(args.where, ["clip_id"]).column("clip_id").to_pylist() if args.where else None
+    progress = _Progress("export")
+
+    def shown(p: "ExportProgress") -> None:
+        progress.show(f"{p.clips_done}/{p.clips_total} clips, {p.failed} failed")
+
+    try:
+        report = export_clips(archive, args.out_dir, ids, fmt=args.format, overwrite=args.overwrite,
+                              device=warp_device(args.device), on_progress=shown)
+    finally:
+        progress.close()
+    if args.json:
+        _print_json(report.to_dict())
+    for clip_id, reason in report.failed.items():
+        _message(f"failed: {clip_id}: {reason}")
+    _message(f"{report.out_dir}: {len(report.written)} clips written, {len(report.failed)} failed")
+    return EXIT_OK if report.ok else EXIT_FAILURES
+
+
+def _size(text: str) -> tuple[int, int]:
+    """``WxH`` in pixels."""
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT in pixels, got {text!r}") from None
+    if not (16 <= w <= 8192 and 16 <= h <= 8192):
+        raise argparse.ArgumentTypeError(f"size must be 16..8192 pixels a side, got {text!r}")
+    return w, h
+
+
+def _preview_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("archive", metavar="ARCHIVE")
+    p.add_argument("clip_id", metavar="CLIP_ID")
+    p.add_argument("-o", "--output", required=True, metavar="OUT", help="OUT.png (filmstrip) or OUT.gif (animation)")
+    p.add_argument("--compare", metavar="FILE", help="the original BVH, drawn beside the decoded clip with the error")
+    p.add_argument("--frames", type=int, metavar="N", help="frames shown (default 8 in a filmstrip, 100 in a GIF)")
+    p.add_argument("--size", type=_size, metavar="WxH", help="image size in pixels (default by frames and views)")
+    p.add_argument("--fps", type=float, metavar="F", help="GIF frame rate (default: the clip's speed)")
+    p.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
+
+
+@command("preview", "draw a clip as a filmstrip (.png) or a stick-figure animation (.gif)", _preview_args)
+def _preview(args: argparse.Namespace) -> int:
+    from mocap_archive.archive.reader import Archive
+    from mocap_archive.preview import preview_clip
+
+    out = output_path(args.output, args.overwrite, (".png", ".gif"))
+    if out is None:
+        raise SettingsError("preview needs a file: -o NAME.png or NAME.gif")
+    warp_device("cpu")
+    preview_clip(Archive.open(args.archive), args.clip_id, out, compare=args.compare, frames=args.frames,
+                 size=args.size, fps=args.fps)
+    _message(f"{args.clip_id} -> {out}")
+    return EXIT_OK
 
 
 # ---- bench ----------------------------------------------------------------------------------

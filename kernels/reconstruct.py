@@ -1,18 +1,67 @@
-"""Decoder geometry as one Warp launch: integer streams of a batch of clips to local transforms.
+"""The decoder's device stages: integer streams of a batch of clips to local and world transforms.
 
-One thread per frame walks the joints in topological order, the way the numpy reference
-``mocap_archive.codec.reconstruct.reconstruct`` does (LOCAL rotation vectors to quaternions,
-DIRECTION joints from their direction and twist against the decoded parent, FIXED and NONE
-joints from their tables, translations with the coded position channels in place). It is the
-decoder's fast path on the CPU: the numpy walk costs milliseconds of interpreter overhead per
-clip. Float64 throughout, so it agrees with the reference to round-off.
+Two launches over a flat batch (C clips with their own skeletons, layouts and lengths):
+
+1. :func:`integrate_clips` — each task integrates ``width`` consecutive streams of a clip with
+   the temporal predictors of ``kernels.predict`` (first value + residuals -> integers) and
+   writes their values ``q * step``, frame-major;
+2. :func:`reconstruct` — each task rebuilds ``block`` consecutive output frames the way the
+   numpy reference ``mocap_archive.codec.reconstruct.reconstruct`` does: LOCAL rotation vectors
+   to quaternions, FIXED and NONE joints from their tables, coded position channels in place;
+   then, for clips whose ``WORLD`` is set, DIRECTION joints from direction and twist against
+   the decoded parent, and forward kinematics (``kernels.fk.fk_numpy``'s world transforms).
+
+The same kernels run on the CPU (one core) and on CUDA; only the decomposition differs: on the
+CPU a task takes 8 streams (a frame's 8 values fill a cache line) and 64 frames, on a GPU one
+stream and one frame (parallelism). The inner loops are native snippets: Warp's array indexing
+(negative-index wrap, a bounds-checked address a value) cost about 2.5x in them. Float64
+throughout; on the CPU the result does not depend on the decomposition, and devices agree to
+round-off (FMA contraction may differ in the last bits).
+
+Flat layout (see :mod:`mocap_archive.kernels.batch` for the sample layout):
+
+- residuals, the entropy stage's output, one of two kinds per stream (``rank``): int64 rows of
+  ``res``, stream ``s`` of clip ``c`` at ``res[clip[RES_BASE] + s * clip[STREAM_LEN] + n]``
+  (position 0 its first value, ``n >= 1`` the residual of frame ``n``), or the zstd coder's
+  one-byte symbols with their escapes (``kernels.symbols``), the first value in ``first``.
+  ``STREAM_LEN`` may stop short of the clip's frames: the recursion only needs the frames up
+  to the last one decoded.
+- ``vals`` float64, integration's output: frame ``n`` of clip ``c``'s stream ``s`` at
+  ``vals[clip[Q_BASE] + n * clip[STREAMS] + s]`` (frame-major: a frame's values are contiguous).
+- ``clip_frame_start`` int32 ``(C + 1,)``: clip c's output frames are global frames
+  ``[clip_frame_start[c], clip_frame_start[c+1])``; output frame ``k`` of clip c is coded frame
+  ``FRAME0 + k * FRAME_STEP`` (a ``frames=slice``).
+- per stream (``clip[STREAM_START] + s``): ``predictor`` int32, ``step`` float64, ``stream_clip``;
+- per joint (``clip[JOINT_START] + j``): ``joint_code`` (:data:`JointCode`) and the float tables
+  of ``kernels.quantize.JointTables``;
+- outputs, per sample (``clip[SAMPLE_START] + k * JOINTS + j``): ``lrot``, ``ltrans`` and, for
+  clips with ``WORLD`` (DIRECTION joints need their parents' world rotations, so their clips
+  always set it), ``grot``, ``gpos``.
+
+Segments (a clip's streams restarting at segment boundaries, each with its own first value)
+fit as integration tasks over frame ranges: a task's recursion starts at its segment's first
+frame, the values layout stays as it is, and a window needs only the segments it touches.
+
+Rotation vectors become quaternions without trigonometric calls (two libm calls a joint a frame
+were the decoder's costliest maths): with ``h = angle / 4`` and ``x = h**2``, ``sin(h) / h``
+and ``cos(h)`` are even Taylor series in ``x``; on ``angle <= 8`` their first 12 and 13 terms
+leave a remainder below 1e-18 (7 and 8 terms below 5e-17 on ``angle <= 2``, most joints), and
+two double-angle steps give ``sin(angle / 2) / angle = S C / 2`` and
+``cos(angle / 2) = C**2 - x S**2``. That matches the libm form of
+``kernels.quantize.rotvec_to_quat`` to a few ulps (tests: 2e-15). Decoded rotation vectors stay
+below 2 pi plus a step; longer ones (only from hostile bytes) take the libm form.
 """
 
 from __future__ import annotations
 
+import math
+import string
+from dataclasses import dataclass
+
 import numpy as np
 import warp as wp
 
+from mocap_archive.kernels.launch import Launcher
 from mocap_archive.kernels.quantize import (
     DIRECTION,
     FIXED,
@@ -22,25 +71,304 @@ from mocap_archive.kernels.quantize import (
     direction_rotation,
     spherical_to_unit,
 )
-from mocap_archive.kernels.quantize import rotvec_to_quat as _rotvec_to_quat
+from mocap_archive.kernels.symbols import ESC, SymbolArrays
 
-__all__ = ["reconstruct_kernel", "reconstruct_batch", "reconstruct"]
+__all__ = [
+    "ClipInfo",
+    "JointCode",
+    "CLIP_FIELDS",
+    "CPU_WIDTH",
+    "CPU_BLOCK",
+    "rotvec_to_quat",
+    "joint_codes",
+    "DecodeArrays",
+    "integrate_clips_kernel",
+    "reconstruct_kernel",
+    "integrate_clips",
+    "reconstruct",
+]
+
+#: per-clip fields of :data:`ClipInfo`, in order
+CLIP_FIELDS = ("FRAME0", "FRAME_STEP", "RES_BASE", "Q_BASE", "STREAM_LEN", "STREAM_START", "STREAMS",
+               "JOINT_START", "JOINTS", "SAMPLE_START", "WORLD")
+(FRAME0, FRAME_STEP, RES_BASE, Q_BASE, STREAM_LEN, STREAM_START, STREAMS, JOINT_START, JOINTS, SAMPLE_START,
+ WORLD) = range(len(CLIP_FIELDS))
+ClipInfo = wp.types.vector(length=len(CLIP_FIELDS), dtype=wp.int32)
+#: per joint: rotation mode, parent (-1 root), first rotation stream (-1), translation stream x, y, z (-1)
+JointCode = wp.types.vector(length=6, dtype=wp.int32)
+#: task sizes on the CPU: streams an integration task takes, frames a reconstruction task takes
+CPU_WIDTH, CPU_BLOCK = 8, 64
+
+# ---- native snippets -------------------------------------------------------------------------
 
 
-@wp.kernel
-def reconstruct_kernel(
-    frame_clip: wp.array(dtype=wp.int32),
-    frame_start: wp.array(dtype=wp.int32),
-    joint_start: wp.array(dtype=wp.int32),
-    stream_start: wp.array(dtype=wp.int32),
-    value_start: wp.array(dtype=wp.int32),
-    sample_start: wp.array(dtype=wp.int32),
-    q: wp.array(dtype=wp.int64),
+def _poly(coefficients: list[float], x: str, x2: str, x4: str, x8: str) -> str:
+    """C text of ``sum c_n x**n`` (n < 16) in Estrin form: short dependency chains, so the
+    rotations of consecutive joints overlap in the CPU's pipelines."""
+    terms = [repr(v) for v in coefficients]
+    level = [f"({terms[i]} + {terms[i + 1]} * {x})" if i + 1 < len(terms) else terms[i] for i in range(0, len(terms), 2)]
+    for power in (x2, x4, x8):
+        level = [f"({level[i]} + {level[i + 1]} * {power})" if i + 1 < len(level) else level[i]
+                 for i in range(0, len(level), 2)]
+    assert len(level) == 1, "at most 16 coefficients"
+    return level[0]
+
+
+_ROTVEC = string.Template("""{
+    const double a2_ = $x0 * $x0 + $x1 * $x1 + $x2 * $x2;
+    if (a2_ <= 64.0) {
+        const double x_ = a2_ * 0.0625, x2_ = x_ * x_, x4_ = x2_ * x2_, x8_ = x4_ * x4_;
+        const bool small_ = a2_ <= 4.0;  // most joints: fewer terms reach the same accuracy
+        const double s_ = small_ ? $S_SMALL : $S, c_ = small_ ? $C_SMALL : $C;
+        const double k_ = 0.5 * s_ * c_;
+        $out[0] = $x0 * k_; $out[1] = $x1 * k_; $out[2] = $x2 * k_; $out[3] = c_ * c_ - x_ * s_ * s_;
+    } else {
+        const double a_ = wp::sqrt(a2_), k_ = wp::sin(0.5 * a_) / a_;
+        $out[0] = $x0 * k_; $out[1] = $x1 * k_; $out[2] = $x2 * k_; $out[3] = wp::cos(0.5 * a_);
+    }
+}""").safe_substitute(
+    # angle <= 8 (x <= 4): remainders below 1e-18; angle <= 2 (x <= 1/4): below 5e-17 with 7 and 8 terms
+    S=_poly([(-1) ** n / math.factorial(2 * n + 1) for n in range(12)], "x_", "x2_", "x4_", "x8_"),
+    C=_poly([(-1) ** n / math.factorial(2 * n) for n in range(13)], "x_", "x2_", "x4_", "x8_"),
+    S_SMALL=_poly([(-1) ** n / math.factorial(2 * n + 1) for n in range(7)], "x_", "x2_", "x4_", "x8_"),
+    C_SMALL=_poly([(-1) ** n / math.factorial(2 * n) for n in range(8)], "x_", "x2_", "x4_", "x8_"),
+)
+
+
+def _rotvec_c(x0: str, x1: str, x2: str, out: str) -> str:
+    """C block writing the quaternion of rotation vector ``(x0, x1, x2)`` to ``out[0..3]``."""
+    return string.Template(_ROTVEC).substitute(x0=x0, x1=x1, x2=x2, out=out)
+
+
+@wp.func_native(
+    "double o[4];\n" + _rotvec_c("r[0]", "r[1]", "r[2]", "o") + "\nreturn wp::quat_t<double>(o[0], o[1], o[2], o[3]);"
+)
+def rotvec_to_quat(r: wp.vec3d) -> wp.quatd:
+    """``rotations.rotvec_to_quat`` for one rotation vector, trig-free (see the module docstring).
+    The same code as the decoder's loops: kernels that call it reconstruct what it decodes."""
+    ...
+
+
+_INTEGRATE_RUN = string.Template("""
+// streams [s0, s0 + n) of one clip, up to 8 at a time held in registers; a stream's residuals
+// are int64 rows of res (rank < 0) or zstd symbols in content, escapes from esc_value
+double* v = vals.data + base;
+for (int k0 = s0; k0 < s0 + n; k0 += 8) {
+    const int w = (s0 + n - k0) < 8 ? (s0 + n - k0) : 8;
+    unsigned long long val[8], d[8];
+    const long long* rows[8];
+    const unsigned char* syms[8];
+    int p[8], cur[8];
+    double sc[8];
+    for (int k = 0; k < w; ++k) {
+        const int s = sb + k0 + k, r = rank.data[s];
+        rows[k] = res.data + res_base + (k0 + k) * length;
+        syms[k] = r >= 0 ? content.data + sym_start.data[r] - 1 : content.data;  // symbol f - 1 is frame f's
+        cur[k] = r >= 0 ? esc_start.data[r] : 0;
+        val[k] = length > 0 ? (unsigned long long)(r >= 0 ? first.data[s] : rows[k][0]) : 0ull;
+        if (r >= 0) rows[k] = 0;
+        d[k] = 0ull;
+        p[k] = predictor.data[s];
+        sc[k] = step.data[s];
+        if (length > 0) v[k0 + k] = (double)(long long)val[k] * sc[k];
+    }
+    for (int f = 1; f < length; ++f) {
+        double* row = v + f * streams;
+        for (int k = 0; k < w; ++k) {
+            unsigned long long x;
+            if (rows[k]) {
+                x = (unsigned long long)rows[k][f];
+            } else {
+                const unsigned long long b = syms[k][f];
+                x = b == $ESC ? (unsigned long long)esc_value.data[cur[k]++] : (b >> 1) ^ (0ull - (b & 1ull));
+            }
+            // kernels.predict: frame 1 and "last" add the residual to the previous value,
+            // "linear" the residual plus the previous delta, "damped" plus floor(delta / 2);
+            // unsigned adds wrap like numpy's int64 (a signed overflow would be undefined)
+            const unsigned long long dd = (f == 1 || p[k] == 0) ? x
+                : (p[k] == 1 ? d[k] + x : (unsigned long long)((long long)d[k] >> 1) + x);
+            d[k] = dd;
+            val[k] += dd;
+            row[k0 + k] = (double)(long long)val[k] * sc[k];
+        }
+    }
+}
+""").substitute(ESC=ESC)
+
+
+@wp.func_native(_INTEGRATE_RUN)
+def _integrate_run(
+    res: wp.array(dtype=wp.int64), rank: wp.array(dtype=wp.int32), first: wp.array(dtype=wp.int64),
+    content: wp.array(dtype=wp.uint8), sym_start: wp.array(dtype=wp.int32), esc_start: wp.array(dtype=wp.int32),
+    esc_value: wp.array(dtype=wp.int64), vals: wp.array(dtype=wp.float64), predictor: wp.array(dtype=wp.int32),
+    step: wp.array(dtype=wp.float64), res_base: int, base: int, length: int, streams: int, sb: int, s0: int, n: int,
+): ...
+
+
+_LOCAL_RUN = """
+// output frames [k0, k0 + n) of one clip: LOCAL / FIXED / NONE rotations, every translation
+const int* codes = (const int*)joint_code.data + 6 * jb;
+const double* fixed = (const double*)fixed_rot.data + 4 * jb;
+const double* offsets = (const double*)base_trans.data + 3 * jb;
+for (int i = 0; i < n; ++i) {
+    const double* row = vals.data + base + (frame0 + (k0 + i) * frame_step) * streams;
+    double* lr = (double*)lrot.data + 4 * (ob + (k0 + i) * joints);
+    double* lt = (double*)ltrans.data + 3 * (ob + (k0 + i) * joints);
+    for (int j = 0; j < joints; ++j, lr += 4, lt += 3) {
+        const int* code = codes + 6 * j;
+        const int mode = code[0];
+        if (mode == $LOCAL) {
+            const double* x = row + code[2];
+            $ROTVEC
+        } else if (mode == $FIXED) {
+            const double* f = fixed + 4 * j;
+            lr[0] = f[0]; lr[1] = f[1]; lr[2] = f[2]; lr[3] = f[3];
+        } else {  // NONE; DIRECTION joints are done by the world loop
+            lr[0] = 0.0; lr[1] = 0.0; lr[2] = 0.0; lr[3] = 1.0;
+        }
+        const double* o = offsets + 3 * j;
+        lt[0] = code[3] >= 0 ? row[code[3]] : o[0];
+        lt[1] = code[4] >= 0 ? row[code[4]] : o[1];
+        lt[2] = code[5] >= 0 ? row[code[5]] : o[2];
+    }
+}
+"""
+
+
+@wp.func_native(string.Template(_LOCAL_RUN).substitute(LOCAL=LOCAL, FIXED=FIXED, ROTVEC=_rotvec_c("x[0]", "x[1]", "x[2]", "lr")))
+def _local_run(
+    vals: wp.array(dtype=wp.float64), base: int, streams: int, frame0: int, frame_step: int, k0: int, n: int,
+    joint_code: wp.array(dtype=JointCode), fixed_rot: wp.array(dtype=wp.quatd), base_trans: wp.array(dtype=wp.vec3d),
+    jb: int, joints: int, ob: int, lrot: wp.array(dtype=wp.quatd), ltrans: wp.array(dtype=wp.vec3d),
+): ...
+
+
+# ---- tables --------------------------------------------------------------------------------------
+
+
+def joint_codes(tables: JointTables) -> np.ndarray:
+    """int32 ``(J, 6)`` :data:`JointCode` rows of one clip's tables."""
+    return np.concatenate(
+        [np.stack([tables.rot_mode, tables.parents, tables.rot_col], axis=1), tables.trans_col], axis=1
+    ).astype(np.int32)
+
+
+@dataclass(frozen=True, eq=False)
+class DecodeArrays:
+    """The inputs of both launches on one device (see the module docstring for the layout).
+
+    Arrays may be longer than the batch needs (the CPU decoder reuses them across calls); only
+    ``num_clips`` clips, ``num_streams`` streams and ``num_frames`` output frames are read.
+    """
+
+    clip_frame_start: wp.array  # int32 (C + 1,)
+    clip: wp.array  # ClipInfo (C,)
+    stream_clip: wp.array  # int32 (streams,)
+    predictor: wp.array  # int32 (streams,)
+    step: wp.array  # float64 (streams,)
+    joint_code: wp.array  # JointCode (joints,)
+    fixed_rot: wp.array  # quatd (joints,)
+    base_trans: wp.array  # vec3d (joints,)
+    pole_frame: wp.array  # mat33d (joints,)
+    rest_axis: wp.array  # vec3d (joints,)
+    num_clips: int
+    num_streams: int
+    num_frames: int
+
+    @property
+    def device(self) -> wp.Device:
+        return self.clip.device
+
+
+# ---- kernels -------------------------------------------------------------------------------------
+
+
+@wp.kernel(enable_backward=False)
+def integrate_clips_kernel(
+    clip: wp.array(dtype=ClipInfo),
+    stream_clip: wp.array(dtype=wp.int32),
+    predictor: wp.array(dtype=wp.int32),
     step: wp.array(dtype=wp.float64),
-    parents: wp.array(dtype=wp.int32),
-    rot_mode: wp.array(dtype=wp.int32),
-    rot_col: wp.array(dtype=wp.int32),
-    trans_col: wp.array2d(dtype=wp.int32),
+    num_streams: int,
+    width: int,
+    res: wp.array(dtype=wp.int64),
+    rank: wp.array(dtype=wp.int32),
+    first: wp.array(dtype=wp.int64),
+    content: wp.array(dtype=wp.uint8),
+    sym_start: wp.array(dtype=wp.int32),
+    esc_start: wp.array(dtype=wp.int32),
+    esc_value: wp.array(dtype=wp.int64),
+    # outputs
+    vals: wp.array(dtype=wp.float64),
+):
+    """Task ``t`` integrates global streams ``[t * width, (t + 1) * width)`` (split by clip)."""
+    s = wp.tid() * width
+    end = wp.min(s + width, num_streams)
+    while s < end:
+        c = stream_clip[s]
+        info = clip[c]
+        sb = info[STREAM_START]
+        n = wp.min(end, sb + info[STREAMS]) - s
+        _integrate_run(res, rank, first, content, sym_start, esc_start, esc_value, vals, predictor, step,
+                       info[RES_BASE], info[Q_BASE], info[STREAM_LEN], info[STREAMS], sb, s - sb, n)
+        s += n
+
+
+@wp.func
+def _clip_of(clip_frame_start: wp.array(dtype=wp.int32), num_clips: int, t: int) -> int:
+    """The clip whose output frames hold global frame ``t``: the last c with start <= t (so
+    clips without frames are passed over)."""
+    lo = int(0)
+    hi = num_clips
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if clip_frame_start[mid] <= t:
+            lo = mid
+        else:
+            hi = mid
+    return lo
+
+
+@wp.func
+def _world_frame(
+    vals: wp.array(dtype=wp.float64), row: int, jb: int, joints: int, ob: int,
+    joint_code: wp.array(dtype=JointCode), pole_frame: wp.array(dtype=wp.mat33d), rest_axis: wp.array(dtype=wp.vec3d),
+    lrot: wp.array(dtype=wp.quatd), ltrans: wp.array(dtype=wp.vec3d), grot: wp.array(dtype=wp.quatd), gpos: wp.array(dtype=wp.vec3d),
+):
+    """One frame's DIRECTION joints (from their decoded parents) and world transforms."""
+    zero = wp.float64(0.0)
+    for j in range(joints):
+        jj = jb + j
+        code = joint_code[jj]
+        p = code[1]
+        parent_rot = wp.quatd(zero, zero, zero, wp.float64(1.0))
+        if p >= 0:
+            parent_rot = grot[ob + p]
+        local = lrot[ob + j]
+        if code[0] == DIRECTION:
+            col = row + code[2]
+            u = spherical_to_unit(vals[col], vals[col + 1], pole_frame[jj])
+            reference = direction_reference(parent_rot, rest_axis[jj], u)
+            local = wp.quat_inverse(parent_rot) * direction_rotation(reference, u, vals[col + 2])
+            lrot[ob + j] = local
+        tr = ltrans[ob + j]
+        if p >= 0:
+            grot[ob + j] = parent_rot * local
+            gpos[ob + j] = gpos[ob + p] + wp.quat_rotate(parent_rot, tr)
+        else:
+            grot[ob + j] = local
+            gpos[ob + j] = tr
+
+
+@wp.kernel(enable_backward=False)
+def reconstruct_kernel(
+    clip_frame_start: wp.array(dtype=wp.int32),
+    clip: wp.array(dtype=ClipInfo),
+    num_clips: int,
+    num_frames: int,
+    block: int,
+    vals: wp.array(dtype=wp.float64),
+    joint_code: wp.array(dtype=JointCode),
     fixed_rot: wp.array(dtype=wp.quatd),
     base_trans: wp.array(dtype=wp.vec3d),
     pole_frame: wp.array(dtype=wp.mat33d),
@@ -49,115 +377,89 @@ def reconstruct_kernel(
     lrot: wp.array(dtype=wp.quatd),
     ltrans: wp.array(dtype=wp.vec3d),
     grot: wp.array(dtype=wp.quatd),
+    gpos: wp.array(dtype=wp.vec3d),
 ):
-    """One thread per global frame of a batch of clips; ``grot`` is scratch (decoded world
-    rotations). Layout as ``kernels.quantize``: clip c's values are rows
-    ``value_start[c] + f * S_c + s`` of ``q``, its samples ``sample_start[c] + f * J_c + j``."""
-    t = wp.tid()
-    c = frame_clip[t]
-    f = t - frame_start[c]
-    jb = joint_start[c]
-    joints = joint_start[c + 1] - jb
-    sb = stream_start[c]
-    vb = value_start[c] + f * (stream_start[c + 1] - sb)
-    ob = sample_start[c] + f * joints
-    zero = wp.float64(0.0)
-    identity = wp.quatd(zero, zero, zero, wp.float64(1.0))
-    for j in range(joints):
-        jj = jb + j
-        p = parents[jj]
-        parent_rot = identity
-        if p >= 0:
-            parent_rot = grot[ob + p]
-        mode = rot_mode[jj]
-        col = rot_col[jj]
-        local = identity
-        if mode == FIXED:
-            local = fixed_rot[jj]
-        elif mode == LOCAL:
-            r = wp.vec3d(
-                wp.float64(q[vb + col]) * step[sb + col],
-                wp.float64(q[vb + col + 1]) * step[sb + col + 1],
-                wp.float64(q[vb + col + 2]) * step[sb + col + 2],
-            )
-            local = _rotvec_to_quat(r)
-        elif mode == DIRECTION:
-            u = spherical_to_unit(
-                wp.float64(q[vb + col]) * step[sb + col],
-                wp.float64(q[vb + col + 1]) * step[sb + col + 1],
-                pole_frame[jj],
-            )
-            reference = direction_reference(parent_rot, rest_axis[jj], u)
-            world = direction_rotation(reference, u, wp.float64(q[vb + col + 2]) * step[sb + col + 2])
-            local = wp.quat_inverse(parent_rot) * world
-        lrot[ob + j] = local
-        grot[ob + j] = parent_rot * local
-        tr = base_trans[jj]
-        for a in range(3):
-            tc = trans_col[jj, a]
-            if tc >= 0:
-                tr[a] = wp.float64(q[vb + tc]) * step[sb + tc]
-        ltrans[ob + j] = tr
+    """Task ``t`` rebuilds global output frames ``[t * block, (t + 1) * block)`` (split by clip)."""
+    g = wp.tid() * block
+    end = wp.min(g + block, num_frames)
+    while g < end:
+        c = _clip_of(clip_frame_start, num_clips, g)
+        info = clip[c]
+        k0 = g - clip_frame_start[c]
+        n = wp.min(end, clip_frame_start[c + 1]) - g
+        base = info[Q_BASE]
+        streams = info[STREAMS]
+        jb = info[JOINT_START]
+        joints = info[JOINTS]
+        ob = info[SAMPLE_START]
+        _local_run(vals, base, streams, info[FRAME0], info[FRAME_STEP], k0, n, joint_code, fixed_rot, base_trans,
+                   jb, joints, ob, lrot, ltrans)
+        if info[WORLD] != 0:
+            for i in range(n):
+                k = k0 + i
+                _world_frame(vals, base + (info[FRAME0] + k * info[FRAME_STEP]) * streams, jb, joints, ob + k * joints,
+                             joint_code, pole_frame, rest_axis, lrot, ltrans, grot, gpos)
+        g += n
 
 
-def _starts(counts: list[int]) -> np.ndarray:
-    return np.concatenate([[0], np.cumsum(counts)]).astype(np.int32)
+# ---- launches ------------------------------------------------------------------------------------
 
 
-def reconstruct_batch(
-    qs: list[np.ndarray], steps: list[np.ndarray], tables: list[JointTables], device: wp.DeviceLike = "cpu"
-) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Per clip, local rotations ``(F, J, 4)`` and translations ``(F, J, 3)`` from int64
-    ``q (F, S)`` and per-stream steps ``(S,)``: every clip of the batch in one launch."""
-    for q, st in zip(qs, steps):
-        if q.ndim != 2 or st.shape != (q.shape[1],):
-            raise ValueError(f"q must be (F, S) and step (S,); got {q.shape} and {st.shape}")
-    frames = [q.shape[0] for q in qs]
-    joints = [len(t.parents) for t in tables]
-    streams = [q.shape[1] for q in qs]
-    sample_start = _starts([f * j for f, j in zip(frames, joints)])
-    total = int(sample_start[-1])
-
-    def arr(parts, dtype, np_dtype, tail=()):
-        """One flat Warp array of ``parts``: a lone part is not copied again, and on the CPU
-        the array aliases the numpy buffer."""
-        flat = [np.ascontiguousarray(x, np_dtype).reshape((-1,) + tail) for x in parts]
-        joined = flat[0] if len(flat) == 1 else np.concatenate(flat) if flat else np.zeros((0,) + tail, np_dtype)
-        return wp.array(joined, dtype=dtype, device=device, copy=False)
-
-    lrot = wp.empty(total, dtype=wp.quatd, device=device)
-    ltrans = wp.empty(total, dtype=wp.vec3d, device=device)
-    grot = wp.empty(total, dtype=wp.quatd, device=device)
-    if sum(frames) and total:
-        wp.launch(
-            reconstruct_kernel,
-            dim=sum(frames),
-            inputs=[
-                wp.array(np.repeat(np.arange(len(qs), dtype=np.int32), frames), dtype=wp.int32, device=device, copy=False),
-                *(wp.array(x, dtype=wp.int32, device=device, copy=False) for x in (
-                    _starts(frames), _starts(joints), _starts(streams),
-                    _starts([f * s for f, s in zip(frames, streams)]), sample_start,
-                )),
-                arr(qs, wp.int64, np.int64), arr(steps, wp.float64, np.float64),
-                arr([t.parents for t in tables], wp.int32, np.int32),
-                arr([t.rot_mode for t in tables], wp.int32, np.int32),
-                arr([t.rot_col for t in tables], wp.int32, np.int32),
-                arr([t.trans_col for t in tables], wp.int32, np.int32, (3,)),
-                arr([t.fixed_rot for t in tables], wp.quatd, np.float64, (4,)),
-                arr([t.base_trans for t in tables], wp.vec3d, np.float64, (3,)),
-                arr([t.pole_frame for t in tables], wp.mat33d, np.float64, (3, 3)),
-                arr([t.rest_axis for t in tables], wp.vec3d, np.float64, (3,)),
-            ],
-            outputs=[lrot, ltrans, grot],
-            device=device,
+def _check(name: str, arr: wp.array, dtype, device: wp.Device) -> None:
+    if arr.dtype != dtype or arr.device != device or (arr.size and not arr.is_contiguous):
+        raise ValueError(
+            f"{name}: expected a contiguous {dtype.__name__} array on {device}; "
+            f"got {arr.dtype.__name__} {arr.shape} on {arr.device}"
         )
-    rot, trans = lrot.numpy(), ltrans.numpy()
-    return [
-        (rot[a:b].reshape(f, j, 4), trans[a:b].reshape(f, j, 3))
-        for a, b, f, j in zip(sample_start[:-1], sample_start[1:], frames, joints)
-    ]
 
 
-def reconstruct(q: np.ndarray, step: np.ndarray, tables: JointTables, device: wp.DeviceLike = "cpu") -> tuple[np.ndarray, np.ndarray]:
-    """:func:`reconstruct_batch` of one clip."""
-    return reconstruct_batch([q], [step], [tables], device)[0]
+def integrate_clips(
+    arrays: DecodeArrays, res: wp.array, rank: wp.array, first: wp.array, symbols: SymbolArrays, vals: wp.array,
+    width: int | None = None, launch: Launcher = wp.launch,
+) -> None:
+    """Integrate every stream of the batch into ``vals`` (stage 1). Stream ``s`` reads its
+    residuals from ``res`` when ``rank[s] < 0``, else from zstd symbols ``rank[s]`` of
+    ``symbols`` (``kernels.symbols``), its first value then ``first[s]``. ``width``: streams a
+    task (default: :data:`CPU_WIDTH` on the CPU, 1 on a GPU); ``launch``: ``wp.launch`` or a
+    ``kernels.launch.LaunchCache``'s."""
+    dev = arrays.device
+    for name, arr, dtype in (("res", res, wp.int64), ("rank", rank, wp.int32), ("first", first, wp.int64),
+                             ("vals", vals, wp.float64)):
+        _check(name, arr, dtype, dev)
+    width = width or (CPU_WIDTH if dev.is_cpu else 1)
+    if arrays.num_streams:
+        launch(
+            integrate_clips_kernel,
+            dim=-(-arrays.num_streams // width),
+            inputs=[arrays.clip, arrays.stream_clip, arrays.predictor, arrays.step, arrays.num_streams, width, res,
+                    rank, first, symbols.content, symbols.sym_start, symbols.esc_start, symbols.esc_value],
+            outputs=[vals],
+            device=dev,
+        )
+
+
+def reconstruct(
+    arrays: DecodeArrays, vals: wp.array, lrot: wp.array, ltrans: wp.array, grot: wp.array, gpos: wp.array,
+    block: int | None = None, launch: Launcher = wp.launch,
+) -> None:
+    """Local transforms (and world ones for clips with ``WORLD``) of every output frame, stage 2.
+
+    ``grot`` / ``gpos`` may be empty when no clip of the batch sets ``WORLD``. ``block``: frames
+    a task (default: :data:`CPU_BLOCK` on the CPU, 1 on a GPU); ``launch`` as in
+    :func:`integrate_clips`.
+    """
+    dev = arrays.device
+    _check("vals", vals, wp.float64, dev)
+    for name, arr, dtype in (("lrot", lrot, wp.quatd), ("ltrans", ltrans, wp.vec3d),
+                             ("grot", grot, wp.quatd), ("gpos", gpos, wp.vec3d)):
+        _check(name, arr, dtype, dev)
+    block = block or (CPU_BLOCK if dev.is_cpu else 1)
+    if arrays.num_frames:
+        launch(
+            reconstruct_kernel,
+            dim=-(-arrays.num_frames // block),
+            inputs=[arrays.clip_frame_start, arrays.clip, arrays.num_clips, arrays.num_frames, block, vals,
+                    arrays.joint_code, arrays.fixed_rot, arrays.base_trans, arrays.pole_frame, arrays.rest_axis],
+            outputs=[lrot, ltrans, grot, gpos],
+            device=dev,
+        )

@@ -20,6 +20,7 @@ __all__ = [
     "TEMPORAL_PREDICTORS",
     "PREDICTOR_IDS",
     "REPRESENTATION_IDS",
+    "ZSTD_ESCAPE",
 ]
 
 
@@ -55,3 +56,6 @@ LAST, LINEAR, DAMPED, IK, IK_VELOCITY = 0, 1, 2, 3, 4
 TEMPORAL_PREDICTORS = (LAST, LINEAR, DAMPED)
 PREDICTOR_IDS = {"last": LAST, "linear": LINEAR, "damped": DAMPED, "ik": IK, "ik-velocity": IK_VELOCITY}
 REPRESENTATION_IDS = {"local": 0, "two-angle": 1}
+
+#: the zstd stream coder's escape byte: ``min(zigzag(v), 255)``, 255 announcing an escaped value
+ZSTD_ESCAPE = 255

@@ -52,3 +52,14 @@ def device(request) -> str:
     if request.param == "cpu":
         _cuda_count()  # initialises Warp quietly
     return request.param
+
+
+def write_library(folder: Path, clips) -> Path:
+    """Each clip as ``folder/<clip.source>.bvh`` (sub-folders as the source names them)."""
+    from mocap_archive.bvh import write_bvh
+
+    for clip in clips:
+        path = folder / f"{clip.source}.bvh"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        write_bvh(clip, path)
+    return folder

@@ -168,7 +168,7 @@ def test_held_poses_decode_to_every_frame(packed: Path, sources: Path, tmp_path:
         assert err <= EPS
         assert archive.decode(cid, slice(1, 3)).num_frames == 2
         assert archive.get_clip(cid).num_frames == frames
-        assert [d.num_frames for _, d in archive.decode_many([cid, "run"])] == [frames, 30]
+        assert [d.num_frames for _, d in archive.decode_many([cid, "run"]).items()] == [frames, 30]
     assert archive.verify().ok
 
 

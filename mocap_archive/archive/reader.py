@@ -13,8 +13,8 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass, field
-from pathlib import Path
 from functools import cached_property
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import pyarrow as pa
@@ -30,7 +30,8 @@ from mocap_archive.errors import ClipNotFoundError, CorruptArchiveError, Corrupt
 from mocap_archive.skeleton import Skeleton
 
 if TYPE_CHECKING:
-    from mocap_archive.codec import DecodedClip, Decoder
+    from mocap_archive.archive.training import WindowSampler
+    from mocap_archive.codec import DecodedBatch, DecodedClip, Decoder
 
 __all__ = ["Archive", "VerifyReport"]
 
@@ -188,13 +189,27 @@ class Archive:
 
         return Decoder()
 
+    @cached_property
+    def _locations(self) -> dict[str, tuple[str, int, int, str, str, int, int]]:
+        """clip id -> (shard, offset, length, checksum, skeleton id, frames, joints): what decoding
+        needs of a row, as plain values (reading a row through pyarrow costs more than a short decode)."""
+        names = ("clip_id", "shard", "offset", "length", "checksum", "skeleton_id", "frames", "joints")
+        cols = [self.index.column(n).to_pylist() for n in names]
+        return {cid: loc for cid, *loc in zip(*cols)}
+
+    def _location(self, clip_id: str) -> tuple[str, int, int, str, str, int, int]:
+        try:
+            return self._locations[clip_id]
+        except KeyError:
+            raise ClipNotFoundError(f"no clip {clip_id!r} in {self.root}") from None
+
     def coded_bytes(self, clip_id: str) -> bytes:
         """One clip's coded bytes, checked against the index checksum."""
-        return self._read(self.row(clip_id))
+        return self._read(clip_id, self._location(clip_id))
 
-    def _read(self, row: dict[str, Any]) -> bytes:
-        """The row's bytes, trusting its shard and range only as far as the manifest backs them."""
-        cid, shard, offset, length = row["clip_id"], row["shard"], row["offset"], row["length"]
+    def _read(self, cid: str, location: tuple) -> bytes:
+        """The bytes of a row's location, trusting its shard and range only as far as the manifest backs them."""
+        shard, offset, length, digest = location[:4]
         entry = self._shards.get(shard)
         if entry is None:
             raise CorruptClipError(f"clip {cid!r}: its shard {shard!r:.120} is not one the manifest lists")
@@ -206,25 +221,65 @@ class Archive:
             path = resolve_inside(self.root, shard, SHARD_DIR, "shard")
         except CorruptArchiveError as exc:
             raise CorruptClipError(f"clip {cid!r}: {exc}") from None
-        return read_range(path, offset, length, row["checksum"])
+        return read_range(path, offset, length, digest)
 
     def decode(self, clip_id: str, frames: slice | None = None) -> DecodedClip:
         """Decode one clip (optionally only ``frames``); raises :class:`CorruptClipError` if damaged."""
-        row = self.row(clip_id)
-        decoded = self._decoder.decode(self._read(row), self.skeleton(row["skeleton_id"]), frames)
-        _check_shape(row, decoded, frames)
+        loc = self._location(clip_id)
+        data = self._read(clip_id, loc)  # checked against the index digest: the decoder need not hash again
+        decoded = self._decoder.decode(data, self.skeleton(loc[4]), frames, checked=True)
+        _check_shape(clip_id, loc, decoded.rotations.shape[:2], frames)
         return decoded
 
-    def decode_many(self, clip_ids: Iterable[str], *, device: str = "cpu") -> list[tuple[str, DecodedClip]]:
-        """(id, decoded clip) pairs in the order given, their geometry in one kernel launch on
-        ``device`` ("cpu" or "cuda"); each clip's bytes are checked first, as in :meth:`decode`."""
+    def decode_many(
+        self,
+        clip_ids: Iterable[str],
+        *,
+        device: str = "cpu",
+        frames: slice | Sequence[slice | None] | None = None,
+        world: bool = True,
+        errors: str = "raise",
+    ) -> DecodedBatch:
+        """Decode clips (in the order given) into one :class:`~mocap_archive.codec.DecodedBatch`
+        of flat arrays on ``device`` ("cpu" or "cuda"; see ``Decoder.decode_many``); each clip's
+        bytes are checked first, as in :meth:`decode`. With ``errors="skip"`` a damaged clip gets
+        zero frames and its reason in ``batch.failed`` instead of stopping the batch."""
         ids = list(clip_ids)
-        rows = [self.row(cid) for cid in ids]
-        items = [(self._read(row), self.skeleton(row["skeleton_id"])) for row in rows]
-        decoded = self._decoder.decode_many(items, device=device)
-        for row, clip in zip(rows, decoded):
-            _check_shape(row, clip, None)
-        return list(zip(ids, decoded))
+        locations = [self._location(cid) for cid in ids]
+        items, unreadable = [], {}
+        for i, (cid, loc) in enumerate(zip(ids, locations)):
+            sk = self.skeleton(loc[4])
+            try:
+                items.append((self._read(cid, loc), sk))
+            except CorruptClipError as exc:
+                if errors == "raise":
+                    raise
+                unreadable[i] = str(exc)
+                items.append((b"", sk))  # parses as damaged: zero frames
+        batch = self._decoder.decode_many(items, frames, device=device, world=world, errors=errors, checked=True, names=ids)
+        batch.failed.update(unreadable)
+        per_clip = frames if isinstance(frames, Sequence) else [frames] * len(ids)
+        for i, (cid, loc, f) in enumerate(zip(ids, locations, per_clip)):
+            if i in batch.failed:
+                continue
+            try:
+                _check_shape(cid, loc, (int(batch.frames[i]), batch.skeletons[i].num_joints), f)
+            except CorruptClipError as exc:
+                if errors == "raise":
+                    raise
+                batch.failed[i] = str(exc)
+        batch.clip_ids = ids
+        return batch
+
+    def windows(
+        self, length: int, batch_size: int, *, seed: int = 0, device: str = "cpu", ids: Sequence[str] | None = None,
+        world: bool = True, batches: int | None = None,
+    ) -> WindowSampler:
+        """Batches of random fixed-length windows of decoded frames as device arrays, for
+        training: see :class:`~mocap_archive.archive.training.WindowSampler`."""
+        from mocap_archive.archive.training import WindowSampler  # imports Warp
+
+        return WindowSampler(self, length, batch_size, seed=seed, device=device, ids=ids, world=world, batches=batches)
 
     def get_clip(self, clip_id: str, frames: slice | None = None) -> Clip:
         """A BVH-ready :class:`Clip` (write it with :func:`mocap_archive.bvh.write_bvh`)."""
@@ -248,12 +303,12 @@ class Archive:
         return f"Archive({str(self.root)!r}: {len(self)} clips, generation {self.manifest.generation})"
 
 
-def _check_shape(row: dict[str, Any], decoded: DecodedClip, frames: slice | None) -> None:
+def _check_shape(clip_id: str, location: tuple, got: tuple[int, int], frames: slice | None) -> None:
     """A clip must decode to the frames (of ``frames``) and joints its index row says."""
-    want = len(range(*frames.indices(row["frames"]))) if frames is not None else row["frames"]
-    got = decoded.rotations.shape
-    if got[0] != want or got[1] != row["joints"]:
+    row_frames, row_joints = location[5], location[6]
+    want = len(range(*frames.indices(row_frames))) if frames is not None else row_frames
+    if got[0] != want or got[1] != row_joints:
         raise CorruptClipError(
-            f"clip {row['clip_id']!r} decodes to {got[0]} frames of {got[1]} joints; its index row says "
-            f"{want} frames of {row['joints']} joints"
+            f"clip {clip_id!r} decodes to {got[0]} frames of {got[1]} joints; its index row says "
+            f"{want} frames of {row_joints} joints"
         )

@@ -16,10 +16,10 @@ from typing import TYPE_CHECKING, Any
 from mocap_archive.codec.settings import CodecSettings
 
 if TYPE_CHECKING:
-    from mocap_archive.codec.decoder import DecodedClip, Decoder, decode
+    from mocap_archive.codec.decoder import DecodedBatch, DecodedClip, Decoder, decode
     from mocap_archive.codec.encoder import EncodedClip, Encoder, encode
 
-__all__ = ["CodecSettings", "Encoder", "EncodedClip", "encode", "Decoder", "DecodedClip", "decode"]
+__all__ = ["CodecSettings", "Encoder", "EncodedClip", "encode", "Decoder", "DecodedClip", "DecodedBatch", "decode"]
 
 _LAZY = {
     "Encoder": "encoder",
@@ -27,6 +27,7 @@ _LAZY = {
     "encode": "encoder",
     "Decoder": "decoder",
     "DecodedClip": "decoder",
+    "DecodedBatch": "decoder",
     "decode": "decoder",
 }
 

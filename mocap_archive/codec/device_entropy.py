@@ -1,0 +1,170 @@
+"""Stage 2 of a batch decode: the clips' residual streams, where integration will read them.
+
+zstd-coded clips (the default coder) are decompressed on the host, several at a time on large
+batches (zstd releases the GIL), and their frames go to the device as they are: one byte a
+value. ``kernels.symbols`` decodes their escapes there, and integration reads each value's byte
+directly, on the CPU as on a GPU. Clips of other coders, and IK-predicted clips (integrated on
+the host), are written as int64 rows on the host (one upload on a GPU).
+
+A coder that decodes on the device plugs in here: it only has to leave each stream's first
+value and residuals at the stream's rows of ``res`` (``kernels.reconstruct``'s layout).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from typing import Protocol, TypeVar
+
+import numpy as np
+import warp as wp
+
+from mocap_archive.codec.clips import CodedClip
+from mocap_archive.codec.entropy import ZstdStreamCoder
+from mocap_archive.errors import MocapArchiveError
+from mocap_archive.kernels.launch import Launcher
+from mocap_archive.kernels.symbols import SymbolArrays, decode_escapes, host_layout
+
+__all__ = ["Residuals", "prepare_residuals", "res_lengths", "as_symbols", "host_map"]
+
+T = TypeVar("T")
+_SERIAL_BELOW = 16  # clips: fewer are not worth a thread hand-off
+_pool: ThreadPoolExecutor | None = None
+
+#: (clip, frames, rows (S, frames) int64) -> None: a clip's first values and residuals, on the host
+HostRows = Callable[[CodedClip, int, np.ndarray], None]
+
+
+class Buffers(Protocol):
+    """Where stage 2 gets its arrays (``codec.decode_batch.Buffers``)."""
+
+    device: wp.Device
+    launch: Launcher
+
+    def put(self, name: str, data: np.ndarray, dtype: type) -> wp.array:
+        """``data`` as an array on the device."""
+        ...
+
+    def alloc(self, name: str, dtype: type, rows: int) -> wp.array:
+        """A scratch array of at least ``rows`` rows on the device."""
+        ...
+
+    def staging(self, rows: int) -> np.ndarray:
+        """Host bytes to fill, then :meth:`upload_staged`."""
+        ...
+
+    def upload_staged(self, rows: int) -> wp.array:
+        """The staged bytes on the device."""
+        ...
+
+
+def host_map(fn: Callable[[int], T], indices: Sequence[int]) -> list[T | MocapArchiveError]:
+    """``fn(i)`` for each index, on a thread pool for large batches; a clip's
+    :class:`MocapArchiveError` is returned in its place, so one bad clip stops nothing. For work
+    that spends its time outside the GIL (zstd, large copies): on Python-bound work the pool's
+    GIL hand-offs made headers 2-3x slower than a plain loop (2-core CPU)."""
+    global _pool
+
+    def safe(i: int) -> T | MocapArchiveError:
+        try:
+            return fn(i)
+        except MocapArchiveError as exc:
+            return exc
+
+    if len(indices) < _SERIAL_BELOW:
+        return [safe(i) for i in indices]
+    if _pool is None:
+        _pool = ThreadPoolExecutor(max_workers=min(32, os.cpu_count() or 1), thread_name_prefix="mocap-decode")
+    return list(_pool.map(safe, indices, chunksize=max(1, len(indices) // (4 * _pool._max_workers))))
+
+
+@dataclass(frozen=True, eq=False)
+class Residuals:
+    """Integration's inputs (``kernels.reconstruct.integrate_clips``) and the clips found damaged."""
+
+    res: wp.array  # int64 rows of host-decoded clips, at their RES_BASE
+    rank: wp.array  # int32 per stream: its index among the zstd symbol streams, -1 for rows of res
+    first: wp.array  # int64 per stream: first value of symbol streams
+    symbols: SymbolArrays
+    failed: dict[int, str]  # clip position -> reason
+
+
+def as_symbols(c: CodedClip, length: int) -> bool:
+    """Whether integration reads the clip's residuals as zstd symbols (else as rows of ``res``)."""
+    return bool(length) and c.ik is None and isinstance(c.coder, ZstdStreamCoder)
+
+
+def res_lengths(coded: Sequence[CodedClip], lengths: np.ndarray, symbols: bool = True) -> np.ndarray:
+    """int64 values of ``res`` each clip takes (0 for clips read as symbols)."""
+    return np.array([0 if symbols and as_symbols(c, int(n)) else c.num_streams * int(n) for c, n in zip(coded, lengths)],
+                    np.int64)
+
+
+def prepare_residuals(
+    coded: Sequence[CodedClip], lengths: np.ndarray, res_start: np.ndarray, stream_start: np.ndarray,
+    buffers: Buffers, host_rows: HostRows, *, symbols: bool = True,
+) -> Residuals:
+    """Stage 2 for a batch: clip ``c``'s first ``lengths[c]`` frames of residuals, as rows of
+    ``res`` at ``res_start[c]`` (stream-major) or as zstd symbols (all rows with
+    ``symbols=False``: numpy's decode, the reference)."""
+    device = buffers.device
+    failed: dict[int, str] = {}
+    rank = np.full(int(stream_start[-1]), -1, np.int32)
+    first = np.concatenate([c.first for c in coded] or [np.zeros(0, np.int64)]).astype(np.int64)
+    symbol_clips = [i for i, c in enumerate(coded) if symbols and as_symbols(c, int(lengths[i]))]
+    chosen = set(symbol_clips)
+    total = int(res_start[-1])
+    res = buffers.alloc("res", wp.int64, total) if device.is_cpu else None
+    rows_of = (res.numpy() if res is not None else np.empty(total, np.int64)) if total else np.zeros(0, np.int64)
+    for i, c in enumerate(coded):
+        n = int(lengths[i])
+        if n and i not in chosen:
+            try:
+                host_rows(c, n, rows_of[res_start[i] : res_start[i] + c.num_streams * n].reshape(c.num_streams, n))
+            except MocapArchiveError as exc:
+                failed[i] = str(exc)
+    if res is None:
+        res = wp.array(rows_of, dtype=wp.int64, device=device)
+    frames = host_map(lambda i: coded[i].coder.group_frames(
+        coded[i].payload, np.full(coded[i].num_streams, coded[i].frames - 1, np.int64)), symbol_clips)
+    good = [(i, groups) for i, groups in zip(symbol_clips, frames) if not isinstance(groups, MocapArchiveError)]
+    failed.update({i: str(groups) for i, groups in zip(symbol_clips, frames) if isinstance(groups, MocapArchiveError)})
+    idxs = [idx for _, groups in good for idx, _ in groups]
+    g_clip = np.array([i for i, groups in good for _ in groups], np.int64)
+    sizes = np.array([len(content) for _, groups in good for _, content in groups], np.int64)
+    layout = host_layout(sizes, np.array([len(i) for i in idxs], np.int64),
+                         np.array([coded[i].frames - 1 for i in g_clip], np.int64))
+    if idxs:
+        rank[np.concatenate([stream_start[i] + idx for i, idx in zip(g_clip, idxs)])] = np.arange(len(layout["sym_start"]))
+    content = _stage(buffers, good, sizes)
+    arrays = {name: buffers.put(name, data, wp.int32) for name, data in layout.items()}
+    escapes = decode_escapes(content, arrays["sym_start"], arrays["sym_len"], arrays["group_escapes"], arrays["group_end"],
+                             arrays["group_stream"], arrays["group_streams"], len(layout["sym_start"]), len(g_clip),
+                             int(layout["sym_len"].sum()), buffers.alloc, launch=buffers.launch)
+    if len(g_clip):
+        for g in np.flatnonzero(escapes.group_bad.numpy()[: len(g_clip)]):
+            failed.setdefault(int(g_clip[g]), "damaged escape section in a zstd frame")
+    return Residuals(res, buffers.put("rank", rank, wp.int32), buffers.put("first", first, wp.int64), escapes, failed)
+
+
+def _stage(buffers: Buffers, clips: list[tuple[int, list]], sizes: np.ndarray) -> wp.array:
+    """Every clip's frames back to back in the staging bytes (clip by clip on the thread pool:
+    numpy copies release the GIL), then on the device in one copy."""
+    total = int(sizes.sum())
+    host = buffers.staging(total)
+    ends = np.cumsum(sizes)
+    bounds, g = [], 0
+    for _, groups in clips:
+        bounds.append((g, g + len(groups)))
+        g += len(groups)
+
+    def copy(k: int) -> None:
+        lo, hi = bounds[k]
+        _, groups = clips[k]
+        for (_, content), end in zip(groups, ends[lo:hi]):
+            host[end - len(content) : end] = content
+
+    host_map(copy, range(len(clips)))
+    return buffers.upload_staged(total)
