@@ -10,6 +10,13 @@ constants (see :mod:`mocap_archive.kernels.ids`):
 
 The first frame is sent as is; frame 1 is predicted by ``q[0]`` for every predictor.
 
+The choice among them costs each stream's residuals ``sum log2(1 + 2|r|)`` bits, a smooth proxy
+of code length, counted in fixed point (:data:`COST_UNIT` units a bit) from one table: exact
+for ``|r| < 1024`` (``v = 1 + 2|r| < 2048``), from the top 11 bits of ``v`` above (short of the
+true log by under 0.0014 bit), and summed as integers, so the kernel and its numpy twin get the
+very same costs and choices on every device, with a table load instead of a ``log2`` per
+residual.
+
 The numpy functions work on one clip's ``(F, S)`` array. The Warp kernels run one thread per
 stream over a flat batch: stream ``i`` has ``stream_length[i]`` values at
 ``stream_start[i] + n * stream_stride[i]`` (stride 1 for streams laid end to end; ``S_c`` for
@@ -28,8 +35,10 @@ import warp as wp
 from mocap_archive.kernels.ids import DAMPED, LAST, LINEAR, TEMPORAL_PREDICTORS
 
 __all__ = [
+    "COST_UNIT",
     "residuals_numpy",
     "integrate_numpy",
+    "residual_units",
     "residual_cost",
     "choose_predictors_numpy",
     "choose_predictors_kernel",
@@ -40,6 +49,12 @@ __all__ = [
     "integrate_streams",
 ]
 
+#: fixed-point units of one bit in the predictor costs
+COST_UNIT = 1 << 24
+_TABLE_BITS = 11
+#: ``rint(log2(v) * COST_UNIT)`` for ``v < 2 ** _TABLE_BITS`` (entry 0 unused)
+COST_TABLE = np.rint(np.log2(np.maximum(np.arange(1 << _TABLE_BITS), 1)) * COST_UNIT).astype(np.int64)
+_COST_TABLES: dict[str, wp.array] = {}  # COST_TABLE on each device, uploaded once
 
 
 def residuals_numpy(q: np.ndarray, predictor: int) -> np.ndarray:
@@ -83,9 +98,21 @@ def integrate_numpy(first: np.ndarray, r: np.ndarray, predictors: np.ndarray) ->
     return np.concatenate([first[None, :], first[None, :] + np.cumsum(d, axis=0)], axis=0)
 
 
+def residual_units(r: np.ndarray) -> np.ndarray:
+    """int64 cost of every residual in :data:`COST_UNIT` units (see the module docstring)."""
+    v = 1 + 2 * np.abs(np.asarray(r, dtype=np.int64))
+    shift = np.zeros(v.shape, np.int64)
+    big = (v >> _TABLE_BITS) > 0
+    while big.any():  # rare: the bit length of large residuals, a bit at a time
+        shift += big
+        big = (v >> (shift + _TABLE_BITS)) > 0
+    return COST_TABLE[v >> shift] + shift * COST_UNIT
+
+
 def residual_cost(r: np.ndarray) -> np.ndarray:
-    """Per-stream cost estimate in bits: sum of log2(1 + 2|r|), a smooth proxy of code length."""
-    return np.sum(np.log2(1.0 + 2.0 * np.abs(r)), axis=0)
+    """Per-stream cost estimate in bits: sum of log2(1 + 2|r|) over the rows of ``r (F, S)``,
+    in fixed point (exact multiples of ``1 / COST_UNIT``)."""
+    return np.sum(residual_units(r), axis=0) / COST_UNIT
 
 
 def choose_predictors_numpy(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -110,9 +137,13 @@ def floor_half(x: wp.int64) -> wp.int64:
 
 
 @wp.func
-def bit_cost(r: wp.int64) -> wp.float64:
-    """One term of :func:`residual_cost`."""
-    return wp.log2(wp.float64(1.0) + wp.float64(2.0) * wp.float64(wp.abs(r)))
+def cost_units(r: wp.int64, table: wp.array(dtype=wp.int64)) -> wp.int64:
+    """One term of :func:`residual_units`."""
+    v = wp.int64(1) + wp.int64(2) * wp.abs(r)
+    shift = wp.int64(0)
+    while (v >> (shift + wp.int64(_TABLE_BITS))) > wp.int64(0):
+        shift += wp.int64(1)
+    return table[wp.int32(v >> shift)] + shift * wp.int64(COST_UNIT)
 
 
 @wp.func
@@ -132,26 +163,32 @@ def choose_predictors_kernel(
     stream_length: wp.array(dtype=wp.int32),
     stream_stride: wp.array(dtype=wp.int32),
     forced: int,
+    table: wp.array(dtype=wp.int64),
     # outputs
     residuals: wp.array(dtype=wp.int64),
     predictor: wp.array(dtype=wp.int32),
     cost: wp.array2d(dtype=wp.float64),
 ):
-    """Costs of the three predictors, the cheapest (lowest id on ties, as ``np.argmin``) or
-    ``forced`` (when >= 0), and its residuals; one thread per stream."""
+    """Costs of the three predictors (``table`` is :data:`COST_TABLE`), the cheapest (lowest id
+    on ties, as ``np.argmin``) or ``forced`` (when >= 0), and its residuals; one thread per stream."""
     i = wp.tid()
     start = stream_start[i]
     length = stream_length[i]
     stride = stream_stride[i]
-    c0 = wp.float64(0.0)
-    c1 = wp.float64(0.0)
-    c2 = wp.float64(0.0)
+    c0 = wp.int64(0)
+    c1 = wp.int64(0)
+    c2 = wp.int64(0)
     prev_d = wp.int64(0)
+    prev = wp.int64(0)
+    if length > 0:
+        prev = q[start]
     for n in range(1, length):
-        d = q[start + n * stride] - q[start + (n - 1) * stride]
-        c0 += bit_cost(predictor_residual(LAST, n, d, prev_d))
-        c1 += bit_cost(predictor_residual(LINEAR, n, d, prev_d))
-        c2 += bit_cost(predictor_residual(DAMPED, n, d, prev_d))
+        value = q[start + n * stride]
+        d = value - prev
+        prev = value
+        c0 += cost_units(predictor_residual(LAST, n, d, prev_d), table)
+        c1 += cost_units(predictor_residual(LINEAR, n, d, prev_d), table)
+        c2 += cost_units(predictor_residual(DAMPED, n, d, prev_d), table)
         prev_d = d
     best = LAST
     best_cost = c0
@@ -162,15 +199,19 @@ def choose_predictors_kernel(
         best = DAMPED
     if forced >= 0:
         best = forced
-    cost[i, 0] = c0
-    cost[i, 1] = c1
-    cost[i, 2] = c2
+    unit = wp.float64(1.0 / float(COST_UNIT))
+    cost[i, 0] = wp.float64(c0) * unit
+    cost[i, 1] = wp.float64(c1) * unit
+    cost[i, 2] = wp.float64(c2) * unit
     predictor[i] = best
     if length > 0:
-        residuals[start] = q[start]
+        prev = q[start]
+        residuals[start] = prev
     prev_d = wp.int64(0)
     for n in range(1, length):
-        d = q[start + n * stride] - q[start + (n - 1) * stride]
+        value = q[start + n * stride]
+        d = value - prev
+        prev = value
         residuals[start + n * stride] = predictor_residual(best, n, d, prev_d)
         prev_d = d
 
@@ -247,7 +288,7 @@ def choose_predictors(
 
     Returns ``residuals`` (int64, ``q``'s shape and layout; entry ``n = 0`` of a stream is its
     first value), ``predictor`` ids (int32 ``(N,)``) and ``cost`` (float64 ``(N, 3)``, bits as
-    :func:`residual_cost`).
+    :func:`residual_cost`, equal to it). A 16 KiB cost table is uploaded once per device.
     """
     dev = q.device
     _check("q", q, wp.int64, layout.device, layout.extent)
@@ -259,10 +300,13 @@ def choose_predictors(
         raise ValueError(f"unknown temporal predictor {predictor}")
     ids = wp.empty(layout.num_streams, dtype=wp.int32, device=dev)
     cost = wp.empty((layout.num_streams, 3), dtype=wp.float64, device=dev)
+    table = _COST_TABLES.get(dev.alias)
+    if table is None:
+        table = _COST_TABLES[dev.alias] = wp.array(COST_TABLE, dtype=wp.int64, device=dev)
     wp.launch(
         choose_predictors_kernel,
         dim=layout.num_streams,
-        inputs=[q, layout.start, layout.length, layout.stride, forced],
+        inputs=[q, layout.start, layout.length, layout.stride, forced, table],
         outputs=[residuals, ids, cost],
         device=dev,
     )

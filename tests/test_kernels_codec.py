@@ -153,14 +153,17 @@ def test_quantize_skips_inactive_clips(warp_cpu, clips):
 
 
 def random_streams(seed: int) -> list[np.ndarray]:
-    """Seeded int64 (F, S) blocks: random walks, constants, ramps, short and empty clips."""
+    """Seeded int64 (F, S) blocks: random walks, constants, ramps, jumps of any size, short and
+    empty clips."""
     rng = np.random.default_rng(seed)
     blocks = []
     for c in range(24):
         frames = [0, 1, 2][c] if c < 3 else int(rng.integers(3, 60))
         streams = int(rng.integers(1, 7))
-        kind = c % 4
-        if kind == 0:
+        kind = c % 5
+        if kind == 4:  # jumps far beyond the cost table
+            q = rng.integers(-(2**40), 2**40, size=(frames, streams)) >> rng.integers(0, 40, size=(frames, streams))
+        elif kind == 0:
             q = np.cumsum(rng.integers(-9, 10, size=(frames, streams)), axis=0)
         elif kind == 1:
             q = np.cumsum(np.cumsum(rng.integers(-2, 3, size=(frames, streams)), axis=0), axis=0)
@@ -223,7 +226,20 @@ def test_predictor_costs_match_numpy(warp_cpu):
     ref = np.concatenate(
         [np.stack([residual_cost(residuals_numpy(q, p)) for p in range(3)], axis=1) for q in blocks]
     )
-    np.testing.assert_allclose(cost.numpy(), ref, rtol=1e-12, atol=1e-12)
+    np.testing.assert_array_equal(cost.numpy(), ref)
+
+
+def test_residual_cost_is_log2_in_fixed_point():
+    """Each residual costs log2(1 + 2|r|) bits: to the unit for |r| < 1024, at most 0.0014 bit
+    short of it above (top 11 bits of 1 + 2|r|), for residuals up to 2^62."""
+    from mocap_archive.kernels.predict import COST_UNIT, residual_units
+
+    r = np.concatenate([np.arange(-1500, 1500), np.int64(1) << np.arange(10, 62), (np.int64(3) << np.arange(10, 60)) + 7])
+    exact = np.log2(1.0 + 2.0 * np.abs(r).astype(np.float64))
+    got = residual_units(r) / COST_UNIT
+    small = np.abs(r) < 1024
+    assert np.all(np.abs(got[small] - exact[small]) <= 0.5 / COST_UNIT + 1e-12)
+    assert np.all(got[~small] <= exact[~small] + 1e-12) and np.all(got[~small] >= exact[~small] - 0.0014)
 
 
 def test_stride_one_layout(warp_cpu):
