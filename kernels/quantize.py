@@ -2,12 +2,19 @@
 
 One thread per global frame of a batch of clips (different skeletons, lengths and layouts).
 Given per-stream steps it quantizes the frame's continuous stream values onto their absolute
-grids (``q = rint(x / step)``), rebuilds the local transforms the way
+grids (``q = rint(x * (1 / step))``, the reciprocal made once per stream on the host: a
+division per value costs more than the rest of the snapping), rebuilds the local transforms the way
 ``codec.reconstruct.reconstruct`` does (LOCAL rotations and DIRECTION twists quantized against
 the *decoded* parent, as the encoder's ``fill`` hook does), runs FK in the same thread and writes the frame's largest
 error of the bounded points (joint positions, or shell vertices when ``shell_distance > 0``),
 plus a per-clip ``atomic_max``. Everything is float64 so that a CUDA and a CPU run agree with
-each other and with the numpy reference (``Encoder._quantize`` + ``fk_numpy`` + error).
+each other and with the numpy reference :func:`quantize_numpy`.
+
+Only the reconstruction is the decoder's maths; the rest is kept cheap: the hemisphere of a
+LOCAL rotation is told without trigonometry (:func:`hemisphere_sign`), shell vertices come
+from the columns of two rotation matrices, and with a ``limit`` a failing trial stops at its
+first frame beyond it (on the CPU, where threads run in order, a failing clip then costs a
+fraction of its frames).
 
 Flat layout (C clips; clip c has ``F_c`` frames, ``J_c`` joints and ``S_c`` streams), extending
 :mod:`mocap_archive.kernels.batch`:
@@ -89,6 +96,7 @@ __all__ = [
 #: rotation modes as plain ints, for kernel code (:class:`~mocap_archive.kernels.ids.RotMode`)
 NONE, FIXED, LOCAL, DIRECTION = (int(m) for m in RotMode)
 
+PI = wp.constant(wp.float64(math.pi))
 TWO_PI = wp.constant(wp.float64(2.0 * math.pi))
 
 
@@ -318,15 +326,58 @@ class QuantizeOutputs:
 
 
 @wp.func
-def grid_value(q: wp.array(dtype=wp.int64), step: wp.array(dtype=wp.float64), value: int, stream: int) -> wp.float64:
-    return wp.float64(q[value]) * step[stream]
+def snap(cont: wp.array(dtype=wp.float64), inv_step: wp.array(dtype=wp.float64), step: wp.array(dtype=wp.float64),
+         q: wp.array(dtype=wp.int64), value: int, stream: int) -> wp.float64:
+    """Quantize stream value ``value`` onto its stream's grid, write its integer, return the grid value."""
+    qv = wp.int64(wp.rint(cont[value] * inv_step[stream]))
+    q[value] = qv
+    return wp.float64(qv) * step[stream]
+
+
+@wp.func
+def hemisphere_sign(target: wp.quatd, rotvec: wp.vec3d) -> wp.float64:
+    """A value whose sign is that of ``dot(target, rotvec_to_quat(rotvec))`` whenever ``target`` is
+    near either sign of that rotation: the dot with ``(pi r, pi^2 - |r|^2)``, a vector within
+    34 degrees of ``rotvec_to_quat(r)`` for every angle ``|r|`` in [0, 2 pi) (no sin, cos or sqrt)."""
+    return PI * (target[0] * rotvec[0] + target[1] * rotvec[1] + target[2] * rotvec[2]) + target[3] * (
+        PI * PI - wp.dot(rotvec, rotvec))
+
+
+@wp.func
+def shell_error(dp: wp.vec3d, world: wp.quatd, true_rot: wp.quatd, distance: wp.float64) -> wp.float64:
+    """Largest distance of the three shell vertices ``pos + d R e_k`` from their true places,
+    ``dp = pos - true_pos``: ``dp`` plus the columns of ``d (R(world) - R(true_rot))``."""
+    dm = (rotation_matrix(world) - rotation_matrix(true_rot)) * distance
+    e = wp.float64(0.0)
+    for k in range(3):
+        dv = dp + wp.vec3d(dm[0, k], dm[1, k], dm[2, k])
+        e = wp.max(e, wp.dot(dv, dv))
+    return wp.sqrt(e)
+
+
+@wp.func
+def rotation_matrix(q: wp.quatd) -> wp.mat33d:
+    """The rotation matrix of unit ``q`` (xyzw)."""
+    one = wp.float64(1.0)
+    two = wp.float64(2.0)
+    x = q[0]
+    y = q[1]
+    z = q[2]
+    w = q[3]
+    return wp.mat33d(
+        one - two * (y * y + z * z), two * (x * y - w * z), two * (x * z + w * y),
+        two * (x * y + w * z), one - two * (x * x + z * z), two * (y * z - w * x),
+        two * (x * z - w * y), two * (y * z + w * x), one - two * (x * x + y * y),
+    )
 
 
 @wp.kernel
 def quantize_kernel(
     b: QuantizeArrays,
     step: wp.array(dtype=wp.float64),
+    inv_step: wp.array(dtype=wp.float64),
     active: wp.array(dtype=wp.int32),
+    limit: wp.array(dtype=wp.float64),
     shell_distance: wp.float64,
     # outputs
     q: wp.array(dtype=wp.int64),
@@ -337,10 +388,14 @@ def quantize_kernel(
     frame_pos_sum: wp.array(dtype=wp.float64),
     clip_err: wp.array(dtype=wp.float64),
 ):
-    """One thread per global frame; see the module docstring."""
+    """One thread per global frame; see the module docstring. A frame whose clip has already
+    exceeded its ``limit`` is skipped, and a frame stops at its first joint beyond it."""
     t = wp.tid()
     c = b.frame_clip[t]
     if active[c] == 0:
+        return
+    bound = limit[c]
+    if clip_err[c] > bound:
         return
     f = t - b.frame_start[c]
     joint_base = b.joint_start[c]
@@ -349,9 +404,6 @@ def quantize_kernel(
     stream_base = b.stream_start[c]
     stream_count = b.stream_start[c + 1] - stream_base
     value_base = b.value_start[c] + f * stream_count
-
-    for s in range(stream_count):  # TWIST columns are overwritten in the walk below
-        q[value_base + s] = wp.int64(wp.rint(b.cont[value_base + s] / step[stream_base + s]))
 
     zero = wp.float64(0.0)
     err = zero
@@ -375,14 +427,13 @@ def quantize_kernel(
             # closed loop: code the rotation relative to the decoded parent world rotation,
             # in the hemisphere of the true local rotation (whose rotation vector is in cont)
             v0 = value_base + col
-            true_local = rotvec_to_quat(wp.vec3d(b.cont[v0], b.cont[v0 + 1], b.cont[v0 + 2]))
             target = wp.quat_inverse(parent_rot) * b.true_rot[i]
-            if wp.dot(target, true_local) < zero:
+            if hemisphere_sign(target, wp.vec3d(b.cont[v0], b.cont[v0 + 1], b.cont[v0 + 2])) < zero:
                 target = -target
             rv = continuous_rotvec(target)
             r = wp.vec3d(zero, zero, zero)
             for k in range(3):
-                qk = wp.int64(wp.rint(rv[k] / step[stream_base + col + k]))
+                qk = wp.int64(wp.rint(rv[k] * inv_step[stream_base + col + k]))
                 q[v0 + k] = qk
                 r[k] = wp.float64(qk) * step[stream_base + col + k]
             lrot = rotvec_to_quat(r)
@@ -391,42 +442,38 @@ def quantize_kernel(
             world = parent_rot * lrot
         if mode == DIRECTION:
             u = spherical_to_unit(
-                grid_value(q, step, value_base + col, stream_base + col),
-                grid_value(q, step, value_base + col + 1, stream_base + col + 1),
+                snap(b.cont, inv_step, step, q, value_base + col, stream_base + col),
+                snap(b.cont, inv_step, step, q, value_base + col + 1, stream_base + col + 1),
                 b.pole_frame[jj],
             )
             rest = b.rest_axis[jj]
             reference = direction_reference(parent_rot, rest, u)
             tw = wrapped_twist(reference, rest, u, b.true_rot[i])
             tw = tw + TWO_PI * wp.rint((b.cont[value_base + col + 2] - tw) / TWO_PI)
-            tstep = step[stream_base + col + 2]
-            qt = wp.int64(wp.rint(tw / tstep))
+            qt = wp.int64(wp.rint(tw * inv_step[stream_base + col + 2]))
             q[value_base + col + 2] = qt
-            world = direction_rotation(reference, u, wp.float64(qt) * tstep)
+            world = direction_rotation(reference, u, wp.float64(qt) * step[stream_base + col + 2])
         lpos = b.base_trans[jj]
         for a in range(3):
             tc = b.trans_col[jj, a]
             if tc >= 0:
-                lpos[a] = grid_value(q, step, value_base + tc, stream_base + tc)
+                lpos[a] = snap(b.cont, inv_step, step, q, value_base + tc, stream_base + tc)
         pos = lpos
         if p >= 0:
             pos = parent_pos + wp.quat_rotate(parent_rot, lpos)
         grot[i] = world
         gpos[i] = pos
 
-        true_pos = b.true_pos[i]
-        d = wp.length(pos - true_pos)
+        dp = pos - b.true_pos[i]
+        d = wp.length(dp)
         pos_max = wp.max(pos_max, d)
         pos_sum += d
         if shell_distance > zero:
-            true_rot = b.true_rot[i]
-            for k in range(3):
-                e = wp.vec3d(zero, zero, zero)
-                e[k] = shell_distance
-                dv = (pos + wp.quat_rotate(world, e)) - (true_pos + wp.quat_rotate(true_rot, e))
-                err = wp.max(err, wp.length(dv))
+            err = wp.max(err, shell_error(dp, world, b.true_rot[i], shell_distance))
         else:
             err = wp.max(err, d)
+        if err > bound:
+            break
     frame_err[t] = err
     frame_pos_max[t] = pos_max
     frame_pos_sum[t] = pos_sum
@@ -435,32 +482,34 @@ def quantize_kernel(
 
 def quantize(
     batch: DeviceQuantizeBatch,
-    step: wp.array,
-    active: wp.array | None = None,
+    step: np.ndarray,
+    active: np.ndarray | None = None,
     shell_distance: float = 0.0,
     out: QuantizeOutputs | None = None,
+    limit: np.ndarray | None = None,
 ) -> QuantizeOutputs:
     """One verification trial of every active clip of ``batch``, on the batch's device.
 
     Args:
-        step: float64 ``(total_streams,)``: each stream's grid step (its group's step).
-        active: int32 ``(C,)``; clips with 0 are skipped (their outputs keep their old values).
-            None: all clips.
+        step: float64 ``(total_streams,)`` (host): each stream's grid step (its group's step);
+            values are snapped with ``rint(value * (1 / step))``, as :func:`quantize_numpy` does.
+        active: bool ``(C,)`` (host); inactive clips are skipped (their outputs keep their old
+            values). None: all clips.
         shell_distance: > 0 bounds the shell vertices at that distance, else joint positions.
         out: buffers to reuse (``clip_err`` is reset here); None allocates them.
+        limit: float64 ``(C,)`` (host) or None: a clip's frames stop once its error is known to
+            exceed its limit (a failing trial is cut short). Its ``clip_err`` then still exceeds
+            the limit, but is only a lower bound, and its other outputs are incomplete; clips
+            within their limit get exactly the outputs of a run without one.
     """
     dev = batch.device
-    if active is None:
-        active = wp.ones(batch.num_clips, dtype=wp.int32, device=dev)
-    for name, arr, shape, dtype in (
-        ("step", step, (batch.num_streams,), wp.float64),
-        ("active", active, (batch.num_clips,), wp.int32),
-    ):
-        if arr.shape != shape or arr.dtype != dtype or arr.device != dev:
-            raise ValueError(
-                f"{name}: expected shape {shape}, dtype {dtype.__name__}, device {dev}; "
-                f"got shape {arr.shape}, dtype {arr.dtype.__name__}, device {arr.device}"
-            )
+    step = np.asarray(step, dtype=np.float64)
+    active = np.ones(batch.num_clips, bool) if active is None else np.asarray(active, bool)
+    limit = np.full(batch.num_clips, np.inf) if limit is None else np.asarray(limit, np.float64)
+    for name, arr, n in (("step", step, batch.num_streams), ("active", active, batch.num_clips),
+                         ("limit", limit, batch.num_clips)):
+        if arr.shape != (n,):
+            raise ValueError(f"{name}: expected shape ({n},), got {arr.shape}")
     if out is None:
         out = QuantizeOutputs.empty(batch)
     else:
@@ -468,7 +517,11 @@ def quantize(
     wp.launch(
         quantize_kernel,
         dim=batch.num_frames,
-        inputs=[batch.arrays, step, active, wp.float64(shell_distance)],
+        inputs=[
+            batch.arrays, wp.array(step, dtype=wp.float64, device=dev), wp.array(1.0 / step, dtype=wp.float64, device=dev),
+            wp.array(active.astype(np.int32), dtype=wp.int32, device=dev), wp.array(limit, dtype=wp.float64, device=dev),
+            wp.float64(shell_distance),
+        ],
         outputs=[out.q, out.gpos, out.grot, out.frame_err, out.frame_pos_max, out.frame_pos_sum, out.clip_err],
         device=dev,
     )
@@ -564,7 +617,8 @@ def _quantize_clip_numpy(batch: QuantizeBatch, c: int, step: np.ndarray, shell_d
     true_pos = batch.true_pos[s0:s1].reshape(frames, joints, 3)
     true_rot = batch.true_rot[s0:s1].reshape(frames, joints, 4)
     t = {name: getattr(batch, name)[j0:j1] for name in _TABLE_FIELDS}
-    q[:] = np.rint(cont / step[None, :])
+    inv = 1.0 / step
+    q[:] = np.rint(cont * inv[None, :])
     parents = t["parents"]
     depth = np.zeros(joints, np.int64)
     for j in range(joints):
@@ -581,10 +635,9 @@ def _quantize_clip_numpy(batch: QuantizeBatch, c: int, step: np.ndarray, shell_d
         local = np.flatnonzero(mode == LOCAL)
         if len(local):
             cols = col[local, None] + np.arange(3)
-            true_local = rotvec_to_quat_numpy(cont[:, cols])
             target = quat_mul_numpy(quat_conj(parent_rot[:, local]), true_rot[:, at[local]])
-            target = np.where((np.sum(target * true_local, axis=-1) < 0)[..., None], -target, target)
-            q[:, cols] = np.rint(continuous_rotvec_numpy(target) / step[cols])
+            target = np.where((_hemisphere_sign(target, cont[:, cols]) < 0)[..., None], -target, target)
+            q[:, cols] = np.rint(continuous_rotvec_numpy(target) * inv[cols])
             lrot[:, local] = rotvec_to_quat_numpy(q[:, cols] * step[cols])
         world = np.where(root[None, :, None], lrot, quat_mul_numpy(parent_rot, lrot))
         direction = np.flatnonzero(mode == DIRECTION)
@@ -596,7 +649,7 @@ def _quantize_clip_numpy(batch: QuantizeBatch, c: int, step: np.ndarray, shell_d
             prot = parent_rot[:, direction]
             tw = wrapped_twist_numpy(prot, rest, u, true_rot[:, at[direction]])
             tw = tw + 2.0 * math.pi * np.rint((cont[:, d + 2] - tw) / (2.0 * math.pi))
-            q[:, d + 2] = np.rint(tw / step[d + 2])
+            q[:, d + 2] = np.rint(tw * inv[d + 2])
             world[:, direction] = direction_rotation_numpy(prot, rest, u, q[:, d + 2] * step[d + 2])
         lpos = np.broadcast_to(t["base_trans"][at], (frames, len(at), 3)).copy()
         jj, axes = np.nonzero(t["trans_col"][at] >= 0)
@@ -612,3 +665,10 @@ def _quantize_clip_numpy(batch: QuantizeBatch, c: int, step: np.ndarray, shell_d
     else:
         err = d.max(axis=1, initial=0.0)
     return err, d.max(axis=1, initial=0.0), d.sum(axis=1)
+
+
+def _hemisphere_sign(target: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """:func:`hemisphere_sign` of quaternions ``(..., 4)`` and rotation vectors ``(..., 3)``."""
+    t = target
+    dot = t[..., 0] * r[..., 0] + t[..., 1] * r[..., 1] + t[..., 2] * r[..., 2]
+    return math.pi * dot + t[..., 3] * (math.pi * math.pi - (r[..., 0] * r[..., 0] + r[..., 1] * r[..., 1] + r[..., 2] * r[..., 2]))

@@ -102,8 +102,6 @@ def trial_steps(p, gains) -> np.ndarray:
 
 @pytest.mark.parametrize("representation,metric", SETTINGS)
 def test_quantize_kernel_matches_numpy(device, clips, representation, metric):
-    import warp as wp
-
     settings = CodecSettings(representation=representation, metric=metric)
     ref = plan(analyse(clips), settings, representation)
     dev = plan(analyse(clips, device), settings, representation)
@@ -111,11 +109,53 @@ def test_quantize_kernel_matches_numpy(device, clips, representation, metric):
     steps = trial_steps(ref, [1.0, 2.5, 7.0, 3.3, 12.0])
     shell = settings.shell_distance if metric == "shell" else 0.0
     want = quantize_numpy(ref.batch, steps, shell_distance=shell)
-    got = quantize(dev.device_batch, wp.array(steps, dtype=wp.float64, device=device), shell_distance=shell)
+    got = quantize(dev.device_batch, steps, shell_distance=shell)
     np.testing.assert_array_equal(got.q.numpy(), want.q)
     np.testing.assert_allclose(got.frame_err.numpy(), want.frame_err, rtol=0, atol=ERR_TOL)
     np.testing.assert_allclose(got.clip_err.numpy(), want.clip_err, rtol=0, atol=ERR_TOL)
     np.testing.assert_allclose(got.frame_pos_sum.numpy(), want.frame_pos_sum, rtol=0, atol=ERR_TOL)
+
+
+@pytest.mark.parametrize("metric", ["position", "shell"])
+def test_quantize_limit_cuts_only_failing_clips(device, clips, metric):
+    """With a limit, clips within it get exactly the outputs of a full trial; clips beyond it
+    still report an error beyond it (a failing trial may stop early, never pass)."""
+    settings = CodecSettings(representation="two-angle", metric=metric)
+    p = plan(analyse(clips, device), settings, "two-angle")
+    shell = settings.shell_distance if metric == "shell" else 0.0
+    steps = trial_steps(p, [1.0, 6.0, 2.0, 3.0, 9.0])
+    full = quantize(p.device_batch, steps, shell_distance=shell)
+    full_err = full.clip_err.numpy()
+    limit = np.sort(full_err)[len(full_err) // 2] * np.ones(len(clips))  # some pass, some fail
+    cut = quantize(p.device_batch, steps, shell_distance=shell, limit=limit)
+    passing = full_err <= limit
+    assert passing.any() and not passing.all()
+    np.testing.assert_array_equal(cut.clip_err.numpy() <= limit, passing)
+    np.testing.assert_array_equal(cut.clip_err.numpy()[passing], full_err[passing])
+    for c in np.flatnonzero(passing):
+        v0, v1 = p.batch.value_start[c], p.batch.value_start[c + 1]
+        f0, f1 = p.batch.frame_start[c], p.batch.frame_start[c + 1]
+        np.testing.assert_array_equal(cut.q.numpy()[v0:v1], full.q.numpy()[v0:v1])
+        np.testing.assert_array_equal(cut.frame_pos_sum.numpy()[f0:f1], full.frame_pos_sum.numpy()[f0:f1])
+
+
+def test_hemisphere_sign_tells_the_hemisphere():
+    """The trig-free hemisphere test agrees with the dot product with the true local rotation
+    for rotations of any angle in [0, 2 pi), perturbed by up to 0.5 rad, of either sign."""
+    from mocap_archive.kernels.quantize import _hemisphere_sign
+    from mocap_archive.rotations import quat_mul, rotvec_to_quat
+
+    rng = np.random.default_rng(3)
+    n = 20000
+    axis = rng.normal(size=(n, 3))
+    axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+    r = axis * rng.uniform(0.0, 2.0 * np.pi, size=(n, 1))
+    r[:100] *= 1e-9  # near identity
+    true_local = rotvec_to_quat(r)
+    wobble = rng.normal(size=(n, 3))
+    wobble *= rng.uniform(0.0, 0.5, size=(n, 1)) / np.linalg.norm(wobble, axis=1, keepdims=True)
+    target = quat_mul(rotvec_to_quat(wobble), true_local) * rng.choice([-1.0, 1.0], size=(n, 1))
+    np.testing.assert_array_equal(_hemisphere_sign(target, r) < 0, np.sum(target * true_local, axis=-1) < 0)
 
 
 def test_quantize_numpy_measures_the_decoded_clip(clips):
@@ -136,17 +176,16 @@ def test_quantize_numpy_measures_the_decoded_clip(clips):
 
 
 def test_quantize_skips_inactive_clips(warp_cpu, clips):
-    import warp as wp
-
     p = plan(analyse(clips[:2], warp_cpu), CodecSettings(), "two-angle")
     batch = p.device_batch
-    steps = wp.array(np.full(batch.num_streams, 0.01), dtype=wp.float64, device=warp_cpu)
-    active = wp.array(np.array([0, 1], np.int32), dtype=wp.int32, device=warp_cpu)
-    out = quantize(batch, steps, active)
+    steps = np.full(batch.num_streams, 0.01)
+    out = quantize(batch, steps, np.array([False, True]))
     assert out.clip_err.numpy()[0] == 0.0 and out.clip_err.numpy()[1] > 0.0
     assert not np.any(p.batch.split_values(out.q.numpy())[0])
     with pytest.raises(ValueError, match="step"):
-        quantize(batch, wp.zeros(batch.num_streams + 1, dtype=wp.float64, device=warp_cpu))
+        quantize(batch, np.zeros(batch.num_streams + 1))
+    with pytest.raises(ValueError, match="limit"):
+        quantize(batch, steps, limit=np.ones(3))
 
 
 # ---- kernels.predict ----------------------------------------------------------------------

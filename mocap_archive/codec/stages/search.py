@@ -15,7 +15,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import warp as wp
 
 from mocap_archive.codec.format import decode_step, encode_step
 from mocap_archive.codec.settings import CodecSettings
@@ -88,14 +87,7 @@ class _Trials:
         if self.plan.device is None:
             self.out = quantize_numpy(self.plan.batch, stream_steps, active, self.shell, self.out)
             return codes, self.out.clip_err.copy()
-        dev = self.plan.device
-        quantize(
-            self.plan.device_batch,
-            wp.array(stream_steps, dtype=wp.float64, device=dev),
-            wp.array(active.astype(np.int32), dtype=wp.int32, device=dev),
-            self.shell,
-            self.out,
-        )
+        quantize(self.plan.device_batch, stream_steps, active, self.shell, self.out)
         return codes, self.out.clip_err.numpy()
 
     def keep(self, ok: np.ndarray, codes: np.ndarray, err: np.ndarray) -> None:
