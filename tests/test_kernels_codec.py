@@ -330,6 +330,39 @@ def test_device_encoder_gives_the_numpy_bytes(device, clips, representation, met
         assert abs(res.mean_position_error - want.mean_position_error) <= ERR_TOL
 
 
+def test_search_verifies_every_gain_in_few_trials(device, clips):
+    """Each clip's gain is its best passing trial: its error within the bound, at most
+    TRIALS trials and the gain-1 fallback, the same gains and trials on numpy and on the
+    device."""
+    from mocap_archive.codec.stages import search_gains
+    from mocap_archive.codec.stages.search import MARGIN, TRIALS
+
+    settings = CodecSettings(representation="two-angle")
+    ref = search_gains(plan(analyse(clips), settings, "two-angle"), settings)
+    got = search_gains(plan(analyse(clips, device), settings, "two-angle"), settings)
+    np.testing.assert_array_equal(got.gains, ref.gains)
+    np.testing.assert_array_equal(got.trials, ref.trials)
+    assert np.all(got.clip_err <= settings.error_bound * MARGIN) and not got.failed.any()
+    assert np.all(got.trials <= TRIALS + 1) and np.all(got.gains >= 1.0)
+    assert np.any(got.gains > 1.0)
+
+
+def test_search_shrinks_below_gain_one_when_it_fails(device, clips):
+    """Steps made for joint positions but verified on shell vertices break the bound at gain
+    1: the search shrinks the gain until a trial passes, then climbs from there."""
+    from mocap_archive.codec.stages import search_gains
+    from mocap_archive.codec.stages.search import MARGIN, TRIALS
+
+    shell = CodecSettings(representation="local", metric="shell", shell_distance=100.0)
+    p = plan(analyse(clips[:2], device), CodecSettings(representation="local"), "local")
+    q = search_gains(p, shell)
+    assert not q.failed.any() and np.all(q.gains < 1.0)
+    assert np.all(q.trials >= TRIALS + 3)  # failed search, failed gain 1, a shrunk pass, a climb
+    assert np.all(q.clip_err <= shell.error_bound * MARGIN)
+    ref = search_gains(plan(analyse(clips[:2]), CodecSettings(representation="local"), "local"), shell)
+    np.testing.assert_array_equal(q.gains, ref.gains)
+
+
 def test_bad_clip_yields_error_entry(warp_cpu, clips):
     enc = Encoder(CodecSettings(representation="two-angle"))
     empty = Clip(clips[0].skeleton, np.zeros((0, clips[0].skeleton.num_channels)), 1 / 60, source="empty")
