@@ -459,7 +459,7 @@ def stream_values_kernel(
             parent_rot = wp.quatd(zero, zero, zero, wp.float64(1.0))
             if p >= 0:
                 parent_rot = b.true_rot[sb + p]
-            cont[vb + col + 2] = wrapped_twist(direction_reference(parent_rot, rest, u), rest, u, b.true_rot[i])
+            cont[vb + col + 2] = wrapped_twist(direction_reference(parent_rot, rest, u), u, b.true_rot[i])
         for a in range(3):
             tc = b.trans_col[jj, a]
             if tc >= 0:

@@ -74,11 +74,10 @@ def direction_reference(parent_rot: wp.quatd, rest_axis: wp.vec3d, u: wp.vec3d) 
 
 
 @wp.func
-def wrapped_twist(reference: wp.quatd, rest_axis: wp.vec3d, u: wp.vec3d, world_rot: wp.quatd) -> wp.float64:
-    """The twist bringing ``reference`` closest to ``world_rot`` (:func:`wrapped_twist_numpy`), in ``(-pi, pi]``."""
-    true_axis = wp.quat_rotate(world_rot, rest_axis)
-    aligned = swing_quat(true_axis, u) * world_rot
-    d = aligned * wp.quat_inverse(reference)
+def wrapped_twist(reference: wp.quatd, u: wp.vec3d, world_rot: wp.quatd) -> wp.float64:
+    """The twist bringing ``reference`` closest to ``world_rot``, in ``(-pi, pi]``: the twist
+    part about ``u`` of ``world_rot * reference^-1`` (see :func:`wrapped_twist_numpy`)."""
+    d = world_rot * wp.quat_inverse(reference)
     return wp.float64(2.0) * wp.atan2(d[0] * u[0] + d[1] * u[1] + d[2] * u[2], d[3])
 
 
@@ -186,11 +185,12 @@ def wrapped_twist_numpy(
     parent_rot: np.ndarray, rest_axis: np.ndarray, u: np.ndarray, world_rot: np.ndarray
 ) -> np.ndarray:
     """The twist (in ``(-pi, pi]``) that brings the reference of direction ``u`` closest to the
-    true ``world_rot``: the true rotation is swung minimally so its axis lies on ``u``, and the
-    remaining rotation about ``u`` is the twist."""
-    true_axis = quat_rotate(world_rot, np.broadcast_to(rest_axis, u.shape))
-    aligned = quat_mul(swing_quat_numpy(true_axis, u), world_rot)
-    d = quat_mul(aligned, quat_conj(direction_reference_numpy(parent_rot, rest_axis, u)))
+    true ``world_rot``: the true rotation swung minimally so its axis lies on ``u``, then the
+    remaining rotation about ``u``. That is the twist part about ``u`` of ``E = world_rot *
+    reference^-1`` (a rotation taking ``u`` to the true axis): in the swing-twist split
+    ``E = swing * twist`` the swing is that minimal one, and the twist's angle is
+    ``2 atan2(E_xyz . u, E_w)``, with no swing to build."""
+    d = quat_mul(world_rot, quat_conj(direction_reference_numpy(parent_rot, rest_axis, u)))
     return 2.0 * np.arctan2(np.sum(d[..., :3] * u, axis=-1), d[..., 3])
 
 

@@ -98,6 +98,7 @@ NONE, FIXED, LOCAL, DIRECTION = (int(m) for m in RotMode)
 
 PI = wp.constant(wp.float64(math.pi))
 TWO_PI = wp.constant(wp.float64(2.0 * math.pi))
+TURNS = wp.constant(wp.float64(1.0 / (2.0 * math.pi)))  # turns per radian
 
 
 # ---- host-side packing ------------------------------------------------------------------
@@ -448,8 +449,8 @@ def quantize_kernel(
             )
             rest = b.rest_axis[jj]
             reference = direction_reference(parent_rot, rest, u)
-            tw = wrapped_twist(reference, rest, u, b.true_rot[i])
-            tw = tw + TWO_PI * wp.rint((b.cont[value_base + col + 2] - tw) / TWO_PI)
+            tw = wrapped_twist(reference, u, b.true_rot[i])
+            tw = tw + TWO_PI * wp.rint((b.cont[value_base + col + 2] - tw) * TURNS)
             qt = wp.int64(wp.rint(tw * inv_step[stream_base + col + 2]))
             q[value_base + col + 2] = qt
             world = direction_rotation(reference, u, wp.float64(qt) * step[stream_base + col + 2])
@@ -648,7 +649,7 @@ def _quantize_clip_numpy(batch: QuantizeBatch, c: int, step: np.ndarray, shell_d
             rest = t["rest_axis"][at[direction]]
             prot = parent_rot[:, direction]
             tw = wrapped_twist_numpy(prot, rest, u, true_rot[:, at[direction]])
-            tw = tw + 2.0 * math.pi * np.rint((cont[:, d + 2] - tw) / (2.0 * math.pi))
+            tw = tw + 2.0 * math.pi * np.rint((cont[:, d + 2] - tw) * (1.0 / (2.0 * math.pi)))
             q[:, d + 2] = np.rint(tw * inv[d + 2])
             world[:, direction] = direction_rotation_numpy(prot, rest, u, q[:, d + 2] * step[d + 2])
         lpos = np.broadcast_to(t["base_trans"][at], (frames, len(at), 3)).copy()

@@ -103,6 +103,35 @@ def test_unwrap_kernel_is_np_unwrap(device):
         _same(got[s : s + len(seq)], np.unwrap(seq), device)
 
 
+def test_wrapped_twist_is_the_twist_after_the_minimal_swing():
+    """The twist part of ``world * reference^-1`` about ``u`` is the rotation about ``u`` left
+    once the true rotation is swung minimally onto ``u`` (the definition), and rebuilds the
+    true rotation from the reference when ``u`` is the true axis."""
+    from mocap_archive.kernels.geometry import (
+        direction_reference_numpy, direction_rotation_numpy, swing_quat_numpy, wrapped_twist_numpy,
+    )
+    from mocap_archive.rotations import quat_conj, quat_mul, quat_rotate, rotvec_to_quat
+
+    rng = np.random.default_rng(11)
+    n = 5000
+
+    def rotations(angle):
+        r = rng.normal(size=(n, 3))
+        return rotvec_to_quat(r / np.linalg.norm(r, axis=1, keepdims=True) * rng.uniform(0, angle, (n, 1)))
+
+    world, parent = rotations(np.pi), rotations(np.pi)
+    rest = rng.normal(size=(n, 3))
+    rest /= np.linalg.norm(rest, axis=1, keepdims=True)
+    axis = quat_rotate(world, rest)
+    u = quat_rotate(rotations(0.1), axis)  # a decoded direction near the true one
+    aligned = quat_mul(swing_quat_numpy(axis, u), world)
+    d = quat_mul(aligned, quat_conj(direction_reference_numpy(parent, rest, u)))
+    want = 2.0 * np.arctan2(np.sum(d[:, :3] * u, axis=1), d[:, 3])
+    np.testing.assert_allclose(wrapped_twist_numpy(parent, rest, u, world), want, rtol=0, atol=1e-12)
+    back = direction_rotation_numpy(parent, rest, axis, wrapped_twist_numpy(parent, rest, axis, world))
+    np.testing.assert_allclose(np.abs(np.sum(back * world, axis=1)), 1.0, rtol=0, atol=1e-12)
+
+
 def test_poles_are_least_visited_directions(clips):
     p = plan(analyse(clips), CodecSettings(), "two-angle")
     layout = p.layouts[0].layout
