@@ -42,7 +42,8 @@ def load_clips(n: int) -> tuple[list, str]:
     files = dev_bvh_files("cmu-cgspeed-120hz")[:n]
     if files:
         return [read_bvh(f) for f in files], f"{len(files)} dev cmu-cgspeed-120hz clips"
-    return [synthetic_humanoid(seed=s, frames=2000, fps=120.0) for s in range(n)], "synthetic 120 Hz clips (dev data absent)"
+    clips = [synthetic_humanoid(seed=s, frames=2000, fps=120.0) for s in range(n)]
+    return clips, "synthetic 120 Hz clips (dev data absent)"
 
 
 class LaunchTimer:
@@ -126,7 +127,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--clips", type=int, default=3, help="CMU dev clips to encode (default 3)")
     parser.add_argument("--repeats", type=int, default=3, help="timed encodes per device; the fastest is kept")
-    parser.add_argument("--devices", default="", help="comma-separated Warp devices (default: cpu, and cuda when present)")
+    parser.add_argument("--devices", default="", help="comma-separated Warp devices (default: cpu, cuda when present)")
     args = parser.parse_args()
     wp.config.quiet = True
     wp.init()
@@ -145,7 +146,9 @@ def main() -> None:
             s = runs["cpu"]["kernels"].get(k)
             row.append("-" if s is None else s["us_per_frame_cpu"])
         rows.append(row)
-    headers = ["kernel"] + [h for d in devices for h in (f"{d} launches", f"{d} us/frame/launch", f"{d} us/encoded frame")]
+    headers = ["kernel"]
+    for d in devices:
+        headers += [f"{d} launches", f"{d} us/frame/launch", f"{d} us/encoded frame"]
     headers += ["cpu us/frame/launch (CPU time)"] if "cpu" in runs else []
     totals = md_table(
         ["device", "frames", "encode_batch frames/s", "stages s (wrapped)", "kernels s (wrapped)",

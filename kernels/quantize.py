@@ -3,8 +3,8 @@
 One thread per global frame of a batch of clips (different skeletons, lengths and layouts).
 Given per-stream steps it quantizes the frame's continuous stream values onto their absolute
 grids (``q = rint(x * (1 / step))``, the reciprocal made once per stream on the host: a
-division per value costs more than the rest of the snapping), rebuilds the local transforms the way
-``codec.reconstruct.reconstruct`` does (LOCAL rotations and DIRECTION twists quantized against
+division per value costs more than the rest of the snapping), rebuilds the local transforms
+the way ``codec.reconstruct.reconstruct`` does (LOCAL rotations and DIRECTION twists quantized against
 the *decoded* parent, as the encoder's ``fill`` hook does), runs FK in the same thread and writes the frame's largest
 error of the bounded points (joint positions, or shell vertices when ``shell_distance > 0``),
 plus a per-clip ``atomic_max``. Everything is float64 so that a CUDA and a CPU run agree with
@@ -89,6 +89,8 @@ __all__ = [
     "quantize_kernel",
     "quantize",
     "quantize_numpy",
+    "hemisphere_sign",
+    "hemisphere_sign_numpy",
     "keep",
     "device_bytes",
 ]
@@ -520,8 +522,11 @@ def quantize(
         quantize_kernel,
         dim=batch.num_frames,
         inputs=[
-            batch.arrays, wp.array(step, dtype=wp.float64, device=dev), wp.array(1.0 / step, dtype=wp.float64, device=dev),
-            wp.array(active.astype(np.int32), dtype=wp.int32, device=dev), wp.array(limit, dtype=wp.float64, device=dev),
+            batch.arrays,
+            wp.array(step, dtype=wp.float64, device=dev),
+            wp.array(1.0 / step, dtype=wp.float64, device=dev),
+            wp.array(active.astype(np.int32), dtype=wp.int32, device=dev),
+            wp.array(limit, dtype=wp.float64, device=dev),
             wp.float64(shell_distance),
         ],
         outputs=[out.q, out.gpos, out.grot, out.frame_err, out.frame_pos_max, out.frame_pos_sum, out.clip_err],
@@ -638,7 +643,7 @@ def _quantize_clip_numpy(batch: QuantizeBatch, c: int, step: np.ndarray, shell_d
         if len(local):
             cols = col[local, None] + np.arange(3)
             target = quat_mul_numpy(quat_conj(parent_rot[:, local]), true_rot[:, at[local]])
-            target = np.where((_hemisphere_sign(target, cont[:, cols]) < 0)[..., None], -target, target)
+            target = np.where((hemisphere_sign_numpy(target, cont[:, cols]) < 0)[..., None], -target, target)
             q[:, cols] = np.rint(continuous_rotvec_numpy(target) * inv[cols])
             lrot[:, local] = rotvec_to_quat_numpy(q[:, cols] * step[cols])
         world = np.where(root[None, :, None], lrot, quat_mul_numpy(parent_rot, lrot))
@@ -669,8 +674,9 @@ def _quantize_clip_numpy(batch: QuantizeBatch, c: int, step: np.ndarray, shell_d
     return err, d.max(axis=1, initial=0.0), d.sum(axis=1)
 
 
-def _hemisphere_sign(target: np.ndarray, r: np.ndarray) -> np.ndarray:
+def hemisphere_sign_numpy(target: np.ndarray, r: np.ndarray) -> np.ndarray:
     """:func:`hemisphere_sign` of quaternions ``(..., 4)`` and rotation vectors ``(..., 3)``."""
     t = target
     dot = t[..., 0] * r[..., 0] + t[..., 1] * r[..., 1] + t[..., 2] * r[..., 2]
-    return math.pi * dot + t[..., 3] * (math.pi * math.pi - (r[..., 0] * r[..., 0] + r[..., 1] * r[..., 1] + r[..., 2] * r[..., 2]))
+    norm_sq = r[..., 0] * r[..., 0] + r[..., 1] * r[..., 1] + r[..., 2] * r[..., 2]
+    return math.pi * dot + t[..., 3] * (math.pi * math.pi - norm_sq)

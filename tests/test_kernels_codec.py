@@ -142,7 +142,7 @@ def test_quantize_limit_cuts_only_failing_clips(device, clips, metric):
 def test_hemisphere_sign_tells_the_hemisphere():
     """The trig-free hemisphere test agrees with the dot product with the true local rotation
     for rotations of any angle in [0, 2 pi), perturbed by up to 0.5 rad, of either sign."""
-    from mocap_archive.kernels.quantize import _hemisphere_sign
+    from mocap_archive.kernels.quantize import hemisphere_sign_numpy
     from mocap_archive.rotations import quat_mul, rotvec_to_quat
 
     rng = np.random.default_rng(3)
@@ -155,7 +155,7 @@ def test_hemisphere_sign_tells_the_hemisphere():
     wobble = rng.normal(size=(n, 3))
     wobble *= rng.uniform(0.0, 0.5, size=(n, 1)) / np.linalg.norm(wobble, axis=1, keepdims=True)
     target = quat_mul(rotvec_to_quat(wobble), true_local) * rng.choice([-1.0, 1.0], size=(n, 1))
-    np.testing.assert_array_equal(_hemisphere_sign(target, r) < 0, np.sum(target * true_local, axis=-1) < 0)
+    np.testing.assert_array_equal(hemisphere_sign_numpy(target, r) < 0, np.sum(target * true_local, axis=-1) < 0)
 
 
 def test_quantize_numpy_measures_the_decoded_clip(clips):
@@ -273,7 +273,8 @@ def test_residual_cost_is_log2_in_fixed_point():
     short of it above (top 11 bits of 1 + 2|r|), for residuals up to 2^62."""
     from mocap_archive.kernels.predict import COST_UNIT, residual_units
 
-    r = np.concatenate([np.arange(-1500, 1500), np.int64(1) << np.arange(10, 62), (np.int64(3) << np.arange(10, 60)) + 7])
+    powers = np.int64(1) << np.arange(10, 62)
+    r = np.concatenate([np.arange(-1500, 1500), powers, 3 * powers[:50] + 7])
     exact = np.log2(1.0 + 2.0 * np.abs(r).astype(np.float64))
     got = residual_units(r) / COST_UNIT
     small = np.abs(r) < 1024

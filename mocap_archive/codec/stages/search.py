@@ -122,7 +122,9 @@ class _Trials:
             frame_pos_max=np.zeros(b.num_frames), frame_pos_sum=np.zeros(b.num_frames), clip_err=None,
         )
 
-    def run(self, gains: np.ndarray, active: np.ndarray, limit: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def run(
+        self, gains: np.ndarray, active: np.ndarray, limit: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Step codes ``(total_groups,)`` at ``gains`` and each clip's error (0 where inactive;
         with ``limit``, only a lower bound where it exceeds the limit)."""
         codes = encode_step(self.plan.base_steps * gains[self.group_clip])
