@@ -55,6 +55,7 @@ _TABLE_BITS = 11
 #: ``rint(log2(v) * COST_UNIT)`` for ``v < 2 ** _TABLE_BITS`` (entry 0 unused)
 COST_TABLE = np.rint(np.log2(np.maximum(np.arange(1 << _TABLE_BITS), 1)) * COST_UNIT).astype(np.int64)
 _COST_TABLES: dict[str, wp.array] = {}  # COST_TABLE on each device, uploaded once
+_BITS_PER_UNIT = wp.constant(wp.float64(1.0 / COST_UNIT))
 
 
 def residuals_numpy(q: np.ndarray, predictor: int) -> np.ndarray:
@@ -102,10 +103,10 @@ def residual_units(r: np.ndarray) -> np.ndarray:
     """int64 cost of every residual in :data:`COST_UNIT` units (see the module docstring)."""
     v = 1 + 2 * np.abs(np.asarray(r, dtype=np.int64))
     shift = np.zeros(v.shape, np.int64)
-    big = (v >> _TABLE_BITS) > 0
-    while big.any():  # rare: the bit length of large residuals, a bit at a time
-        shift += big
-        big = (v >> (shift + _TABLE_BITS)) > 0
+    big = np.flatnonzero(v >> _TABLE_BITS)  # rare: their bit length, a bit at a time
+    while len(big):
+        shift.flat[big] += 1
+        big = big[(v.flat[big] >> (shift.flat[big] + _TABLE_BITS)) > 0]
     return COST_TABLE[v >> shift] + shift * COST_UNIT
 
 
@@ -199,10 +200,9 @@ def choose_predictors_kernel(
         best = DAMPED
     if forced >= 0:
         best = forced
-    unit = wp.float64(1.0 / float(COST_UNIT))
-    cost[i, 0] = wp.float64(c0) * unit
-    cost[i, 1] = wp.float64(c1) * unit
-    cost[i, 2] = wp.float64(c2) * unit
+    cost[i, 0] = wp.float64(c0) * _BITS_PER_UNIT
+    cost[i, 1] = wp.float64(c1) * _BITS_PER_UNIT
+    cost[i, 2] = wp.float64(c2) * _BITS_PER_UNIT
     predictor[i] = best
     if length > 0:
         prev = q[start]
