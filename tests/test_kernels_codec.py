@@ -364,6 +364,19 @@ def test_search_shrinks_below_gain_one_when_it_fails(device, clips):
     np.testing.assert_array_equal(q.gains, ref.gains)
 
 
+def test_search_gives_up_on_a_clip_that_never_passes(clips):
+    """A clip whose values make every trial fail (here NaN) fails alone, after a bounded
+    number of trials; the other clips are searched as usual."""
+    from mocap_archive.codec.stages import search_gains
+
+    settings = CodecSettings(representation="local")
+    p = plan(analyse(clips[:2]), settings, "local")
+    p.batch.true_pos[p.batch.sample_start[1] + 7] = np.nan  # a truth no trial can meet
+    q = search_gains(p, settings)
+    assert q.failed.tolist() == [False, True]
+    assert q.gains[0] > 1.0 and q.trials[1] < 20
+
+
 def test_bad_clip_yields_error_entry(warp_cpu, clips):
     enc = Encoder(CodecSettings(representation="two-angle"))
     empty = Clip(clips[0].skeleton, np.zeros((0, clips[0].skeleton.num_channels)), 1 / 60, source="empty")

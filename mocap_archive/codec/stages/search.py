@@ -168,7 +168,7 @@ class _Search:
         self.best = np.where(ok, x, self.best)
         self.best_gain = np.where(ok, gain, self.best_gain)
         measured = np.log2(np.maximum(err, 1e-300)) - x
-        r = np.where(ok | complete, measured, self.t - x + FAIL_EXCESS)
+        r = np.where((ok | complete) & np.isfinite(measured), measured, self.t - x + FAIL_EXCESS)
         self.r_sum += np.where(active, r, 0.0)
         self.r_count += active
         return ok
@@ -225,7 +225,8 @@ def search_gains(plan: Plan, settings: CodecSettings) -> Quantized:
         ok = search.record(gain, pending, err, complete=True)
         trials.keep(ok, codes, err)
         pending &= ~ok
-        gain[pending] *= np.clip(0.9 * limit / np.maximum(err[pending], 1e-300), 1.0 / 16.0, 0.5)
+        shrink = np.nan_to_num(0.9 * limit / np.maximum(err[pending], 1e-300), nan=0.0)  # NaN: the most
+        gain[pending] *= np.clip(shrink, 1.0 / 16.0, 0.5)
         shrunk |= pending
         failed |= pending & (gain < _MIN_GAIN)
         pending &= ~failed
