@@ -101,6 +101,7 @@ NONE, FIXED, LOCAL, DIRECTION = (int(m) for m in RotMode)
 PI = wp.constant(wp.float64(math.pi))
 TWO_PI = wp.constant(wp.float64(2.0 * math.pi))
 TURNS = wp.constant(wp.float64(1.0 / (2.0 * math.pi)))  # turns per radian
+INF = wp.constant(wp.float64(math.inf))
 
 
 # ---- host-side packing ------------------------------------------------------------------
@@ -348,6 +349,15 @@ def hemisphere_sign(target: wp.quatd, rotvec: wp.vec3d) -> wp.float64:
 
 
 @wp.func
+def not_nan(e: wp.float64) -> wp.float64:
+    """``e``, or +inf where it is NaN: ``wp.max`` (C ``fmax``) would drop a NaN, and a trial
+    with one must fail, as in :func:`quantize_numpy`."""
+    if wp.isnan(e):
+        return INF
+    return e
+
+
+@wp.func
 def shell_error(dp: wp.vec3d, world: wp.quatd, true_rot: wp.quatd, distance: wp.float64) -> wp.float64:
     """Largest distance of the three shell vertices ``pos + d R e_k`` from their true places,
     ``dp = pos - true_pos``: ``dp`` plus the columns of ``d (R(world) - R(true_rot))``."""
@@ -355,7 +365,7 @@ def shell_error(dp: wp.vec3d, world: wp.quatd, true_rot: wp.quatd, distance: wp.
     e = wp.float64(0.0)
     for k in range(3):
         dv = dp + wp.vec3d(dm[0, k], dm[1, k], dm[2, k])
-        e = wp.max(e, wp.dot(dv, dv))
+        e = wp.max(e, not_nan(wp.dot(dv, dv)))
     return wp.sqrt(e)
 
 
@@ -469,7 +479,7 @@ def quantize_kernel(
         gpos[i] = pos
 
         dp = pos - b.true_pos[i]
-        d = wp.length(dp)
+        d = not_nan(wp.length(dp))
         pos_max = wp.max(pos_max, d)
         pos_sum += d
         if shell_distance > zero:
@@ -663,15 +673,20 @@ def _quantize_clip_numpy(batch: QuantizeBatch, c: int, step: np.ndarray, shell_d
         lpos[:, jj, axes] = q[:, t["trans_col"][at][jj, axes]] * step[t["trans_col"][at][jj, axes]]
         pos = np.where(root[None, :, None], lpos, parent_pos + quat_rotate_numpy(parent_rot, lpos))
         grot[:, at], gpos[:, at] = world, pos
-    d = np.linalg.norm(gpos - true_pos, axis=-1)
+    d = _not_nan(np.linalg.norm(gpos - true_pos, axis=-1))
     if shell_distance > 0:
         axes = np.eye(3) * shell_distance
         dv = (gpos[..., None, :] + quat_rotate_numpy(grot[..., None, :], axes)) - (
             true_pos[..., None, :] + quat_rotate_numpy(true_rot[..., None, :], axes))
-        err = np.linalg.norm(dv, axis=-1).max(axis=(1, 2), initial=0.0)
+        err = _not_nan(np.linalg.norm(dv, axis=-1)).max(axis=(1, 2), initial=0.0)
     else:
         err = d.max(axis=1, initial=0.0)
     return err, d.max(axis=1, initial=0.0), d.sum(axis=1)
+
+
+def _not_nan(e: np.ndarray) -> np.ndarray:
+    """:func:`not_nan`: NaN errors count as infinite."""
+    return np.where(np.isnan(e), np.inf, e)
 
 
 def hemisphere_sign_numpy(target: np.ndarray, r: np.ndarray) -> np.ndarray:

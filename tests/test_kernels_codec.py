@@ -364,17 +364,28 @@ def test_search_shrinks_below_gain_one_when_it_fails(device, clips):
     np.testing.assert_array_equal(q.gains, ref.gains)
 
 
-def test_search_gives_up_on_a_clip_that_never_passes(clips):
-    """A clip whose values make every trial fail (here NaN) fails alone, after a bounded
-    number of trials; the other clips are searched as usual."""
+@pytest.mark.parametrize("metric", ["position", "shell"])
+def test_search_gives_up_on_a_clip_that_never_passes(device, clips, metric):
+    """A clip whose errors are NaN in one frame (a truth no trial can meet) fails alone, after
+    a bounded number of trials, on numpy and on the device; the other clip is searched as
+    usual."""
+    import warp as wp
+
     from mocap_archive.codec.stages import search_gains
 
-    settings = CodecSettings(representation="local")
-    p = plan(analyse(clips[:2]), settings, "local")
-    p.batch.true_pos[p.batch.sample_start[1] + 7] = np.nan  # a truth no trial can meet
-    q = search_gains(p, settings)
-    assert q.failed.tolist() == [False, True]
-    assert q.gains[0] > 1.0 and q.trials[1] < 20
+    settings = CodecSettings(representation="local", metric=metric)
+    for dev in (None, device):
+        p = plan(analyse(clips[:2], dev), settings, "local")
+        row = p.batch.sample_start[1] + 7
+        if dev is None:
+            p.batch.true_pos[row] = np.nan
+        else:
+            pos = p.device_batch.arrays.true_pos.numpy()
+            pos[row] = np.nan
+            wp.copy(p.device_batch.arrays.true_pos, wp.array(pos, dtype=wp.vec3d, device=dev))
+        q = search_gains(p, settings)
+        assert q.failed.tolist() == [False, True]
+        assert q.gains[0] > 1.0 and q.trials[1] < 20
 
 
 def test_bad_clip_yields_error_entry(warp_cpu, clips):
