@@ -101,8 +101,6 @@ def trial_steps(p, gains) -> np.ndarray:
 
 @pytest.mark.parametrize("representation,metric", SETTINGS)
 def test_quantize_kernel_matches_numpy(device, clips, representation, metric):
-    import warp as wp
-
     settings = CodecSettings(representation=representation, metric=metric)
     ref = plan(analyse(clips), settings, representation)
     dev = plan(analyse(clips, device), settings, representation)
@@ -110,11 +108,53 @@ def test_quantize_kernel_matches_numpy(device, clips, representation, metric):
     steps = trial_steps(ref, [1.0, 2.5, 7.0, 3.3, 12.0])
     shell = settings.shell_distance if metric == "shell" else 0.0
     want = quantize_numpy(ref.batch, steps, shell_distance=shell)
-    got = quantize(dev.device_batch, wp.array(steps, dtype=wp.float64, device=device), shell_distance=shell)
+    got = quantize(dev.device_batch, steps, shell_distance=shell)
     np.testing.assert_array_equal(got.q.numpy(), want.q)
     np.testing.assert_allclose(got.frame_err.numpy(), want.frame_err, rtol=0, atol=ERR_TOL)
     np.testing.assert_allclose(got.clip_err.numpy(), want.clip_err, rtol=0, atol=ERR_TOL)
     np.testing.assert_allclose(got.frame_pos_sum.numpy(), want.frame_pos_sum, rtol=0, atol=ERR_TOL)
+
+
+@pytest.mark.parametrize("metric", ["position", "shell"])
+def test_quantize_limit_cuts_only_failing_clips(device, clips, metric):
+    """With a limit, clips within it get exactly the outputs of a full trial; clips beyond it
+    still report an error beyond it (a failing trial may stop early, never pass)."""
+    settings = CodecSettings(representation="two-angle", metric=metric)
+    p = plan(analyse(clips, device), settings, "two-angle")
+    shell = settings.shell_distance if metric == "shell" else 0.0
+    steps = trial_steps(p, [1.0, 6.0, 2.0, 3.0, 9.0])
+    full = quantize(p.device_batch, steps, shell_distance=shell)
+    full_err = full.clip_err.numpy()
+    limit = np.sort(full_err)[len(full_err) // 2] * np.ones(len(clips))  # some pass, some fail
+    cut = quantize(p.device_batch, steps, shell_distance=shell, limit=limit)
+    passing = full_err <= limit
+    assert passing.any() and not passing.all()
+    np.testing.assert_array_equal(cut.clip_err.numpy() <= limit, passing)
+    np.testing.assert_array_equal(cut.clip_err.numpy()[passing], full_err[passing])
+    for c in np.flatnonzero(passing):
+        v0, v1 = p.batch.value_start[c], p.batch.value_start[c + 1]
+        f0, f1 = p.batch.frame_start[c], p.batch.frame_start[c + 1]
+        np.testing.assert_array_equal(cut.q.numpy()[v0:v1], full.q.numpy()[v0:v1])
+        np.testing.assert_array_equal(cut.frame_pos_sum.numpy()[f0:f1], full.frame_pos_sum.numpy()[f0:f1])
+
+
+def test_hemisphere_sign_tells_the_hemisphere():
+    """The trig-free hemisphere test agrees with the dot product with the true local rotation
+    for rotations of any angle in [0, 2 pi), perturbed by up to 0.5 rad, of either sign."""
+    from mocap_archive.kernels.quantize import hemisphere_sign_numpy
+    from mocap_archive.rotations import quat_mul, rotvec_to_quat
+
+    rng = np.random.default_rng(3)
+    n = 20000
+    axis = rng.normal(size=(n, 3))
+    axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+    r = axis * rng.uniform(0.0, 2.0 * np.pi, size=(n, 1))
+    r[:100] *= 1e-9  # near identity
+    true_local = rotvec_to_quat(r)
+    wobble = rng.normal(size=(n, 3))
+    wobble *= rng.uniform(0.0, 0.5, size=(n, 1)) / np.linalg.norm(wobble, axis=1, keepdims=True)
+    target = quat_mul(rotvec_to_quat(wobble), true_local) * rng.choice([-1.0, 1.0], size=(n, 1))
+    np.testing.assert_array_equal(hemisphere_sign_numpy(target, r) < 0, np.sum(target * true_local, axis=-1) < 0)
 
 
 def test_quantize_numpy_measures_the_decoded_clip(clips):
@@ -135,31 +175,33 @@ def test_quantize_numpy_measures_the_decoded_clip(clips):
 
 
 def test_quantize_skips_inactive_clips(warp_cpu, clips):
-    import warp as wp
-
     p = plan(analyse(clips[:2], warp_cpu), CodecSettings(), "two-angle")
     batch = p.device_batch
-    steps = wp.array(np.full(batch.num_streams, 0.01), dtype=wp.float64, device=warp_cpu)
-    active = wp.array(np.array([0, 1], np.int32), dtype=wp.int32, device=warp_cpu)
-    out = quantize(batch, steps, active)
+    steps = np.full(batch.num_streams, 0.01)
+    out = quantize(batch, steps, np.array([False, True]))
     assert out.clip_err.numpy()[0] == 0.0 and out.clip_err.numpy()[1] > 0.0
     assert not np.any(p.batch.split_values(out.q.numpy())[0])
     with pytest.raises(ValueError, match="step"):
-        quantize(batch, wp.zeros(batch.num_streams + 1, dtype=wp.float64, device=warp_cpu))
+        quantize(batch, np.zeros(batch.num_streams + 1))
+    with pytest.raises(ValueError, match="limit"):
+        quantize(batch, steps, limit=np.ones(3))
 
 
 # ---- kernels.predict ----------------------------------------------------------------------
 
 
 def random_streams(seed: int) -> list[np.ndarray]:
-    """Seeded int64 (F, S) blocks: random walks, constants, ramps, short and empty clips."""
+    """Seeded int64 (F, S) blocks: random walks, constants, ramps, jumps of any size, short and
+    empty clips."""
     rng = np.random.default_rng(seed)
     blocks = []
     for c in range(24):
         frames = [0, 1, 2][c] if c < 3 else int(rng.integers(3, 60))
         streams = int(rng.integers(1, 7))
-        kind = c % 4
-        if kind == 0:
+        kind = c % 5
+        if kind == 4:  # jumps far beyond the cost table
+            q = rng.integers(-(2**40), 2**40, size=(frames, streams)) >> rng.integers(0, 40, size=(frames, streams))
+        elif kind == 0:
             q = np.cumsum(rng.integers(-9, 10, size=(frames, streams)), axis=0)
         elif kind == 1:
             q = np.cumsum(np.cumsum(rng.integers(-2, 3, size=(frames, streams)), axis=0), axis=0)
@@ -218,7 +260,21 @@ def test_predictor_costs_match_numpy(warp_cpu):
     ref = np.concatenate(
         [np.stack([residual_cost(residuals_numpy(q, p)) for p in range(3)], axis=1) for q in blocks]
     )
-    np.testing.assert_allclose(cost.numpy(), ref, rtol=1e-12, atol=1e-12)
+    np.testing.assert_array_equal(cost.numpy(), ref)
+
+
+def test_residual_cost_is_log2_in_fixed_point():
+    """Each residual costs log2(1 + 2|r|) bits: to the unit for |r| < 1024, at most 0.0014 bit
+    short of it above (top 11 bits of 1 + 2|r|), for residuals up to 2^62."""
+    from mocap_archive.kernels.predict import COST_UNIT, residual_units
+
+    powers = np.int64(1) << np.arange(10, 62)
+    r = np.concatenate([np.arange(-1500, 1500), powers, 3 * powers[:50] + 7])
+    exact = np.log2(1.0 + 2.0 * np.abs(r).astype(np.float64))
+    got = residual_units(r) / COST_UNIT
+    small = np.abs(r) < 1024
+    assert np.all(np.abs(got[small] - exact[small]) <= 0.5 / COST_UNIT + 1e-12)
+    assert np.all(got[~small] <= exact[~small] + 1e-12) and np.all(got[~small] >= exact[~small] - 0.0014)
 
 
 def test_stride_one_layout(warp_cpu):
@@ -267,6 +323,63 @@ def test_device_encoder_gives_the_numpy_bytes(device, clips, representation, met
         assert res.gain == want.gain
         assert abs(res.max_error - want.max_error) <= ERR_TOL
         assert abs(res.mean_position_error - want.mean_position_error) <= ERR_TOL
+
+
+def test_search_verifies_every_gain_in_few_trials(device, clips):
+    """Each clip's gain is its best passing trial: its error within the bound, at most
+    TRIALS trials and the gain-1 fallback, the same gains and trials on numpy and on the
+    device."""
+    from mocap_archive.codec.stages import search_gains
+    from mocap_archive.codec.stages.search import MARGIN, TRIALS
+
+    settings = CodecSettings(representation="two-angle")
+    ref = search_gains(plan(analyse(clips), settings, "two-angle"), settings)
+    got = search_gains(plan(analyse(clips, device), settings, "two-angle"), settings)
+    np.testing.assert_array_equal(got.gains, ref.gains)
+    np.testing.assert_array_equal(got.trials, ref.trials)
+    assert np.all(got.clip_err <= settings.error_bound * MARGIN) and not got.failed.any()
+    assert np.all(got.trials <= TRIALS + 1) and np.all(got.gains >= 1.0)
+    assert np.any(got.gains > 1.0)
+
+
+def test_search_shrinks_below_gain_one_when_it_fails(device, clips):
+    """Steps made for joint positions but verified on shell vertices break the bound at gain
+    1: the search shrinks the gain until a trial passes, then climbs from there."""
+    from mocap_archive.codec.stages import search_gains
+    from mocap_archive.codec.stages.search import MARGIN, TRIALS
+
+    shell = CodecSettings(representation="local", metric="shell", shell_distance=100.0)
+    p = plan(analyse(clips[:2], device), CodecSettings(representation="local"), "local")
+    q = search_gains(p, shell)
+    assert not q.failed.any() and np.all(q.gains < 1.0)
+    assert np.all(q.trials >= TRIALS + 3)  # failed search, failed gain 1, a shrunk pass, a climb
+    assert np.all(q.clip_err <= shell.error_bound * MARGIN)
+    ref = search_gains(plan(analyse(clips[:2]), CodecSettings(representation="local"), "local"), shell)
+    np.testing.assert_array_equal(q.gains, ref.gains)
+
+
+@pytest.mark.parametrize("metric", ["position", "shell"])
+def test_search_gives_up_on_a_clip_that_never_passes(device, clips, metric):
+    """A clip whose errors are NaN in one frame (a truth no trial can meet) fails alone, after
+    a bounded number of trials, on numpy and on the device; the other clip is searched as
+    usual."""
+    import warp as wp
+
+    from mocap_archive.codec.stages import search_gains
+
+    settings = CodecSettings(representation="local", metric=metric)
+    for dev in (None, device):
+        p = plan(analyse(clips[:2], dev), settings, "local")
+        row = p.batch.sample_start[1] + 7
+        if dev is None:
+            p.batch.true_pos[row] = np.nan
+        else:
+            pos = p.device_batch.arrays.true_pos.numpy()
+            pos[row] = np.nan
+            wp.copy(p.device_batch.arrays.true_pos, wp.array(pos, dtype=wp.vec3d, device=dev))
+        q = search_gains(p, settings)
+        assert q.failed.tolist() == [False, True]
+        assert q.gains[0] > 1.0 and q.trials[1] < 20
 
 
 def test_bad_clip_yields_error_entry(warp_cpu, clips):
