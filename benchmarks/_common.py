@@ -47,7 +47,7 @@ import numpy as np  # noqa: E402
 
 from mocap_archive.clip import Clip  # noqa: E402
 from mocap_archive.codec import Decoder  # noqa: E402
-from mocap_archive.devdata import DEV_DATA_MISSING, dev_bvh_files, dev_bvh_root  # noqa: E402
+from mocap_archive.devdata import DEV_DATA_MISSING, dev_archive_path, dev_bvh_files, dev_bvh_root  # noqa: E402
 from mocap_archive.metrics import position_errors, shell_vertices  # noqa: E402
 
 ACL_CSV = "reference/acl-on-dev-clips.csv"
@@ -129,7 +129,10 @@ def relative_path(path: Path) -> str:
 
 
 def shared_dir() -> Path | None:
-    for cand in (REPO / "shared", REPO.parent / "shared"):
+    """``shared/`` beside or inside the repo, else the folder holding the dev tarball's ``data/``
+    (a worktree elsewhere finds it through ``MOCAP_ARCHIVE_DEV_DATA``)."""
+    archive = dev_archive_path()
+    for cand in (REPO / "shared", REPO.parent / "shared", *([archive.parent.parent] if archive else [])):
         if (cand / "reference").is_dir():
             return cand
     return None
