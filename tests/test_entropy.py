@@ -22,9 +22,9 @@ from mocap_archive.errors import CorruptClipError, SettingsError
 try:
     import constriction  # noqa: F401
 
-    CODERS = ["zstd", "rans"]
+    CODERS = ["zstd", "rans", "ctx"]
 except ImportError:
-    CODERS = ["zstd"]
+    CODERS = ["zstd", "ctx"]
 
 I64 = np.iinfo(np.int64)
 
@@ -164,10 +164,11 @@ def test_entropy_functions() -> None:
 
 
 def test_registry_and_ids() -> None:
-    assert CODER_IDS == {"zstd": 1, "rans": 2}  # format constants: never renumber
+    assert CODER_IDS == {"zstd": 1, "rans": 2, "ctx": 3}  # format constants: never renumber
     assert isinstance(get_coder(), ZstdStreamCoder)
     assert get_coder("zstd", level=3).level == 3
     assert coder_from_id(1).name == "zstd"
+    assert coder_from_id(3).name == "ctx"
     with pytest.raises(SettingsError):
         get_coder("lzma")
     with pytest.raises(SettingsError):

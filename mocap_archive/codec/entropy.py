@@ -1,12 +1,16 @@
 """Entropy coding of a clip's integer residual streams (one int64 stream per channel).
 
-The caller knows every stream's length, so coded bytes never store lengths. Two coders:
+The caller knows every stream's length, so coded bytes never store lengths. Three coders:
 
 * :class:`ZstdStreamCoder` (default, id 1): zigzag bytes + LEB128 escapes, a zstd frame per
   magnitude group of streams.
 * :class:`RansStreamCoder` (id 2): a per-stream discretised Laplace model (1 byte) coded with
   rANS via the optional ``constriction`` package; wins on short clips where zstd cannot
   learn the statistics.
+* :class:`CtxStreamCoder` (id 3): the context-modelled adaptive range coder of
+  :mod:`mocap_archive.kernels.ctxcoder` (Warp kernels, one thread per lane of streams); about
+  12 % smaller than zstd-19 on the dev clips, but several times slower to decode
+  (``benchmarks/results/coder.md``).
 
 :func:`entropy_bits` and :func:`per_stream_entropy_bits` give the order-0 bounds that
 benchmarks compare coded sizes against.
@@ -20,14 +24,18 @@ from collections.abc import Sequence
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
+import warp as wp
 import zstandard
 
 from ..errors import CorruptClipError, SettingsError
+from ..kernels import ctxcoder
+from ..kernels.predict import StreamLayout
 
 __all__ = [
     "StreamCoder",
     "ZstdStreamCoder",
     "RansStreamCoder",
+    "CtxStreamCoder",
     "CODER_IDS",
     "DEFAULT_CODER",
     "get_coder",
@@ -39,7 +47,7 @@ __all__ = [
 ]
 
 #: One-byte coder ids stored in the container header. Format constants: never renumber.
-CODER_IDS: dict[str, int] = {"zstd": 1, "rans": 2}
+CODER_IDS: dict[str, int] = {"zstd": 1, "rans": 2, "ctx": 3}
 DEFAULT_CODER = "zstd"
 
 _ESC = 255  # zstd coder: byte value that announces an escaped (large) value
@@ -105,20 +113,21 @@ def _varint_encode(v: np.ndarray) -> bytes:
     return out.tobytes()
 
 
-def _varint_decode(buf: np.ndarray, count: int) -> np.ndarray:
-    """Exactly ``count`` canonical LEB128 values filling all of ``buf``, else CorruptClipError."""
+def _varint_decode(buf: np.ndarray, count: int, what: str = "escape section") -> np.ndarray:
+    """Exactly ``count`` canonical LEB128 values filling all of ``buf``, else CorruptClipError
+    (naming ``what`` it was reading)."""
     if count == 0:
         if buf.size:
-            raise CorruptClipError("trailing bytes after the escape section")
+            raise CorruptClipError(f"trailing bytes after the {what}")
         return np.zeros(0, np.uint64)
     ends = np.flatnonzero(buf < 0x80)
     if ends.size != count or ends[-1] != buf.size - 1:
-        raise CorruptClipError("escape section does not hold the expected number of values")
+        raise CorruptClipError(f"{what} does not hold the expected number of values")
     starts = np.concatenate(([0], ends[:-1] + 1))
     glen = ends - starts + 1
     last = buf[ends]
     if glen.max() > _MAX_VARINT or np.any((glen == _MAX_VARINT) & (last > 1)) or np.any((glen > 1) & (last == 0)):
-        raise CorruptClipError("malformed escape value")
+        raise CorruptClipError(f"malformed value in the {what}")
     shift = (np.arange(buf.size) - np.repeat(starts, glen)).astype(np.uint64) * np.uint64(7)
     parts = (buf.astype(np.uint64) & np.uint64(0x7F)) << shift
     return np.bitwise_or.reduceat(parts, starts)
@@ -406,13 +415,85 @@ class RansStreamCoder:
         return out
 
 
+# ---------------------------------------------------------------------------- context-modelled
+
+
+class CtxStreamCoder:
+    """Adaptive binary range coding with context models (:mod:`mocap_archive.kernels.ctxcoder`),
+    run by Warp on ``device``. Layout::
+
+        lane bytes   LEB128 byte count of every lane, lane 0 first
+        lanes        each lane's bytes, back to back
+
+    Lanes are runs of consecutive streams of at least ``LANE_VALUES`` values
+    (:func:`~mocap_archive.kernels.ctxcoder.group_lanes`), so the decoder finds them from the
+    stream lengths alone; a device pipeline that groups its lanes the same way writes the same
+    bytes. Lanes of 16,384 values cost 0.1 % over one lane per clip on the dev clips (one lane
+    per stream: 1.5 %) and leave thousands of lanes to a GPU batch.
+    """
+
+    name = "ctx"
+    #: values per lane: a format constant (the decoder regroups the streams with it)
+    LANE_VALUES = 16384
+
+    def __init__(self, device: str = "cpu") -> None:
+        self.device = device
+
+    def _lanes(self, lengths: list[int]) -> ctxcoder.LaneLayout:
+        n = np.asarray(lengths, np.int64)
+        starts = np.cumsum(n) - n
+        streams = StreamLayout(starts, n, np.ones(n.size), self.device)
+        return ctxcoder.LaneLayout(streams, ctxcoder.group_lanes(n, self.LANE_VALUES))
+
+    def encode(self, streams: Sequence[np.ndarray]) -> bytes:
+        arrs = _as_streams(streams)
+        lanes = self._lanes([a.size for a in arrs])
+        cap = ctxcoder.lane_capacity(lanes.values)
+        off = np.cumsum(cap) - cap
+        values = np.concatenate(arrs) if arrs else np.zeros(0, np.int64)
+        dev = self.device
+        out = wp.empty(int(cap.sum()), dtype=wp.uint8, device=dev)
+        nbytes, status = ctxcoder.encode(
+            wp.array(values, dtype=wp.int64, device=dev), lanes,
+            wp.array(off, dtype=wp.int64, device=dev), wp.array(cap, dtype=wp.int64, device=dev), out,
+        )
+        nb = nbytes.numpy()
+        if np.any(status.numpy() != ctxcoder.OK):  # lane_capacity is a worst case: a bug if hit
+            raise RuntimeError("ctx coder overflowed a worst-case lane capacity")
+        buf = out.numpy()
+        take = np.repeat(off - (np.cumsum(nb) - nb), nb) + np.arange(int(nb.sum()))
+        return _varint_encode(nb.astype(np.uint64)) + buf[take].tobytes()
+
+    def decode(self, data: bytes, lengths: Sequence[int]) -> list[np.ndarray]:
+        ls = _check_lengths(lengths)
+        lanes = self._lanes(ls)
+        buf = np.frombuffer(bytes(data), np.uint8)
+        count = lanes.num_lanes
+        ends = np.flatnonzero(buf < 0x80)[:count]
+        if ends.size < count:
+            raise CorruptClipError("truncated ctx lane table")
+        head = int(ends[-1]) + 1 if count else 0
+        nb = _varint_decode(buf[:head], count, "ctx lane table").astype(np.int64)
+        if head + int(nb.sum()) != buf.size:
+            raise CorruptClipError(f"ctx payload holds {buf.size} bytes, its lane table says {head + int(nb.sum())}")
+        dev = self.device
+        values, status = ctxcoder.decode(
+            wp.array(buf, dtype=wp.uint8, device=dev),
+            wp.array(head + np.cumsum(nb) - nb, dtype=wp.int64, device=dev), wp.array(nb, dtype=wp.int64, device=dev), lanes,
+        )
+        bad = np.flatnonzero(status.numpy() != ctxcoder.OK)
+        if bad.size:
+            raise CorruptClipError(f"ctx lane {int(bad[0])} does not decode ({bad.size} of {count} lanes damaged)")
+        return _split(values.numpy(), ls)
+
+
 # ---------------------------------------------------------------------------- registry, shorthands
 
-_CODERS: dict[str, type] = {"zstd": ZstdStreamCoder, "rans": RansStreamCoder}
+_CODERS: dict[str, type] = {"zstd": ZstdStreamCoder, "rans": RansStreamCoder, "ctx": CtxStreamCoder}
 
 
 def get_coder(name: str = DEFAULT_CODER, **opts: Any) -> StreamCoder:
-    """A coder by registry name ("zstd", "rans"); ``opts`` go to its constructor."""
+    """A coder by registry name ("zstd", "rans", "ctx"); ``opts`` go to its constructor."""
     try:
         cls = _CODERS[name]
     except KeyError:

@@ -31,7 +31,7 @@ class CodecSettings:
             paper's spherical direction of each joint's axis link plus its twist), or "auto"
             (both, keeping the smaller).
         predictor: temporal predictor of the integer streams, see ``PREDICTORS``.
-        coder: entropy coder name ("zstd" or "rans").
+        coder: entropy coder name ("zstd", "rans" or "ctx", see ``codec.entropy``).
         zstd_level: zstd level for the "zstd" coder.
         gain_search: loosen all steps by one verified gain per clip (the bound still holds).
         ik_ee_step: end-effector grid step of the IK predictors, as a multiple of eps.
