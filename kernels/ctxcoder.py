@@ -20,8 +20,8 @@ Per value ``r`` (all integer arithmetic, so every device writes the same bytes):
    the unary bins by the magnitude class of ``|e[n-1]| + |e[n-2]|`` (6 classes; the unary
    bins also by their position), the sign by the signs of ``e[n-1]`` and ``e[n-2]`` (9).
    Each probability is the mean of a fast and a slow estimator (15-bit, shift updates with
-   rates 4 and 7) that start from 1/2 and adapt at rate ``min(log2(count + 2) - 1, rate)``
-   while the context is young, so short streams learn fast.
+   rates 4 and 7) that start from a trained prior (``_PRIOR_P0``) and adapt at rate
+   ``min(log2(count + 2) - 1, rate)`` while the context is young, so short streams learn fast.
 
 The range coder is LZMA's (32-bit range, carry by cache and pending bytes) without its leading
 zero byte. Raw bits bypass it: they go to a bit string of their own, whose bytes the encoder
@@ -91,7 +91,22 @@ _LMS_MAX = 1 << _LMS_SHIFT  # weights stay in [-1, 1]
 _HIST_MAX = 1 << 31  # |previous residual| seen by the predictor
 _MAG_MAX = 1 << 20  # |previous e| kept for the contexts
 _TOP = 1 << 24
-_INIT_STATE = (_ONE // 2) | ((_ONE // 2) << 16)  # both estimators at 1/2, count 0
+#: Initial probability of a 0 bin per context (15 bits): the pooled frequencies of the 266 dev
+#: clips' residuals at eps 0.01 (1/2 where a context saw fewer than 64 bins). A format
+#: constant: fitted once, never refitted. Started with count 6 (first rates 3), they saved
+#: 1.0 % on the dev corpus cross-validated (fitted on half the clips, coding the other half).
+_PRIOR_P0 = (
+    29994, 15425, 10698, 4745, 2378, 988,  # zero flag by magnitude class 0..5
+    12913, 19076, 15301, 16314, 16249, 16471, 17232, 13938, 19951,  # sign by the previous two signs
+    26692, 18415, 9460, 6506, 6692, 7588, 7853, 8832, 12531, 14897, 17609, 24125,  # unary bins 0..11, class 0
+    25426, 26385, 22101, 17659, 18167, 21736, 24232, 25559, 16384, 16384, 16384, 16384,  # class 1
+    19863, 23974, 23845, 20232, 19203, 22332, 24871, 26145, 16384, 16384, 16384, 16384,  # class 2
+    9606, 16702, 22735, 24728, 23599, 23502, 23106, 26423, 16384, 16384, 16384, 16384,  # class 3
+    4665, 9008, 15847, 22842, 25529, 25331, 24634, 24517, 25614, 16384, 16384, 16384,  # class 4
+    1458, 2693, 4909, 8523, 12682, 15342, 17330, 19552, 21859, 23546, 22722, 16353,  # class 5
+)
+_PRIOR_COUNT = 6
+_INIT_STATES = np.array([p | (p << 16) | (_PRIOR_COUNT << 32) for p in _PRIOR_P0], np.int64)
 
 #: Worst case of one value: 22 modelled bins of at most 15.003 bits and 69 bypass bits.
 MAX_BYTES_PER_VALUE = 50
@@ -103,7 +118,7 @@ _W_ALL = wp.constant(wp.uint32(0xFFFFFFFF))
 _W_LOW24 = wp.constant(wp.uint64(0x00FFFFFF))
 _W_LOW32 = wp.constant(wp.uint64(0xFFFFFFFF))
 _W_HIGH8 = wp.constant(wp.uint64(0xFF000000))
-_W_INIT = wp.constant(wp.int64(_INIT_STATE))
+_W_MATURE = wp.constant(wp.int64(_COUNT_MAX << 32))  # states at or past it adapt at full rates
 _W_HIST = wp.constant(wp.int64(_HIST_MAX))
 _W_MAG = wp.constant(wp.uint64(_MAG_MAX))
 _W_LMS_MAX = wp.constant(wp.int64(_LMS_MAX))
@@ -174,7 +189,7 @@ def _adapt(state: wp.int64, bit: int) -> wp.int64:
     n = state >> wp.int64(32)
     ra = wp.int64(_RATE_FAST)
     rb = wp.int64(_RATE_SLOW)
-    if n < wp.int64(_COUNT_MAX):  # young context: rate min(log2(n + 2) - 1, rate)
+    if state < _W_MATURE:  # young context: rate min(log2(n + 2) - 1, rate)
         rb = wp.int64(1 + int(n >= wp.int64(2)) + int(n >= wp.int64(6)) + int(n >= wp.int64(14)) + int(n >= wp.int64(30)) + int(n >= wp.int64(62)))
         ra = wp.min(rb, ra)
         n = n + wp.int64(1)
@@ -281,7 +296,7 @@ def _put_raw(out: wp.array(dtype=wp.uint8), buf: wp.uint64, cnt: int, rpos: wp.i
 def _byte(data: wp.array(dtype=wp.uint8), pos: wp.int64, lo: wp.int64, hi: wp.int64) -> wp.uint32:
     """The lane's byte at ``pos``, zero outside ``[lo, hi)`` (then the lane fails its final check)."""
     b = wp.uint32(0)
-    if pos >= lo and pos < hi:
+    if wp.uint64(pos - lo) < wp.uint64(hi - lo):  # one compare for lo <= pos < hi
         b = wp.uint32(data[pos])
     return b
 
@@ -333,9 +348,10 @@ def encode_kernel(
     stream_length: wp.array(dtype=wp.int32),
     stream_stride: wp.array(dtype=wp.int32),
     lane_first: wp.array(dtype=wp.int32),
+    init: wp.array(dtype=wp.int64),
     out_offset: wp.array(dtype=wp.int64),
     out_capacity: wp.array(dtype=wp.int64),
-    model: wp.array2d(dtype=wp.int64),
+    model: wp.array(dtype=wp.int64),
     # outputs
     out: wp.array(dtype=wp.uint8),
     nbytes: wp.array(dtype=wp.int64),
@@ -344,6 +360,7 @@ def encode_kernel(
     """One lane's streams into ``out[out_offset[l] :]``: ``nbytes[l]`` bytes, or OVERFLOW
     (nothing is written outside the lane's capacity)."""
     lane = wp.tid()
+    mb = lane * NUM_CONTEXTS  # this lane's bit models
     base = out_offset[lane]
     top = base + out_capacity[lane]
     nbytes[lane] = wp.int64(0)
@@ -361,7 +378,7 @@ def encode_kernel(
     rpos = top
     for s in range(lane_first[lane], lane_first[lane + 1]):
         for c in range(NUM_CONTEXTS):
-            model[lane, c] = _W_INIT
+            model[mb + c] = init[c]
         a1 = wp.int64(0)
         a2 = wp.int64(0)
         s1 = wp.int64(0)
@@ -381,24 +398,24 @@ def encode_kernel(
                 m = wp.uint64(0) - eu
             cz = _zero_ctx(a1, a2)
             nz = int(m != wp.uint64(0))
-            st = model[lane, cz]
+            st = model[mb + cz]
             low, rng, cache, pending, pos, skip = _enc_bit(out, low, rng, cache, pending, pos, rpos, skip, _p0(st), nz)
-            model[lane, cz] = _adapt(st, nz)
+            model[mb + cz] = _adapt(st, nz)
             se = wp.int64(0)
             if nz != 0:
                 sbit = int(neg)
                 se = wp.int64(1 - 2 * sbit)
                 sc = _SIGN_BASE + int((s1 + wp.int64(1)) * wp.int64(3) + s2 + wp.int64(1))
-                st = model[lane, sc]
+                st = model[mb + sc]
                 low, rng, cache, pending, pos, skip = _enc_bit(out, low, rng, cache, pending, pos, rpos, skip, _p0(st), sbit)
-                model[lane, sc] = _adapt(st, sbit)
+                model[mb + sc] = _adapt(st, sbit)
                 k = _bitlen(m) - 1
                 for j in range(wp.min(k + 1, _UNARY_MAX)):
                     more = int(j < k)
                     uc = _UNARY_BASE + cz * _UNARY_PER + wp.min(j, _UNARY_PER - 1)
-                    st = model[lane, uc]
+                    st = model[mb + uc]
                     low, rng, cache, pending, pos, skip = _enc_bit(out, low, rng, cache, pending, pos, rpos, skip, _p0(st), more)
-                    model[lane, uc] = _adapt(st, more)
+                    model[mb + uc] = _adapt(st, more)
                 if k >= _UNARY_MAX:
                     rbuf, rcnt, rpos = _put_raw(out, rbuf, rcnt, rpos, pos, wp.uint64(k - _UNARY_MAX), _ESC_BITS)
                 if k > 32:
@@ -436,13 +453,15 @@ def decode_kernel(
     stream_length: wp.array(dtype=wp.int32),
     stream_stride: wp.array(dtype=wp.int32),
     lane_first: wp.array(dtype=wp.int32),
-    model: wp.array2d(dtype=wp.int64),
+    init: wp.array(dtype=wp.int64),
+    model: wp.array(dtype=wp.int64),
     # outputs
     values: wp.array(dtype=wp.int64),
     status: wp.array(dtype=wp.int32),
 ):
     """Inverse of :func:`encode_kernel`: one lane's bytes into its streams' values."""
     lane = wp.tid()
+    mb = lane * NUM_CONTEXTS  # this lane's bit models
     lo = lane_offset[lane]
     hi = lo + lane_bytes[lane]
     status[lane] = OK
@@ -462,7 +481,7 @@ def decode_kernel(
     bad = int(0)
     for s in range(lane_first[lane], lane_first[lane + 1]):
         for c in range(NUM_CONTEXTS):
-            model[lane, c] = _W_INIT
+            model[mb + c] = init[c]
         a1 = wp.int64(0)
         a2 = wp.int64(0)
         s1 = wp.int64(0)
@@ -476,24 +495,24 @@ def decode_kernel(
         for n in range(stream_length[s]):
             p = _predict(w0, w1, r1, r2)
             cz = _zero_ctx(a1, a2)
-            st = model[lane, cz]
+            st = model[mb + cz]
             code, rng, pos, nz = _dec_bit(data, code, rng, pos, lo, hi, _p0(st))
-            model[lane, cz] = _adapt(st, nz)
+            model[mb + cz] = _adapt(st, nz)
             m = wp.uint64(0)
             se = wp.int64(0)
             eu = wp.uint64(0)
             if nz != 0:
                 sc = _SIGN_BASE + int((s1 + wp.int64(1)) * wp.int64(3) + s2 + wp.int64(1))
-                st = model[lane, sc]
+                st = model[mb + sc]
                 code, rng, pos, sbit = _dec_bit(data, code, rng, pos, lo, hi, _p0(st))
-                model[lane, sc] = _adapt(st, sbit)
+                model[mb + sc] = _adapt(st, sbit)
                 k = int(0)
                 more = int(1)
                 while more != 0 and k < _UNARY_MAX:
                     uc = _UNARY_BASE + cz * _UNARY_PER + wp.min(k, _UNARY_PER - 1)
-                    st = model[lane, uc]
+                    st = model[mb + uc]
                     code, rng, pos, more = _dec_bit(data, code, rng, pos, lo, hi, _p0(st))
-                    model[lane, uc] = _adapt(st, more)
+                    model[mb + uc] = _adapt(st, more)
                     k += more
                 if k == _UNARY_MAX:
                     rbuf, rcnt, rpos, esc = _get_raw(data, rbuf, rcnt, rpos, lo, hi, _ESC_BITS)
@@ -544,6 +563,17 @@ def _check(name: str, arr: wp.array, dtype, device, min_len: int) -> None:
         )
 
 
+_INIT_ARRAYS: dict[str, wp.array] = {}
+
+
+def _init(device: wp.Device) -> wp.array:
+    """The initial bit-model states on ``device`` (uploaded once per device)."""
+    key = str(device)
+    if key not in _INIT_ARRAYS:
+        _INIT_ARRAYS[key] = wp.array(_INIT_STATES, dtype=wp.int64, device=device)
+    return _INIT_ARRAYS[key]
+
+
 def encode(
     values: wp.array, lanes: LaneLayout, out_offset: wp.array, out_capacity: wp.array, out: wp.array
 ) -> tuple[wp.array, wp.array]:
@@ -562,11 +592,11 @@ def encode(
     _check("out", out, wp.uint8, dev, 0)
     nbytes = wp.empty(lanes.num_lanes, dtype=wp.int64, device=dev)
     status = wp.empty(lanes.num_lanes, dtype=wp.int32, device=dev)
-    model = wp.empty((lanes.num_lanes, NUM_CONTEXTS), dtype=wp.int64, device=dev)
+    model = wp.empty(lanes.num_lanes * NUM_CONTEXTS, dtype=wp.int64, device=dev)
     wp.launch(
         encode_kernel,
         dim=lanes.num_lanes,
-        inputs=[values, s.start, s.length, s.stride, lanes.lane_first, out_offset, out_capacity, model],
+        inputs=[values, s.start, s.length, s.stride, lanes.lane_first, _init(dev), out_offset, out_capacity, model],
         outputs=[out, nbytes, status],
         device=dev,
     )
@@ -587,11 +617,11 @@ def decode(
         values = wp.zeros(s.extent, dtype=wp.int64, device=dev)
     _check("values", values, wp.int64, dev, s.extent)
     status = wp.empty(lanes.num_lanes, dtype=wp.int32, device=dev)
-    model = wp.empty((lanes.num_lanes, NUM_CONTEXTS), dtype=wp.int64, device=dev)
+    model = wp.empty(lanes.num_lanes * NUM_CONTEXTS, dtype=wp.int64, device=dev)
     wp.launch(
         decode_kernel,
         dim=lanes.num_lanes,
-        inputs=[data, lane_offset, lane_bytes, s.start, s.length, s.stride, lanes.lane_first, model],
+        inputs=[data, lane_offset, lane_bytes, s.start, s.length, s.stride, lanes.lane_first, _init(dev), model],
         outputs=[values, status],
         device=dev,
     )
@@ -635,11 +665,11 @@ class _History:
     """Per-lane predictor and context state of the stream each lane is on."""
 
     def __init__(self, lanes: int) -> None:
-        self.model = np.full((lanes, NUM_CONTEXTS), _INIT_STATE, np.int64)
+        self.model = np.tile(_INIT_STATES, (lanes, 1))
         self.a1, self.a2, self.s1, self.s2, self.r1, self.r2, self.w0, self.w1 = (np.zeros(lanes, np.int64) for _ in range(8))
 
     def reset(self, idx: np.ndarray) -> None:
-        self.model[idx] = _INIT_STATE
+        self.model[idx] = _INIT_STATES
         for a in (self.a1, self.a2, self.s1, self.s2, self.r1, self.r2, self.w0, self.w1):
             a[idx] = 0
 
