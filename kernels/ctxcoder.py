@@ -45,6 +45,7 @@ values with masks, and give the kernels' bytes and values exactly.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 import warp as wp
@@ -66,7 +67,8 @@ __all__ = [
     "decode",
     "encode_numpy",
     "decode_numpy",
-    "bin_counts",
+    "BinStats",
+    "bin_stats",
 ]
 
 wp.set_module_options({"enable_backward": False})
@@ -126,9 +128,12 @@ _W_ROUND = wp.constant(wp.int64(1 << (_LMS_SHIFT - 1)))
 _W_HALF64 = wp.constant(wp.uint64(1 << 63))
 
 
-def lane_capacity(values: np.ndarray | int) -> np.ndarray:
-    """Bytes a lane of ``values`` values can take in the worst case (any int64 input)."""
-    return np.asarray(values, np.int64) * MAX_BYTES_PER_VALUE + _LANE_SLACK
+def lane_capacity(values: np.ndarray | int, per_value: int = MAX_BYTES_PER_VALUE) -> np.ndarray:
+    """Bytes to reserve for lanes of ``values`` values: by default the worst case of any int64
+    input. Real residuals take under 2.4 bytes a value in every lane of the dev corpus, so a
+    device pipeline can reserve ``per_value=3``, say, and code again with the worst case only
+    the lanes that report OVERFLOW."""
+    return np.asarray(values, np.int64) * per_value + _LANE_SLACK
 
 
 def group_lanes(lengths: Sequence[int] | np.ndarray, target: int) -> np.ndarray:
@@ -151,6 +156,13 @@ def group_lanes(lengths: Sequence[int] | np.ndarray, target: int) -> np.ndarray:
     return np.array(first, np.int32)
 
 
+def _lane_values_host(lengths: np.ndarray, lane_first: np.ndarray) -> np.ndarray:
+    """Values per lane (int64, L)."""
+    total = np.concatenate([[0], np.cumsum(np.asarray(lengths, np.int64))])
+    first = np.asarray(lane_first, np.int64)
+    return total[first[1:]] - total[first[:-1]]
+
+
 class LaneLayout:
     """Streams (a :class:`StreamLayout`) grouped into lanes by ``lane_first`` (int32, L + 1)."""
 
@@ -161,8 +173,7 @@ class LaneLayout:
         self.streams = streams
         self.first_host = first
         self.lane_first = wp.array(first, dtype=wp.int32, device=streams.device)
-        lengths = streams.length.numpy().astype(np.int64)
-        self.values = np.add.reduceat(lengths, first[:-1]) * (np.diff(first) > 0) if first.size > 1 else np.zeros(0, np.int64)
+        self.values = _lane_values_host(streams.length.numpy(), first)
 
     @property
     def num_lanes(self) -> int:
@@ -607,7 +618,9 @@ def decode(
     data: wp.array, lane_offset: wp.array, lane_bytes: wp.array, lanes: LaneLayout, values: wp.array | None = None
 ) -> tuple[wp.array, wp.array]:
     """Inverse of :func:`encode`: ``(values, status)`` with values (int64) in the layout's
-    positions and a per-lane status (OK or CORRUPT)."""
+    positions and a per-lane status (OK or CORRUPT). Lane ``l``'s bytes are
+    ``data[lane_offset[l] : lane_offset[l] + lane_bytes[l]]``, which the caller keeps inside
+    ``data`` (the kernel reads nothing outside them)."""
     dev = data.device
     s = lanes.streams
     _check("data", data, wp.uint8, lanes.device, 0)
@@ -707,8 +720,8 @@ class _Sequences:
         self.reset = np.zeros(self.pos.size, bool)
         stream_off = np.cumsum(length) - length
         self.reset[stream_off[length > 0]] = True
-        self.lane_off = np.concatenate([stream_off, [int(length.sum())]])[first[:-1]] if first.size > 1 else np.zeros(0, np.int64)
-        self.lane_len = np.add.reduceat(length, first[:-1]) * (np.diff(first) > 0) if first.size > 1 else np.zeros(0, np.int64)
+        self.lane_len = _lane_values_host(length, first)
+        self.lane_off = np.concatenate([[0], np.cumsum(length)])[first[:-1]]
         self.lanes = first.size - 1
 
     def steps(self):
@@ -954,22 +967,37 @@ def decode_numpy(data: np.ndarray, lane_offset, lane_bytes, start, length, strid
 
 
 class _BinCounter:
-    """Stands in for the range coder to count the bins a decoder will run."""
+    """Stands in for the range coder: counts the bins a decoder runs and their ideal cost."""
 
-    def __init__(self) -> None:
+    def __init__(self, lanes: int) -> None:
         self.modelled = 0
         self.bypass = 0
+        self.bits = np.zeros(lanes)
 
     def bit(self, idx: np.ndarray, p0: np.ndarray, bit: np.ndarray) -> np.ndarray:
         self.modelled += idx.size
+        p = p0.astype(np.float64) / _ONE
+        np.add.at(self.bits, idx, -np.log2(np.where(bit != 0, 1.0 - p, p)))
         return bit
 
     def raw(self, idx: np.ndarray, value: np.ndarray, nbits: np.ndarray) -> None:
         self.bypass += int(np.sum(nbits))
+        np.add.at(self.bits, idx, nbits)
 
 
-def bin_counts(values: np.ndarray, start, length, stride, lane_first) -> tuple[int, int]:
-    """(modelled, bypass) bins of coding these lanes: the decoder's work, per value."""
-    counter = _BinCounter()
-    _code_values(np.asarray(values, np.int64), _Sequences(start, length, stride, lane_first), counter)
-    return counter.modelled, counter.bypass
+@dataclass(frozen=True)
+class BinStats:
+    """What coding some lanes takes: ``modelled`` bins and ``bypass`` (raw) bits, the decoder's
+    work, and each lane's ideal code length in ``bits`` (-log2 p of every modelled bin plus
+    the raw bits; the coded bytes add the range coder's rounding and 4-5 flush bytes a lane)."""
+
+    modelled: int
+    bypass: int
+    bits: np.ndarray
+
+
+def bin_stats(values: np.ndarray, start, length, stride, lane_first) -> BinStats:
+    seq = _Sequences(start, length, stride, lane_first)
+    counter = _BinCounter(seq.lanes)
+    _code_values(np.asarray(values, np.int64), seq, counter)
+    return BinStats(counter.modelled, counter.bypass, counter.bits)

@@ -1,5 +1,6 @@
 """The context-modelled coder: kernels == numpy references byte for byte, exact round trips on
-random, adversarial and real residuals, damage raises CorruptClipError, and the coder through
+random, adversarial and real residuals, damage flags lanes CORRUPT (the wrapper then raises
+CorruptClipError: tests/test_entropy.py), and the coder through
 ``Encoder`` keeps the bound."""
 
 from __future__ import annotations
@@ -12,7 +13,6 @@ from hypothesis import strategies as st
 
 from mocap_archive.codec import CodecSettings, Encoder, decode
 from mocap_archive.codec.entropy import CtxStreamCoder, ZstdStreamCoder, per_stream_entropy_bits
-from mocap_archive.errors import CorruptClipError
 from mocap_archive.kernels import ctxcoder as cc
 from mocap_archive.kernels.predict import StreamLayout, choose_predictors_numpy
 from mocap_archive.metrics import position_errors
@@ -192,13 +192,20 @@ def test_wrong_value_counts_are_corrupt():
         assert status[0] == cc.CORRUPT
 
 
-def test_bin_counts_match_the_binarisation():
-    zeros = np.zeros(50, np.int64)
-    assert cc.bin_counts(zeros, [0], [50], [1], [0, 1]) == (50, 0)  # one zero flag each
-    ones = np.array([5, -5, 5, -5], np.int64)  # sign flips, so the LMS predicts nothing: e = r
-    modelled, bypass = cc.bin_counts(ones, [0], [4], [1], [0, 1])
-    assert bypass == 4 * 2  # |5| = 0b101: two bits below the leading one
-    assert modelled == 4 * (1 + 1 + 3)  # zero flag, sign, unary class 2 (two ones and a zero)
+def test_bin_stats_match_the_binarisation_and_the_bytes():
+    zeros = cc.bin_stats(np.zeros(50, np.int64), [0], [50], [1], [0, 1])
+    assert (zeros.modelled, zeros.bypass) == (50, 0)  # one zero flag each
+    fives = np.array([5, -5, 5, -5], np.int64)  # sign flips: the LMS weights stay too small to predict
+    st = cc.bin_stats(fives, [0], [4], [1], [0, 1])
+    assert st.bypass == 4 * 2  # |5| = 0b101: two bits below the leading one
+    assert st.modelled == 4 * (1 + 1 + 3)  # zero flag, sign, unary class 2 (two ones and a zero)
+    rng = np.random.default_rng(8)
+    streams = [np.round(rng.laplace(0, b, 2000)).astype(np.int64) for b in (0.5, 3, 20)]
+    start, length, stride = _layout([2000] * 3)
+    first = np.arange(4)
+    ideal = cc.bin_stats(np.concatenate(streams), start, length, stride, first).bits / 8
+    coded = np.array([len(b) for b in cc.encode_numpy(np.concatenate(streams), start, length, stride, first)[0]])
+    assert np.all(coded >= ideal) and np.all(coded <= ideal * 1.001 + 6)
 
 
 def test_smaller_than_zstd_and_below_h0_on_correlated_residuals():
