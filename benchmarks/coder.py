@@ -24,7 +24,7 @@ import argparse
 import time
 from dataclasses import dataclass
 
-from _common import ACL_SHELL_CM, acl_table, cpu_name, md_table, require_dev_files, write_results
+from _common import ACL_SHELL_CM, acl_table, best_time, cpu_name, md_table, require_dev_files, write_results
 
 import numpy as np  # noqa: E402
 import warp as wp  # noqa: E402
@@ -204,15 +204,6 @@ def measure_set(name: str, clips: list[ClipStreams]) -> dict:
     }
 
 
-def _best(fn, repeats: int) -> float:
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t0)
-    return best
-
-
 def speeds(clips: list[ClipStreams], repeats: int) -> dict:
     """Values/s of each coder's wrapper clip by clip, and of the ctx kernels on the whole set."""
     values = sum(s.size for c in clips for s in c.streams)
@@ -220,8 +211,8 @@ def speeds(clips: list[ClipStreams], repeats: int) -> dict:
     for k in CODERS:
         coder = get_coder(k)
         coded = [coder.encode(c.streams) for c in clips]
-        enc = _best(lambda: [coder.encode(c.streams) for c in clips], repeats)
-        dec = _best(lambda: [coder.decode(d, [s.size for s in c.streams]) for d, c in zip(coded, clips)], repeats)
+        enc = best_time(lambda: [coder.encode(c.streams) for c in clips], repeats)
+        dec = best_time(lambda: [coder.decode(d, [s.size for s in c.streams]) for d, c in zip(coded, clips)], repeats)
         out[k] = {"encode_values_per_s": values / enc, "decode_values_per_s": values / dec, "encode_s": enc, "decode_s": dec}
     v, start, length, first = _flat(clips, get_coder("ctx").LANE_VALUES)
     lanes = cc.LaneLayout(StreamLayout(start, length, np.ones(length.size), "cpu"), first)
@@ -231,9 +222,9 @@ def speeds(clips: list[ClipStreams], repeats: int) -> dict:
     buf = wp.empty(int(cap.sum()), dtype=wp.uint8)
     vw = wp.array(v, dtype=wp.int64)
     nb, _ = cc.encode(vw, lanes, off, capw, buf)
-    enc = _best(lambda: cc.encode(vw, lanes, off, capw, buf), repeats)
+    enc = best_time(lambda: cc.encode(vw, lanes, off, capw, buf), repeats)
     nbw = wp.array(nb.numpy(), dtype=wp.int64)
-    dec = _best(lambda: cc.decode(buf, off, nbw, lanes), repeats)
+    dec = best_time(lambda: cc.decode(buf, off, nbw, lanes), repeats)
     out["ctx kernels, one launch"] = {"lanes": lanes.num_lanes, "encode_values_per_s": values / enc,
                                       "decode_values_per_s": values / dec, "encode_s": enc, "decode_s": dec}
     return out
@@ -249,7 +240,7 @@ def clip_decode(clips: list[ClipStreams], repeats: int) -> dict:
         coder = get_coder(k)
         data = coder.encode(pick.streams)
         coder.decode(data, lengths)
-        t = _best(lambda: coder.decode(data, lengths), repeats)
+        t = best_time(lambda: coder.decode(data, lengths), repeats)
         cpu = float("inf")
         for _ in range(repeats):
             t0 = time.thread_time()

@@ -50,7 +50,7 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
-from mocap_archive.kernels.predict import StreamLayout
+from mocap_archive.kernels.predict import StreamLayout, check_array
 
 __all__ = [
     "OK",
@@ -213,11 +213,61 @@ def _adapt(state: wp.int64, bit: int) -> wp.int64:
     return pa | (pb << wp.int64(16)) | (n << wp.int64(32))
 
 
+@wp.struct
+class _Past:
+    """What a stream's next value is modelled from (all zero at a stream's start)."""
+
+    a1: wp.int64  # |e[n-1]| and |e[n-2]|, capped
+    a2: wp.int64
+    s1: wp.int64  # signs of e[n-1] and e[n-2]
+    s2: wp.int64
+    r1: wp.int64  # r[n-1] and r[n-2], clamped, for the predictor
+    r2: wp.int64
+    w1: wp.int64  # predictor weights (1/64)
+    w2: wp.int64
+
+
 @wp.func
-def _zero_ctx(a1: wp.int64, a2: wp.int64) -> int:
+def _new_stream(model: wp.array(dtype=wp.int64), mb: int, init: wp.array(dtype=wp.int64)) -> _Past:
+    for c in range(NUM_CONTEXTS):
+        model[mb + c] = init[c]
+    return _Past()
+
+
+@wp.func
+def _predict(h: _Past) -> wp.int64:
+    return (h.w1 * h.r1 + h.w2 * h.r2 + _W_ROUND) >> wp.int64(_LMS_SHIFT)
+
+
+@wp.func
+def _zero_ctx(h: _Past) -> int:
     """Magnitude class of |e[n-1]| + |e[n-2]|: 0, 1, 2-3, 4-7, 8-15, 16+."""
-    x = a1 + a2
+    x = h.a1 + h.a2
     return int(x >= wp.int64(1)) + int(x >= wp.int64(2)) + int(x >= wp.int64(4)) + int(x >= wp.int64(8)) + int(x >= wp.int64(16))
+
+
+@wp.func
+def _sign_ctx(h: _Past) -> int:
+    return _SIGN_BASE + int((h.s1 + wp.int64(1)) * wp.int64(3) + h.s2 + wp.int64(1))
+
+
+@wp.func
+def _sgn(x: wp.int64) -> wp.int64:
+    return wp.int64(int(x > wp.int64(0)) - int(x < wp.int64(0)))
+
+
+@wp.func
+def _advance(h: _Past, r: wp.int64, m: wp.uint64, se: wp.int64) -> _Past:
+    """After coding ``r`` (``e``'s magnitude ``m``, sign ``se``): sign-sign LMS step, shift."""
+    h.w1 = wp.clamp(h.w1 + se * _sgn(h.r1), -_W_LMS_MAX, _W_LMS_MAX)
+    h.w2 = wp.clamp(h.w2 + se * _sgn(h.r2), -_W_LMS_MAX, _W_LMS_MAX)
+    h.a2 = h.a1
+    h.a1 = wp.int64(wp.min(m, _W_MAG))
+    h.s2 = h.s1
+    h.s1 = se
+    h.r2 = h.r1
+    h.r1 = wp.clamp(r, -_W_HIST, _W_HIST)
+    return h
 
 
 @wp.func
@@ -227,21 +277,6 @@ def _bitlen(m: wp.uint64) -> int:
         m = m >> wp.uint64(1)
         k += 1
     return k
-
-
-@wp.func
-def _sgn(x: wp.int64) -> wp.int64:
-    return wp.int64(int(x > wp.int64(0)) - int(x < wp.int64(0)))
-
-
-@wp.func
-def _predict(w0: wp.int64, w1: wp.int64, r1: wp.int64, r2: wp.int64) -> wp.int64:
-    return (w0 * r1 + w1 * r2 + _W_ROUND) >> wp.int64(_LMS_SHIFT)
-
-
-@wp.func
-def _lms(w: wp.int64, se: wp.int64, r: wp.int64) -> wp.int64:
-    return wp.clamp(w + se * _sgn(r), -_W_LMS_MAX, _W_LMS_MAX)
 
 
 # ---- Warp: encoder (range-coder bytes up from the lane's start, raw bytes down from its top) --
@@ -388,26 +423,17 @@ def encode_kernel(
     rcnt = int(0)
     rpos = top
     for s in range(lane_first[lane], lane_first[lane + 1]):
-        for c in range(NUM_CONTEXTS):
-            model[mb + c] = init[c]
-        a1 = wp.int64(0)
-        a2 = wp.int64(0)
-        s1 = wp.int64(0)
-        s2 = wp.int64(0)
-        r1 = wp.int64(0)
-        r2 = wp.int64(0)
-        w0 = wp.int64(0)
-        w1 = wp.int64(0)
+        h = _new_stream(model, mb, init)
         start = stream_start[s]
         stride = stream_stride[s]
         for n in range(stream_length[s]):
             r = values[start + n * stride]
-            eu = wp.uint64(r) - wp.uint64(_predict(w0, w1, r1, r2))
+            eu = wp.uint64(r) - wp.uint64(_predict(h))
             neg = wp.int64(eu) < wp.int64(0)
             m = eu
             if neg:
                 m = wp.uint64(0) - eu
-            cz = _zero_ctx(a1, a2)
+            cz = _zero_ctx(h)
             nz = int(m != wp.uint64(0))
             st = model[mb + cz]
             low, rng, cache, pending, pos, skip = _enc_bit(out, low, rng, cache, pending, pos, rpos, skip, _p0(st), nz)
@@ -416,7 +442,7 @@ def encode_kernel(
             if nz != 0:
                 sbit = int(neg)
                 se = wp.int64(1 - 2 * sbit)
-                sc = _SIGN_BASE + int((s1 + wp.int64(1)) * wp.int64(3) + s2 + wp.int64(1))
+                sc = _sign_ctx(h)
                 st = model[mb + sc]
                 low, rng, cache, pending, pos, skip = _enc_bit(out, low, rng, cache, pending, pos, rpos, skip, _p0(st), sbit)
                 model[mb + sc] = _adapt(st, sbit)
@@ -433,14 +459,7 @@ def encode_kernel(
                     rbuf, rcnt, rpos = _put_raw(out, rbuf, rcnt, rpos, pos, m >> wp.uint64(32), k - 32)
                     k = 32
                 rbuf, rcnt, rpos = _put_raw(out, rbuf, rcnt, rpos, pos, m, k)
-            w0 = _lms(w0, se, r1)
-            w1 = _lms(w1, se, r2)
-            a2 = a1
-            a1 = wp.int64(wp.min(m, _W_MAG))
-            s2 = s1
-            s1 = se
-            r2 = r1
-            r1 = wp.clamp(r, -_W_HIST, _W_HIST)
+            h = _advance(h, r, m, se)
     if rcnt > 0:  # pad the last raw byte with zeros
         rbuf, rcnt, rpos = _put_raw(out, rbuf, rcnt, rpos, pos, wp.uint64(0), 8 - rcnt)
     low = low + wp.uint64(rng - wp.uint32(1))  # the interval's top: the decoder must end on it
@@ -491,21 +510,12 @@ def decode_kernel(
     rpos = hi
     bad = int(0)
     for s in range(lane_first[lane], lane_first[lane + 1]):
-        for c in range(NUM_CONTEXTS):
-            model[mb + c] = init[c]
-        a1 = wp.int64(0)
-        a2 = wp.int64(0)
-        s1 = wp.int64(0)
-        s2 = wp.int64(0)
-        r1 = wp.int64(0)
-        r2 = wp.int64(0)
-        w0 = wp.int64(0)
-        w1 = wp.int64(0)
+        h = _new_stream(model, mb, init)
         start = stream_start[s]
         stride = stream_stride[s]
         for n in range(stream_length[s]):
-            p = _predict(w0, w1, r1, r2)
-            cz = _zero_ctx(a1, a2)
+            p = _predict(h)
+            cz = _zero_ctx(h)
             st = model[mb + cz]
             code, rng, pos, nz = _dec_bit(data, code, rng, pos, lo, hi, _p0(st))
             model[mb + cz] = _adapt(st, nz)
@@ -513,7 +523,7 @@ def decode_kernel(
             se = wp.int64(0)
             eu = wp.uint64(0)
             if nz != 0:
-                sc = _SIGN_BASE + int((s1 + wp.int64(1)) * wp.int64(3) + s2 + wp.int64(1))
+                sc = _sign_ctx(h)
                 st = model[mb + sc]
                 code, rng, pos, sbit = _dec_bit(data, code, rng, pos, lo, hi, _p0(st))
                 model[mb + sc] = _adapt(st, sbit)
@@ -546,14 +556,7 @@ def decode_kernel(
                     bad = 1
             r = wp.int64(eu + wp.uint64(p))
             values[start + n * stride] = r
-            w0 = _lms(w0, se, r1)
-            w1 = _lms(w1, se, r2)
-            a2 = a1
-            a1 = wp.int64(wp.min(m, _W_MAG))
-            s2 = s1
-            s1 = se
-            r2 = r1
-            r1 = wp.clamp(r, -_W_HIST, _W_HIST)
+            h = _advance(h, r, m, se)
     # the two readers meet exactly, the padding bits are zero, and the range decoder ends on
     # the top of its interval, where the encoder's flush put it (so too few or too many
     # values requested fail here)
@@ -564,14 +567,6 @@ def decode_kernel(
 
 
 # ---- launch wrappers ---------------------------------------------------------------------
-
-
-def _check(name: str, arr: wp.array, dtype, device, min_len: int) -> None:
-    if arr.dtype != dtype or arr.device != device or arr.ndim != 1 or arr.shape[0] < min_len:
-        raise ValueError(
-            f"{name}: expected a 1-d {dtype.__name__} array of at least {min_len} on {device}; "
-            f"got shape {arr.shape}, dtype {arr.dtype.__name__}, device {arr.device}"
-        )
 
 
 _INIT_ARRAYS: dict[str, wp.array] = {}
@@ -597,10 +592,10 @@ def encode(
     """
     dev = values.device
     s = lanes.streams
-    _check("values", values, wp.int64, lanes.device, s.extent)
+    check_array("values", values, wp.int64, lanes.device, s.extent)
     for name, arr in (("out_offset", out_offset), ("out_capacity", out_capacity)):
-        _check(name, arr, wp.int64, dev, lanes.num_lanes)
-    _check("out", out, wp.uint8, dev, 0)
+        check_array(name, arr, wp.int64, dev, lanes.num_lanes)
+    check_array("out", out, wp.uint8, dev, 0)
     nbytes = wp.empty(lanes.num_lanes, dtype=wp.int64, device=dev)
     status = wp.empty(lanes.num_lanes, dtype=wp.int32, device=dev)
     model = wp.empty(lanes.num_lanes * NUM_CONTEXTS, dtype=wp.int64, device=dev)
@@ -623,12 +618,12 @@ def decode(
     ``data`` (the kernel reads nothing outside them)."""
     dev = data.device
     s = lanes.streams
-    _check("data", data, wp.uint8, lanes.device, 0)
+    check_array("data", data, wp.uint8, lanes.device, 0)
     for name, arr in (("lane_offset", lane_offset), ("lane_bytes", lane_bytes)):
-        _check(name, arr, wp.int64, dev, lanes.num_lanes)
+        check_array(name, arr, wp.int64, dev, lanes.num_lanes)
     if values is None:
         values = wp.zeros(s.extent, dtype=wp.int64, device=dev)
-    _check("values", values, wp.int64, dev, s.extent)
+    check_array("values", values, wp.int64, dev, s.extent)
     status = wp.empty(lanes.num_lanes, dtype=wp.int32, device=dev)
     model = wp.empty(lanes.num_lanes * NUM_CONTEXTS, dtype=wp.int64, device=dev)
     wp.launch(
@@ -675,23 +670,23 @@ def _np_zero_ctx(a1: np.ndarray, a2: np.ndarray) -> np.ndarray:
 
 
 class _History:
-    """Per-lane predictor and context state of the stream each lane is on."""
+    """Per-lane bit models and :class:`_Past` (as arrays) of the stream each lane is on."""
 
     def __init__(self, lanes: int) -> None:
         self.model = np.tile(_INIT_STATES, (lanes, 1))
-        self.a1, self.a2, self.s1, self.s2, self.r1, self.r2, self.w0, self.w1 = (np.zeros(lanes, np.int64) for _ in range(8))
+        self.a1, self.a2, self.s1, self.s2, self.r1, self.r2, self.w1, self.w2 = (np.zeros(lanes, np.int64) for _ in range(8))
 
     def reset(self, idx: np.ndarray) -> None:
         self.model[idx] = _INIT_STATES
-        for a in (self.a1, self.a2, self.s1, self.s2, self.r1, self.r2, self.w0, self.w1):
+        for a in (self.a1, self.a2, self.s1, self.s2, self.r1, self.r2, self.w1, self.w2):
             a[idx] = 0
 
     def predict(self, idx: np.ndarray) -> np.ndarray:
-        return (self.w0[idx] * self.r1[idx] + self.w1[idx] * self.r2[idx] + (1 << (_LMS_SHIFT - 1))) >> _LMS_SHIFT
+        return (self.w1[idx] * self.r1[idx] + self.w2[idx] * self.r2[idx] + (1 << (_LMS_SHIFT - 1))) >> _LMS_SHIFT
 
     def update(self, idx: np.ndarray, r: np.ndarray, m: np.ndarray, se: np.ndarray) -> None:
-        self.w0[idx] = np.clip(self.w0[idx] + se * np.sign(self.r1[idx]), -_LMS_MAX, _LMS_MAX)
-        self.w1[idx] = np.clip(self.w1[idx] + se * np.sign(self.r2[idx]), -_LMS_MAX, _LMS_MAX)
+        self.w1[idx] = np.clip(self.w1[idx] + se * np.sign(self.r1[idx]), -_LMS_MAX, _LMS_MAX)
+        self.w2[idx] = np.clip(self.w2[idx] + se * np.sign(self.r2[idx]), -_LMS_MAX, _LMS_MAX)
         self.a2[idx] = self.a1[idx]
         self.a1[idx] = np.minimum(m, _U(_MAG_MAX)).astype(np.int64)
         self.s2[idx] = self.s1[idx]

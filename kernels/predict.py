@@ -36,6 +36,7 @@ __all__ = [
     "choose_predictors_kernel",
     "integrate_kernel",
     "StreamLayout",
+    "check_array",
     "choose_predictors",
     "integrate",
     "integrate_streams",
@@ -235,7 +236,8 @@ class StreamLayout:
         return self.start.device
 
 
-def _check(name: str, arr: wp.array, dtype, device, min_len: int) -> None:
+def check_array(name: str, arr: wp.array, dtype, device, min_len: int) -> None:
+    """A launch wrapper's input check: a 1-d ``dtype`` array of at least ``min_len`` on ``device``."""
     if arr.dtype != dtype or arr.device != device or arr.ndim != 1 or arr.shape[0] < min_len:
         raise ValueError(
             f"{name}: expected a 1-d {dtype.__name__} array of at least {min_len} on {device}; "
@@ -253,10 +255,10 @@ def choose_predictors(
     :func:`residual_cost`).
     """
     dev = q.device
-    _check("q", q, wp.int64, layout.device, layout.extent)
+    check_array("q", q, wp.int64, layout.device, layout.extent)
     if residuals is None:
         residuals = wp.zeros(q.shape[0], dtype=wp.int64, device=dev)
-    _check("residuals", residuals, wp.int64, dev, q.shape[0])
+    check_array("residuals", residuals, wp.int64, dev, q.shape[0])
     forced = -1 if predictor is None else int(predictor)
     if forced not in (-1,) + TEMPORAL_PREDICTORS:
         raise ValueError(f"unknown temporal predictor {predictor}")
@@ -275,11 +277,11 @@ def choose_predictors(
 def integrate(residuals: wp.array, predictor: wp.array, layout: StreamLayout, q: wp.array | None = None) -> wp.array:
     """Inverse of :func:`choose_predictors`: int64 streams in ``residuals``' layout."""
     dev = residuals.device
-    _check("residuals", residuals, wp.int64, layout.device, layout.extent)
-    _check("predictor", predictor, wp.int32, dev, layout.num_streams)
+    check_array("residuals", residuals, wp.int64, layout.device, layout.extent)
+    check_array("predictor", predictor, wp.int32, dev, layout.num_streams)
     if q is None:
         q = wp.zeros(residuals.shape[0], dtype=wp.int64, device=dev)
-    _check("q", q, wp.int64, dev, residuals.shape[0])
+    check_array("q", q, wp.int64, dev, residuals.shape[0])
     wp.launch(
         integrate_kernel,
         dim=layout.num_streams,
