@@ -13,7 +13,7 @@ wrappers clip by clip, and the ctx kernels over the whole set in one launch); th
 the 1,950-frame CMU clip's payload. The design iterations measured with a prototype before the
 kernel existed are listed with their bits/value.
 
-    python benchmarks/coder.py [--limit N] [--repeats 3]
+    python benchmarks/coder.py [--limit N] [--repeats 3] [--clip-repeats 30]
 
 Writes benchmarks/results/coder.json and coder.md.
 """
@@ -318,7 +318,8 @@ def report(sets: dict[str, dict], speed: dict, clip: dict) -> tuple[str, bool]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--limit", type=int, default=0, help="only the first N clips of each set")
-    parser.add_argument("--repeats", type=int, default=3, help="timed runs (best kept)")
+    parser.add_argument("--repeats", type=int, default=3, help="timed runs over a whole set (best kept)")
+    parser.add_argument("--clip-repeats", type=int, default=30, help="timed decodes of the CMU clip (best kept)")
     args = parser.parse_args()
     t0 = time.perf_counter()
     if not acl_table():
@@ -332,7 +333,7 @@ def main() -> None:
         sets[name] = measure_set(name, cl)
         print(name, {k: round(v, 4) for k, v in sets[name]["bits_per_value"].items()}, flush=True)
     speed = speeds(clips["dev"], args.repeats)
-    clip = clip_decode(clips["dev"], max(args.repeats, 10))
+    clip = clip_decode(clips["dev"], args.clip_repeats)
     md, default = report(sets, speed, clip)
     write_results("coder", {"device": cpu_name(), "sets": sets, "speed": speed, "clip_decode": clip,
                             "ctx_becomes_default": default,
