@@ -24,12 +24,9 @@ from collections.abc import Sequence
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
-import warp as wp
 import zstandard
 
 from ..errors import CorruptClipError, SettingsError
-from ..kernels import ctxcoder
-from ..kernels.predict import StreamLayout
 
 __all__ = [
     "StreamCoder",
@@ -418,6 +415,15 @@ class RansStreamCoder:
 # ---------------------------------------------------------------------------- context-modelled
 
 
+def _ctx_kernels() -> tuple[Any, Any]:
+    """``kernels.ctxcoder`` and ``StreamLayout``, imported on first use: they import Warp, which
+    reading an archive's index never needs."""
+    from ..kernels import ctxcoder
+    from ..kernels.predict import StreamLayout
+
+    return ctxcoder, StreamLayout
+
+
 class CtxStreamCoder:
     """Adaptive binary range coding with context models (:mod:`mocap_archive.kernels.ctxcoder`),
     run by Warp on ``device``. Layout::
@@ -439,13 +445,16 @@ class CtxStreamCoder:
     def __init__(self, device: str = "cpu") -> None:
         self.device = device
 
-    def _lanes(self, lengths: list[int]) -> ctxcoder.LaneLayout:
+    def _lanes(self, lengths: list[int]) -> Any:
+        ctxcoder, stream_layout = _ctx_kernels()
         n = np.asarray(lengths, np.int64)
-        starts = np.cumsum(n) - n
-        streams = StreamLayout(starts, n, np.ones(n.size), self.device)
+        streams = stream_layout(np.cumsum(n) - n, n, np.ones(n.size), self.device)
         return ctxcoder.LaneLayout(streams, ctxcoder.group_lanes(n, self.LANE_VALUES))
 
     def encode(self, streams: Sequence[np.ndarray]) -> bytes:
+        import warp as wp
+
+        ctxcoder, _ = _ctx_kernels()
         arrs = _as_streams(streams)
         lanes = self._lanes([a.size for a in arrs])
         cap = ctxcoder.lane_capacity(lanes.values)
@@ -465,6 +474,9 @@ class CtxStreamCoder:
         return _varint_encode(nb.astype(np.uint64)) + buf[take].tobytes()
 
     def decode(self, data: bytes, lengths: Sequence[int]) -> list[np.ndarray]:
+        import warp as wp
+
+        ctxcoder, _ = _ctx_kernels()
         ls = _check_lengths(lengths)
         lanes = self._lanes(ls)
         buf = np.frombuffer(bytes(data), np.uint8)
