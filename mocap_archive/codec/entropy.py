@@ -434,8 +434,9 @@ class CtxStreamCoder:
     Lanes are runs of consecutive streams of at least ``LANE_VALUES`` values
     (:func:`~mocap_archive.kernels.ctxcoder.group_lanes`), so the decoder finds them from the
     stream lengths alone; a device pipeline that groups its lanes the same way writes the same
-    bytes. Lanes of 16,384 values cost 0.1 % over one lane per clip on the dev clips (one lane
-    per stream: 1.5 %) and leave thousands of lanes to a GPU batch.
+    bytes. Lanes of 16,384 values cost 0.1 % over one lane a clip on the dev clips (one lane a
+    stream: +3 % on the ACL clips, +7 % on the dev corpus, in flush bytes and lane lengths)
+    and still leave thousands of lanes to a GPU batch.
     """
 
     name = "ctx"
