@@ -42,6 +42,7 @@ __all__ = [
     "choose_predictors_numpy",
     "choose_predictors_kernel",
     "StreamLayout",
+    "check_array",
     "choose_predictors",
 ]
 
@@ -236,7 +237,8 @@ class StreamLayout:
         return self.start.device
 
 
-def _check(name: str, arr: wp.array, dtype, device, min_len: int) -> None:
+def check_array(name: str, arr: wp.array, dtype, device, min_len: int) -> None:
+    """A launch wrapper's input check: a 1-d ``dtype`` array of at least ``min_len`` on ``device``."""
     if arr.dtype != dtype or arr.device != device or arr.ndim != 1 or arr.shape[0] < min_len:
         raise ValueError(
             f"{name}: expected a 1-d {dtype.__name__} array of at least {min_len} on {device}; "
@@ -254,10 +256,10 @@ def choose_predictors(
     :func:`residual_cost`, equal to it). A 16 KiB cost table is uploaded once per device.
     """
     dev = q.device
-    _check("q", q, wp.int64, layout.device, layout.extent)
+    check_array("q", q, wp.int64, layout.device, layout.extent)
     if residuals is None:
         residuals = wp.zeros(q.shape[0], dtype=wp.int64, device=dev)
-    _check("residuals", residuals, wp.int64, dev, q.shape[0])
+    check_array("residuals", residuals, wp.int64, dev, q.shape[0])
     forced = -1 if predictor is None else int(predictor)
     if forced not in (-1,) + TEMPORAL_PREDICTORS:
         raise ValueError(f"unknown temporal predictor {predictor}")
