@@ -25,7 +25,7 @@ import warp as wp
 if TYPE_CHECKING:
     from mocap_archive.clip import Clip
 
-__all__ = ["ClipBatch", "DeviceClipBatch", "warp_types", "starts"]
+__all__ = ["ClipBatch", "DeviceClipBatch", "warp_types", "starts", "gather"]
 
 _INT32_MAX = np.iinfo(np.int32).max
 
@@ -204,3 +204,20 @@ class DeviceClipBatch:
     @property
     def num_samples(self) -> int:
         return self.lrot.shape[0]
+
+
+@wp.kernel
+def gather_kernel(src: wp.array(dtype=wp.int64), index: wp.array(dtype=wp.int64), dst: wp.array(dtype=wp.int64)):
+    i = wp.tid()
+    dst[i] = src[index[i]]
+
+
+def gather(src: wp.array, index: np.ndarray) -> np.ndarray:
+    """``src[index]`` of an int64 device array, downloading only those values."""
+    if not len(index):
+        return np.zeros(0, np.int64)
+    dev = src.device
+    dst = wp.empty(len(index), dtype=wp.int64, device=dev)
+    wp.launch(gather_kernel, dim=len(index), inputs=[src, wp.array(np.asarray(index, np.int64), dtype=wp.int64, device=dev)],
+              outputs=[dst], device=dev)
+    return dst.numpy()

@@ -65,6 +65,8 @@ __all__ = [
     "decode_kernel",
     "encode",
     "decode",
+    "CodedLanes",
+    "encode_clips",
     "encode_numpy",
     "decode_numpy",
     "BinStats",
@@ -634,6 +636,100 @@ def decode(
         device=dev,
     )
     return values, status
+
+
+@wp.kernel
+def gather_lanes_kernel(
+    src: wp.array(dtype=wp.uint8),
+    src_offset: wp.array(dtype=wp.int64),
+    nbytes: wp.array(dtype=wp.int64),
+    dst_offset: wp.array(dtype=wp.int64),
+    # outputs
+    dst: wp.array(dtype=wp.uint8),
+):
+    """One thread per lane: its bytes from ``src`` to ``dst`` (compaction after :func:`encode`)."""
+    lane = wp.tid()
+    a = src_offset[lane]
+    b = dst_offset[lane]
+    n = int(nbytes[lane])
+    for k in range(n):
+        dst[b + wp.int64(k)] = src[a + wp.int64(k)]
+
+
+@dataclass(frozen=True, eq=False)
+class CodedLanes:
+    """What :func:`encode_clips` made: the lanes' bytes back to back on the host, each lane's
+    byte count, and each clip's lanes (``clip_lane[c] .. clip_lane[c + 1] - 1``)."""
+
+    data: np.ndarray
+    nbytes: np.ndarray
+    clip_lane: np.ndarray
+
+    def clip(self, c: int) -> tuple[np.ndarray, np.ndarray]:
+        """Clip ``c``'s lane byte counts and bytes."""
+        a, b = self.clip_lane[c], self.clip_lane[c + 1]
+        start = int(self.nbytes[:a].sum())
+        nb = self.nbytes[a:b]
+        return nb, self.data[start : start + int(nb.sum())]
+
+
+def encode_clips(
+    values: wp.array, streams: StreamLayout, clip_stream: np.ndarray, target: int, per_value: int = 3
+) -> CodedLanes:
+    """Code many clips' streams in one launch on ``values``' device: each clip's streams
+    (``clip_stream[c] .. clip_stream[c + 1] - 1`` of ``streams``) grouped into lanes by
+    :func:`group_lanes` with ``target``, so every clip gets the lanes (and bytes) a one-clip
+    call gives. ``per_value`` bytes a value are reserved first; lanes that overflow are coded
+    again with the worst case. The lanes are compacted on the device, so only coded bytes
+    come back to the host."""
+    dev = values.device
+    clip_stream = np.asarray(clip_stream, np.int64)
+    lengths = streams.length.numpy().astype(np.int64)
+    parts = [np.zeros(1, np.int64)]
+    clip_lane = [0]
+    for a, b in zip(clip_stream[:-1], clip_stream[1:]):
+        first = group_lanes(lengths[a:b], target).astype(np.int64)[1:] + a
+        parts.append(first)
+        clip_lane.append(clip_lane[-1] + len(first))
+    lane_first = np.concatenate(parts)
+    lanes = LaneLayout(streams, lane_first)
+    cap = lane_capacity(lanes.values, per_value)
+    off = np.cumsum(cap) - cap
+    out = wp.empty(max(int(cap.sum()), 1), dtype=wp.uint8, device=dev)
+    nbytes, status = encode(values, lanes, wp.array(off, dtype=wp.int64, device=dev),
+                            wp.array(cap, dtype=wp.int64, device=dev), out)
+    nb, st = nbytes.numpy(), status.numpy()
+    dense_off = np.cumsum(nb) - nb
+    bad = np.flatnonzero(st != OK)
+    retry = None
+    if bad.size:  # real residuals stay far below per_value; code the few that did not worst-case
+        sub_first = np.concatenate([[0], np.cumsum(lane_first[bad + 1] - lane_first[bad])])
+        pick = np.concatenate([np.arange(lane_first[k], lane_first[k + 1]) for k in bad])
+        sub_streams = StreamLayout(streams.start.numpy()[pick], lengths[pick], streams.stride.numpy()[pick], device=dev)
+        sub = LaneLayout(sub_streams, sub_first)
+        cap2 = lane_capacity(sub.values)
+        off2 = np.cumsum(cap2) - cap2
+        out2 = wp.empty(int(cap2.sum()), dtype=wp.uint8, device=dev)
+        nb2, st2 = encode(values, sub, wp.array(off2, dtype=wp.int64, device=dev),
+                          wp.array(cap2, dtype=wp.int64, device=dev), out2)
+        if np.any(st2.numpy() != OK):
+            raise RuntimeError("ctx coder overflowed a worst-case lane capacity")
+        nb[bad] = nb2.numpy()
+        dense_off = np.cumsum(nb) - nb
+        retry = (out2, off2)
+    dense = wp.empty(max(int(nb.sum()), 1), dtype=wp.uint8, device=dev)
+    keep = nb.copy()
+    keep[bad] = 0
+    if lanes.num_lanes:
+        wp.launch(gather_lanes_kernel, dim=lanes.num_lanes,
+                  inputs=[out, wp.array(off, dtype=wp.int64, device=dev), wp.array(keep, dtype=wp.int64, device=dev),
+                          wp.array(dense_off, dtype=wp.int64, device=dev)], outputs=[dense], device=dev)
+    if retry is not None:
+        out2, off2 = retry
+        wp.launch(gather_lanes_kernel, dim=len(bad),
+                  inputs=[out2, wp.array(off2, dtype=wp.int64, device=dev), wp.array(nb[bad], dtype=wp.int64, device=dev),
+                          wp.array(dense_off[bad], dtype=wp.int64, device=dev)], outputs=[dense], device=dev)
+    return CodedLanes(dense.numpy()[: int(nb.sum())], nb, np.asarray(clip_lane, np.int64))
 
 
 # ---- numpy references: all lanes in lockstep over their values ------------------------------

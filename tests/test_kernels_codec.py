@@ -382,6 +382,17 @@ def test_search_gives_up_on_a_clip_that_never_passes(device, clips, metric):
         assert q.gains[0] > 1.0 and q.trials[1] < 20
 
 
+@pytest.mark.parametrize("predictor", ["auto", "ik"])
+def test_device_coded_payloads_equal_the_per_clip_coder(device, clips, predictor):
+    """With the ctx coder the payloads are coded on the device straight from the residual
+    array (IK clips on the host): the bytes equal the numpy path's, which codes clip by clip."""
+    enc = Encoder(CodecSettings(coder="ctx", predictor=predictor, representation="two-angle"))
+    got, want = enc.encode_batch(clips, device), enc.encode_batch(clips)
+    assert [g.data for g in got] == [w.data for w in want]
+    for clip, res in zip(clips, got):
+        assert decoded_error(enc, clip, res.data) <= enc.settings.error_bound
+
+
 def test_bad_clip_yields_error_entry(warp_cpu, clips):
     enc = Encoder(CodecSettings(representation="two-angle"))
     empty = Clip(clips[0].skeleton, np.zeros((0, clips[0].skeleton.num_channels)), 1 / 60, source="empty")

@@ -66,8 +66,10 @@ class StreamCoder(Protocol):
     def decode_into(self, data: bytes, out: np.ndarray, length: int) -> None:
         """Decode ``out.shape[0]`` streams of ``length`` values each, writing the first
         ``out.shape[1]`` values of stream ``i`` into row ``i`` of the int64 view ``out`` (the
-        decoder's own buffer: no per-stream arrays, no stacking)."""
-        ...
+        decoder's own buffer: no per-stream arrays, no stacking). This default goes through
+        :meth:`decode`; coders that subclass the protocol inherit it."""
+        for row, values in zip(out, self.decode(data, [length] * out.shape[0])):
+            row[:] = values[: out.shape[1]]
 
 
 # ---------------------------------------------------------------------------- helpers
@@ -374,7 +376,7 @@ def _signed(neg: np.ndarray, extra: np.ndarray, r: int) -> np.ndarray:
     return np.where(neg, ~mag + np.uint64(1), mag).view(np.int64)
 
 
-class RansStreamCoder:
+class RansStreamCoder(StreamCoder):
     """Static order-0 rANS with a fitted discretised Laplace (mean 0) per stream. Layout::
 
         params   one byte per stream: 0 = all zeros (not coded), else scale b = 2**((p-64)/16)
@@ -456,10 +458,6 @@ class RansStreamCoder:
             out.append(s)
         return out
 
-    def decode_into(self, data: bytes, out: np.ndarray, length: int) -> None:
-        for row, values in zip(out, self.decode(data, [length] * out.shape[0])):
-            row[:] = values[: out.shape[1]]
-
 
 # ---------------------------------------------------------------------------- context-modelled
 
@@ -473,7 +471,7 @@ def _ctx_kernels() -> tuple[Any, Any]:
     return ctxcoder, StreamLayout
 
 
-class CtxStreamCoder:
+class CtxStreamCoder(StreamCoder):
     """Adaptive binary range coding with context models (:mod:`mocap_archive.kernels.ctxcoder`),
     run by Warp on ``device``. Layout::
 
@@ -504,24 +502,25 @@ class CtxStreamCoder:
     def encode(self, streams: Sequence[np.ndarray]) -> bytes:
         import warp as wp
 
-        ctxcoder, _ = _ctx_kernels()
+        _, stream_layout = _ctx_kernels()
         arrs = _as_streams(streams)
-        lanes = self._lanes([a.size for a in arrs])
-        cap = ctxcoder.lane_capacity(lanes.values)
-        off = np.cumsum(cap) - cap
+        n = np.array([a.size for a in arrs], np.int64)
         values = np.concatenate(arrs) if arrs else np.zeros(0, np.int64)
-        dev = self.device
-        out = wp.empty(int(cap.sum()), dtype=wp.uint8, device=dev)
-        nbytes, status = ctxcoder.encode(
-            wp.array(values, dtype=wp.int64, device=dev), lanes,
-            wp.array(off, dtype=wp.int64, device=dev), wp.array(cap, dtype=wp.int64, device=dev), out,
-        )
-        nb = nbytes.numpy()
-        if np.any(status.numpy() != ctxcoder.OK):  # lane_capacity is a worst case: a bug if hit
-            raise RuntimeError("ctx coder overflowed a worst-case lane capacity")
-        buf = out.numpy()
-        take = np.repeat(off - (np.cumsum(nb) - nb), nb) + np.arange(int(nb.sum()))
-        return _varint_encode(nb.astype(np.uint64)) + buf[take].tobytes()
+        layout = stream_layout(np.cumsum(n) - n, n, np.ones(n.size), self.device)
+        return self.encode_strided(wp.array(values, dtype=wp.int64, device=self.device), layout, np.array([0, n.size]))[0]
+
+    def encode_strided(self, values: Any, streams: Any, clip_stream: np.ndarray) -> list[bytes]:
+        """Payloads of many clips whose streams lie in a Warp array, coded on its device in one
+        launch: clip c's streams are ``clip_stream[c] .. clip_stream[c + 1] - 1`` of the
+        :class:`~mocap_archive.kernels.predict.StreamLayout` ``streams`` (the encoder passes its
+        frame-major residuals in place). Each payload equals :meth:`encode` of the clip's streams."""
+        ctxcoder, _ = _ctx_kernels()
+        coded = ctxcoder.encode_clips(values, streams, clip_stream, self.LANE_VALUES)
+        out = []
+        for c in range(len(clip_stream) - 1):
+            nb, data = coded.clip(c)
+            out.append(_varint_encode(nb.astype(np.uint64)) + data.tobytes())
+        return out
 
     def decode(self, data: bytes, lengths: Sequence[int]) -> list[np.ndarray]:
         import warp as wp

@@ -3,7 +3,10 @@
 Per clip: the header (frame time text, joint modes, FIXED values, step codes, predictor ids,
 first integers, two-angle poles, IK chain data) and the payload (the stream coder's bytes of
 the residual streams, each ``F - 1`` long), sealed in the checksummed container of
-:mod:`mocap_archive.codec.format`. Clips are coded on a thread pool (zstd releases the GIL).
+:mod:`mocap_archive.codec.format`. A coder with a device path (``encode_strided``: the ctx
+coder) codes every clip's residuals where they are, in one launch, and only coded bytes and
+first integers come back to the host; other coders get each clip's streams on a thread pool
+(zstd releases the GIL). Both give the same bytes.
 """
 
 from __future__ import annotations
@@ -62,7 +65,12 @@ def code(predicted: Predicted, coder: StreamCoder, error_bound: float) -> list[E
     quantized = predicted.quantized
     plan = quantized.plan
     b = plan.batch
-    blocks = predicted.host_residuals()
+    on_device = plan.device is not None and hasattr(coder, "encode_strided")
+    if on_device:
+        payloads = _device_payloads(predicted, coder)
+        firsts = _first_rows(predicted)
+    else:
+        blocks = predicted.host_residuals()
     representation = REPRESENTATION_IDS[plan.representation]
 
     def one(c: int) -> EncodedClip | EncodeError:
@@ -70,19 +78,25 @@ def code(predicted: Predicted, coder: StreamCoder, error_bound: float) -> list[E
             return EncodeError(f"cannot meet error bound {error_bound:g}: its values are too large for steps that fine")
         clip = plan.analysis.clips[c]
         layout = plan.layouts[c].layout
-        block = blocks[c]
         ik = predicted.ik.get(c)
-        ids, streams = predicted.clip_streams(c, block)
+        if on_device:
+            first = firsts[c]
+            ids = predicted.predictors[b.stream_start[c] : b.stream_start[c + 1]] if ik is None else ik.predictors
+            payload = payloads[c] if ik is None else coder.encode([ik.residuals[:, i] for i in range(ik.residuals.shape[1])])
+        else:
+            block = blocks[c]
+            first = block[0] if len(block) else np.zeros(layout.num_streams, np.int64)
+            ids, streams = predicted.clip_streams(c, block)
+            payload = coder.encode(streams)
         w = ByteWriter()
         w.text(clip.frame_time_text)
         w.array(layout.rot_mode | (layout.trans_mode << 4), "u1")
         w.array(plan.fixed[c], "<f8")
         w.array(quantized.codes[plan.group_start[c] : plan.group_start[c + 1]], "<u2")
         w.array(ids, "u1")
-        w.ints(block[0] if len(block) else np.zeros(layout.num_streams, np.int64))
+        w.ints(first)
         w.array(plan.poles[c][layout.rot_mode == RotMode.DIRECTION], "<f4")
         header = w.getvalue() + (ik.header if ik is not None else b"")
-        payload = coder.encode(streams)
         data = pack_container(Container(CODER_IDS[coder.name], representation, clip.num_frames, header, payload))
         counts = {_PREDICTOR_NAMES[int(i)]: int(n) for i, n in zip(*np.unique(ids, return_counts=True))}
         return EncodedClip(
@@ -103,3 +117,36 @@ def code(predicted: Predicted, coder: StreamCoder, error_bound: float) -> list[E
         return [one(c) for c in range(b.num_clips)]
     with ThreadPoolExecutor(workers) as pool:
         return list(pool.map(one, range(b.num_clips)))
+
+
+def _stream_layout(predicted: Predicted) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(start, length, stride) of every residual stream of the batch in ``predicted.residuals``:
+    frames 1 .. F - 1 of stream s of clip c (row 0 holds the first integers)."""
+    b = predicted.quantized.plan.batch
+    streams = np.diff(b.stream_start).astype(np.int64)
+    clip = np.repeat(np.arange(b.num_clips), streams)
+    local = np.arange(len(clip)) - b.stream_start[clip]
+    frames = np.diff(b.frame_start).astype(np.int64)[clip]
+    return b.value_start[clip] + streams[clip] + local, np.maximum(frames - 1, 0), np.maximum(streams[clip], 1)
+
+
+def _device_payloads(predicted: Predicted, coder: StreamCoder) -> list[bytes]:
+    """Every clip's payload, coded on the device straight from the residual array."""
+    from mocap_archive.kernels.predict import StreamLayout
+
+    plan = predicted.quantized.plan
+    layout = StreamLayout(*_stream_layout(predicted), device=plan.device)
+    return coder.encode_strided(predicted.residuals, layout, plan.batch.stream_start)
+
+
+def _first_rows(predicted: Predicted) -> list[np.ndarray]:
+    """Row 0 of every clip's residual block (its first integers, ``(S,)``): the only residuals
+    a device-coded clip downloads."""
+    from mocap_archive.kernels.batch import gather
+
+    b = predicted.quantized.plan.batch
+    streams = np.diff(b.stream_start).astype(np.int64)
+    clip = np.repeat(np.arange(b.num_clips), streams)
+    index = b.value_start[clip] + np.arange(len(clip)) - b.stream_start[clip]
+    rows = gather(predicted.residuals, index)
+    return [rows[b.stream_start[c] : b.stream_start[c + 1]] for c in range(b.num_clips)]
