@@ -272,11 +272,15 @@ class JointScan:
         rot_constant, pos_constant: bool: every rotation (position) channel of the joint keeps
             its first frame's value (False for a joint without such channels).
         link_length: float64: the joint's largest local translation length over the clip.
+        off_axis_length: float64: the largest part of that translation off the direction of
+            the joint's OFFSET (all of it where the OFFSET is zero): how far a twist of the
+            parent about that direction moves the joint.
     """
 
     rot_constant: np.ndarray
     pos_constant: np.ndarray
     link_length: np.ndarray
+    off_axis_length: np.ndarray
 
 
 @wp.kernel
@@ -288,6 +292,7 @@ def scan_joints_kernel(
     rot_constant: wp.array(dtype=wp.int32),
     pos_constant: wp.array(dtype=wp.int32),
     link_length: wp.array(dtype=wp.float64),
+    off_axis_length: wp.array(dtype=wp.float64),
 ):
     """One thread per joint; ``lrot`` is made hemisphere-continuous in place."""
     jj = wp.tid()
@@ -303,6 +308,8 @@ def scan_joints_kernel(
     rot_same = int(1)
     pos_same = int(1)
     longest = wp.float64(0.0)
+    longest_off = wp.float64(0.0)
+    axis = offset_direction(b.offsets[jj])
     sign = wp.float64(1.0)
     prev = lrot[sb]
     for f in range(frames):
@@ -313,7 +320,10 @@ def scan_joints_kernel(
                 sign = -sign
             prev = raw
             lrot[i] = raw * sign
-        longest = wp.max(longest, wp.length(ltrans[i]))
+        t = ltrans[i]
+        longest = wp.max(longest, wp.length(t))
+        along = t[0] * axis[0] + t[1] * axis[1] + t[2] * axis[2]
+        longest_off = wp.max(longest_off, wp.length(t - axis * along))
         for k in range(3):
             ch = b.rot_chan[jj, k]
             if ch >= 0:
@@ -328,12 +338,29 @@ def scan_joints_kernel(
     rot_constant[jj] = has_rot * rot_same
     pos_constant[jj] = has_pos * pos_same
     link_length[jj] = longest
+    off_axis_length[jj] = longest_off
+
+
+@wp.func
+def offset_direction(offset: wp.vec3d) -> wp.vec3d:
+    """The unit direction of an OFFSET, or zero for a zero OFFSET (:func:`offset_direction_numpy`)."""
+    n = wp.length(offset)
+    if n > wp.float64(0.0):
+        return offset / n
+    return wp.vec3d(wp.float64(0.0), wp.float64(0.0), wp.float64(0.0))
+
+
+def offset_direction_numpy(offsets: np.ndarray) -> np.ndarray:
+    n = np.linalg.norm(offsets, axis=-1, keepdims=True)
+    return np.where(n > 0, offsets / np.where(n > 0, n, 1.0), 0.0)
 
 
 def _scan_joints_numpy(b: ChannelBatch, lrot: np.ndarray, ltrans: np.ndarray) -> JointScan:
     rot_constant = np.zeros(b.num_joints, bool)
     pos_constant = np.zeros(b.num_joints, bool)
     link = np.zeros(b.num_joints)
+    off = np.zeros(b.num_joints)
+    axis = offset_direction_numpy(b.offsets)
     for c in range(b.num_clips):
         j0, j1 = b.joint_start[c], b.joint_start[c + 1]
         s0, s1 = b.sample_start[c], b.sample_start[c + 1]
@@ -347,8 +374,12 @@ def _scan_joints_numpy(b: ChannelBatch, lrot: np.ndarray, ltrans: np.ndarray) ->
             cols = getattr(b, name)[j0:j1]
             out[j0:j1] = (cols >= 0).any(axis=1) & np.where(cols >= 0, same[np.maximum(cols, 0)], True).all(axis=1)
         if len(q):
-            link[j0:j1] = np.linalg.norm(ltrans[s0:s1].reshape(-1, j1 - j0, 3), axis=2).max(axis=0)
-    return JointScan(rot_constant, pos_constant, link)
+            t = ltrans[s0:s1].reshape(-1, j1 - j0, 3)
+            link[j0:j1] = np.linalg.norm(t, axis=2).max(axis=0)
+            a = axis[j0:j1]
+            along = t[..., 0] * a[:, 0] + t[..., 1] * a[:, 1] + t[..., 2] * a[:, 2]
+            off[j0:j1] = np.linalg.norm(t - a * along[..., None], axis=2).max(axis=0)
+    return JointScan(rot_constant, pos_constant, link, off)
 
 
 def scan_joints(b: ChannelBatch | DeviceChannels, lrot, ltrans) -> JointScan:
@@ -359,8 +390,9 @@ def scan_joints(b: ChannelBatch | DeviceChannels, lrot, ltrans) -> JointScan:
     rot = wp.empty(n, dtype=wp.int32, device=dev)
     pos = wp.empty(n, dtype=wp.int32, device=dev)
     link = wp.empty(n, dtype=wp.float64, device=dev)
-    wp.launch(scan_joints_kernel, dim=n, inputs=[b.arrays, lrot, ltrans], outputs=[rot, pos, link], device=dev)
-    return JointScan(rot.numpy().astype(bool), pos.numpy().astype(bool), link.numpy())
+    off = wp.empty(n, dtype=wp.float64, device=dev)
+    wp.launch(scan_joints_kernel, dim=n, inputs=[b.arrays, lrot, ltrans], outputs=[rot, pos, link, off], device=dev)
+    return JointScan(rot.numpy().astype(bool), pos.numpy().astype(bool), link.numpy(), off.numpy())
 
 
 # ---- 4. direction moments --------------------------------------------------------------------

@@ -102,6 +102,10 @@ PI = wp.constant(wp.float64(math.pi))
 TWO_PI = wp.constant(wp.float64(2.0 * math.pi))
 TURNS = wp.constant(wp.float64(1.0 / (2.0 * math.pi)))  # turns per radian
 INF = wp.constant(wp.float64(math.inf))
+NAN = wp.constant(wp.float64(math.nan))
+#: grid indices past this magnitude do not fit int64 safely: such a value fails its trial
+MAX_INDEX = 2.0**62
+_W_MAX_INDEX = wp.constant(wp.float64(MAX_INDEX))
 
 
 # ---- host-side packing ------------------------------------------------------------------
@@ -335,8 +339,13 @@ class QuantizeOutputs:
 @wp.func
 def snap(cont: wp.array(dtype=wp.float64), inv_step: wp.array(dtype=wp.float64), step: wp.array(dtype=wp.float64),
          q: wp.array(dtype=wp.int64), value: int, stream: int) -> wp.float64:
-    """Quantize stream value ``value`` onto its stream's grid, write its integer, return the grid value."""
-    qv = wp.int64(wp.rint(cont[value] * inv_step[stream]))
+    """Quantize stream value ``value`` onto its stream's grid, write its integer, return the grid
+    value; a value whose index would not fit int64 gets 0 and returns NaN (its trial fails)."""
+    x = cont[value] * inv_step[stream]
+    if not (wp.abs(x) < _W_MAX_INDEX):
+        q[value] = wp.int64(0)
+        return NAN
+    qv = wp.int64(wp.rint(x))
     q[value] = qv
     return wp.float64(qv) * step[stream]
 
@@ -637,7 +646,9 @@ def _quantize_clip_numpy(batch: QuantizeBatch, c: int, step: np.ndarray, shell_d
     true_rot = batch.true_rot[s0:s1].reshape(frames, joints, 4)
     t = {name: getattr(batch, name)[j0:j1] for name in _TABLE_FIELDS}
     inv = 1.0 / step
-    q[:] = np.rint(cont * inv[None, :])
+    x = cont * inv[None, :]
+    too_large = ~(np.abs(x) < MAX_INDEX)  # as snap: index 0, the frame fails
+    q[:] = np.where(too_large, 0.0, np.rint(np.where(too_large, 0.0, x)))
     parents = t["parents"]
     depth = np.zeros(joints, np.int64)
     for j in range(joints):
@@ -683,6 +694,9 @@ def _quantize_clip_numpy(batch: QuantizeBatch, c: int, step: np.ndarray, shell_d
         err = _not_nan(np.linalg.norm(dv, axis=-1)).max(axis=(1, 2), initial=0.0)
     else:
         err = d.max(axis=1, initial=0.0)
+    bad = too_large.any(axis=1)
+    err[bad] = np.inf
+    d[bad] = np.inf
     return err, d.max(axis=1, initial=0.0), d.sum(axis=1)
 
 

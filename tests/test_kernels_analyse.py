@@ -48,7 +48,7 @@ def test_analysis_matches_numpy(device, clips):
     got = analyse(clips, device)
     for name in ("lrot", "ltrans", "gpos", "grot"):
         _same(getattr(got, name).numpy(), getattr(ref, name), device)
-    for name in ("rot_constant", "pos_constant", "link_length"):
+    for name in ("rot_constant", "pos_constant", "link_length", "off_axis_length"):
         _same(getattr(got.scan, name), getattr(ref.scan, name), device)
     _same(got.moments, ref.moments, device)
 
@@ -180,3 +180,23 @@ def test_step_codes_round_trip():
     """Headers store step codes; the decoder's step must re-encode to the very same code."""
     codes = np.arange(65536, dtype=np.uint16)
     np.testing.assert_array_equal(encode_step(decode_step(codes)), codes)
+
+
+@pytest.mark.realdata
+@pytest.mark.parametrize("metric", ["position", "shell"])
+def test_gain_one_steps_hold_when_translations_leave_the_rest_axis(dev_files, metric):
+    """A real rig whose 6-channel joints swing far off their OFFSET direction (mocapnet's
+    empi003: a thorax translation of -116..95 against an OFFSET of (-2, 0, 6)): a parent's twist
+    then moves its axis link, and the gain-1 steps must still meet the bound by construction
+    (they exceeded it 5.9x when the axis link was taken to stay on its rest axis)."""
+    from mocap_archive.bvh import read_bvh
+    from mocap_archive.kernels.quantize import quantize_numpy
+
+    path = next((f for f in dev_files if f.name == "empi003.bvh"), None)
+    if path is None:
+        pytest.skip("empi003.bvh is not in the dev corpus")
+    settings = CodecSettings(metric=metric)
+    p = plan(analyse([read_bvh(path)]), settings, "two-angle")
+    shell = settings.shell_distance if metric == "shell" else 0.0
+    out = quantize_numpy(p.batch, p.base_steps[p.stream_group], shell_distance=shell)
+    assert out.clip_err[0] <= settings.error_bound

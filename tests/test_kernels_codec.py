@@ -437,3 +437,19 @@ def test_groups_bound_the_clips_encoded_at_once():
         assert len(c) == 1 or sum(lengths[i] for i in c) <= 100
     for c, nxt in zip(groups, groups[1:]):  # each group is as full as the next clip allows
         assert sum(lengths[i] for i in c) + lengths[nxt[0]] > 100
+
+
+def test_values_too_large_for_the_grid_fail_cleanly(warp_cpu, clips):
+    """A position of 1e17 at eps 0.01 needs grid indices past int64: every path refuses the
+    clip with the encoder's reason (no garbage integers, no numpy cast warnings), others code."""
+    import warnings
+
+    huge = Clip(clips[0].skeleton, clips[0].motion.copy(), clips[0].frame_time, source="huge")
+    huge.motion[:, 0] = 1e17 * np.linspace(1.0, 2.0, huge.num_frames)
+    enc = Encoder(CodecSettings())
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for device in (None, warp_cpu):
+            got = enc.encode_batch([huge, clips[1]], device)
+            assert isinstance(got[0], MocapArchiveError) and "too large" in str(got[0])
+            assert not isinstance(got[1], Exception)

@@ -12,6 +12,9 @@ component, which gives the per-group factors:
 
 LOCAL and DIRECTION joints are coded against the decoded parent, so their world rotation error
 is their own quantization error and does not accumulate; FIXED joints inherit their parent's.
+A DIRECTION joint's twist moves its axis link only as far as that link leaves the rest axis (an
+axis child with position channels can swing far off it), so that term is weighted by the link's
+largest off-axis length rather than by its length.
 Each point then gives each group touching it an equal share of eps (optimal for a single
 chain); a group takes the smallest share it is offered.
 
@@ -49,6 +52,8 @@ class BoundTerms:
             sorted by group.
         pair, joint: int64 ``(T,)``; weight, shell: float64 ``(T,)`` (shell terms carry their
             weight in ``shell`` and 0 in ``weight``).
+        axis_edge: int64 ``(T,)``: 1 for the twist term of a DIRECTION joint's axis link (it
+            scales with the link's length off the rest axis, not its length), else 0.
         num_groups: the layout's step groups.
     """
 
@@ -58,6 +63,7 @@ class BoundTerms:
     joint: np.ndarray
     weight: np.ndarray
     shell: np.ndarray
+    axis_edge: np.ndarray
     num_groups: int
 
 
@@ -67,7 +73,7 @@ def bound_terms(layout: Layout) -> BoundTerms:
     group_of = {g: i for i, g in enumerate(layout.groups)}
     world: list[dict[int, float]] = []  # world rotation error of each joint, all its links
     world_axis: list[dict[int, float]] = []  # ... of its axis link only
-    path: list[list[tuple[int, int, float]]] = []  # (group, link joint or -1, weight), root first
+    path: list[list[tuple[int, int, float, int]]] = []  # (group, link joint or -1, weight, axis edge), root first
     for j in range(sk.num_joints):
         p = int(sk.parents[j])
         mode = layout.rot_mode[j]
@@ -82,22 +88,24 @@ def bound_terms(layout: Layout) -> BoundTerms:
             world_axis.append(world[j])
         terms = list(path[p]) if p >= 0 else []
         if p >= 0:
-            lever = world_axis[p] if layout.axis_child[p] == j else world[p]
-            terms += [(g, j, w) for g, w in lever.items()]
+            # a DIRECTION joint's twist does not move its axis link while the link lies on the
+            # rest axis; position channels can move it off, and then the twist counts too
+            axis = layout.axis_child[p] == j
+            terms += [(g, j, w, int(axis and g not in world_axis[p])) for g, w in world[p].items()]
         if layout.trans_mode[j] == TransMode.CODED:
-            terms.append((group_of[(j, "trans")], -1, np.sqrt(len(sk.position_axes(j))) / 2.0))
+            terms.append((group_of[(j, "trans")], -1, np.sqrt(len(sk.position_axes(j))) / 2.0, 0))
         path.append(terms)
     pairs: dict[tuple[int, int], int] = {}
-    rows: list[tuple[int, int, float, float]] = []  # (pair, joint, weight, shell weight)
+    rows: list[tuple[int, int, float, float, int]] = []  # (pair, joint, weight, shell weight, axis edge)
     for point, terms in enumerate(path):
-        for g, k, w in terms:
-            rows.append((pairs.setdefault((g, point), len(pairs)), k, w, 0.0))
+        for g, k, w, edge in terms:
+            rows.append((pairs.setdefault((g, point), len(pairs)), k, w, 0.0, edge))
         for g, w in world[point].items():  # shell vertices sit on the joint's axes
-            rows.append((pairs.setdefault((g, point), len(pairs)), -1, 0.0, w))
+            rows.append((pairs.setdefault((g, point), len(pairs)), -1, 0.0, w, 0))
     keys = sorted(pairs, key=lambda gp: (gp[0], gp[1]))
     renumber = np.empty(len(keys), np.int64)
     renumber[[pairs[k] for k in keys]] = np.arange(len(keys))
-    cols = list(zip(*rows)) if rows else [(), (), (), ()]
+    cols = list(zip(*rows)) if rows else [(), (), (), (), ()]
     return BoundTerms(
         pair_point=np.array([p for _, p in keys], np.int64),
         pair_group=np.array([g for g, _ in keys], np.int64),
@@ -105,12 +113,14 @@ def bound_terms(layout: Layout) -> BoundTerms:
         joint=np.array(cols[1], np.int64),
         weight=np.array(cols[2], np.float64),
         shell=np.array(cols[3], np.float64),
+        axis_edge=np.array(cols[4], np.int64),
         num_groups=len(layout.groups),
     )
 
 
 def allocate_steps(
-    terms: Sequence[BoundTerms], link_length: Sequence[np.ndarray], eps: float, shell_distance: float | None
+    terms: Sequence[BoundTerms], link_length: Sequence[np.ndarray], eps: float, shell_distance: float | None,
+    off_axis_length: Sequence[np.ndarray] | None = None,
 ) -> np.ndarray:
     """Steps of every group of a batch of clips (clip after clip), such that each point's
     bound ``sum_g c[p, g] s_g <= eps`` holds with equal shares.
@@ -120,6 +130,9 @@ def allocate_steps(
         link_length: each clip's largest link length per joint ``(J_c,)`` (translation
             channels included).
         shell_distance: None bounds joint positions; otherwise the shell vertices at that distance.
+        off_axis_length: each clip's largest translation length off each joint's OFFSET
+            direction ``(J_c,)``, for the :attr:`BoundTerms.axis_edge` terms; None: the whole
+            link length (a bound for any translation).
     """
     n_pairs = np.array([len(t.pair_point) for t in terms], np.int64)
     pair_base = np.concatenate([[0], np.cumsum(n_pairs)])[:-1]
@@ -138,7 +151,12 @@ def allocate_steps(
     weight = np.concatenate([t.weight for t in terms])
     if shell_distance is not None:
         weight = weight + float(shell_distance) * np.concatenate([t.shell for t in terms])
-    coeff = np.bincount(pair, weights=weight * length[link], minlength=int(n_pairs.sum()))
+    lever = length[link]
+    if off_axis_length is not None:
+        edge = np.concatenate([t.axis_edge for t in terms]).astype(bool)
+        off = np.concatenate([np.append(np.asarray(x, np.float64), 1.0) for x in off_axis_length])
+        lever = np.where(edge, off[link], lever)
+    coeff = np.bincount(pair, weights=weight * lever, minlength=int(n_pairs.sum()))
     point = np.concatenate([t.pair_point for t in terms]) + np.repeat(point_base, n_pairs)
     group = np.concatenate([t.pair_group for t in terms]) + np.repeat(group_base, n_pairs)
     touching = coeff > 0

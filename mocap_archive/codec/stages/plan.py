@@ -142,5 +142,6 @@ def plan(a: Analysis, settings: CodecSettings, representation: str) -> Plan:
     stream_group = np.concatenate([cl.groups + group_start[c] for c, cl in enumerate(layouts)] or [np.zeros(0, np.int64)])
     links = [a.scan.link_length[joint_base[c] : joint_base[c + 1]] for c in range(a.num_clips)]
     shell = settings.shell_distance if settings.metric == "shell" else None
-    base = allocate_steps([cl.terms for cl in layouts], links, settings.error_bound, shell)
+    off = [a.scan.off_axis_length[joint_base[c] : joint_base[c + 1]] for c in range(a.num_clips)]
+    base = allocate_steps([cl.terms for cl in layouts], links, settings.error_bound, shell, off)
     return Plan(a, representation, layouts, fixed, poles, batch, device_batch, stream_group, group_start, base)
