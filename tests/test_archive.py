@@ -230,9 +230,14 @@ def test_progress_and_explicit_ids(library: Path, tmp_path: Path) -> None:
     seen = []
     report = pack(files, tmp_path / "a", clip_ids=["x/1", "x/2", "x/3"], batch_samples=1, on_progress=seen.append)
     assert [c.clip_id for c in report.packed] == ["x/1", "x/2", "x/3"]
-    # each file is reported once read, and again once its batch (here one file) is encoded
-    assert [(p.files_read, p.files_done) for p in seen] == [(1, 0), (1, 1), (2, 1), (2, 2), (3, 2), (3, 3)]
-    assert seen[-1].bytes_done == seen[-1].bytes_total
+    # one report per file read, in order, and one per batch (here one file each) encoded and
+    # written; reading runs ahead of encoding, so the two kinds interleave as they happen
+    assert len(seen) == 6
+    read, done = [p.files_read for p in seen], [p.files_done for p in seen]
+    assert read == sorted(read) and sorted(set(read)) == [1, 2, 3]
+    assert done == sorted(done) and sorted(set(done)) == [0, 1, 2, 3]
+    assert all(p.files_done <= p.files_read for p in seen)
+    assert (seen[-1].files_done, seen[-1].clips_packed) == (3, 3) and seen[-1].bytes_done == seen[-1].bytes_total
 
 
 @pytest.mark.realdata

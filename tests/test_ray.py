@@ -20,7 +20,7 @@ from mocap_archive.archive.distributed import (
     INSTALL_HINT,
     DistributedPackError,
     RayNotInstalledError,
-    _plan,
+    plan_workers,
     pack_distributed,
 )
 from mocap_archive.archive.layout import MANIFEST_NAME
@@ -157,13 +157,13 @@ def test_missing_ray_says_how_to_install(monkeypatch, sources: list[Path], tmp_p
     assert INSTALL_HINT in capsys.readouterr().err
 
 
-def test_worker_plan() -> None:
-    gpu = _plan({"CPU": 16, "GPU": 2}, None, None, "auto")
+def test_workerplan_workers() -> None:
+    gpu = plan_workers({"CPU": 16, "GPU": 2}, None, None, "auto")
     assert (gpu.workers, gpu.gpus, gpu.device, gpu.read_cpus) == (2, True, "cuda", 1.0)
-    cpu = _plan({"CPU": 2}, None, None, "auto")
+    cpu = plan_workers({"CPU": 2}, None, None, "auto")
     assert (cpu.workers, cpu.gpus, cpu.device, cpu.read_cpus) == (2, False, None, 0.0)
-    one = _plan({"CPU": 2, "GPU": 1}, 1, False, "cpu")
+    one = plan_workers({"CPU": 2, "GPU": 1}, 1, False, "cpu")
     assert (one.workers, one.gpus, one.device, one.read_cpus) == (1, False, "cpu", 1.0)
     for resources, workers, gpus in (({"CPU": 8, "GPU": 1}, 2, None), ({"CPU": 2}, 3, None), ({"CPU": 2}, None, True)):
         with pytest.raises(SettingsError):
-            _plan(resources, workers, gpus, "auto")
+            plan_workers(resources, workers, gpus, "auto")

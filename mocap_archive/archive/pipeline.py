@@ -1,0 +1,214 @@
+"""The local pack pipeline: read, admit, encode and write overlapped, so a pack is bound by its
+slowest stage, not by their sum.
+
+Four lanes run at once, joined by bounded hand-offs:
+
+* a **read pool** over all cores reads, hashes and parses files (:func:`.stages.read_source`)
+  ahead of the driver: at most ``2 x workers`` files and :data:`READ_AHEAD_BYTES` of BVH in
+  flight;
+* the **driver** (the calling thread) takes them in source order, decides each one
+  (:meth:`.Transaction.admit`) and groups the admitted ones into batches;
+* one **encode thread** runs ``Encoder.encode_batch`` on a batch (on the device);
+* one **write thread** appends coded bytes to the shard files and completes their rows.
+
+Double-buffered: while batch k encodes, batch k+1 is being parsed and batch k-1 written; the
+driver hands batch k+1 over only once batch k is encoded, so at most two batches of parsed
+motion exist. Host memory of a pack is therefore about
+
+    2 x (batch motion: 8 bytes x channels x frames, at most 48 bytes x (batch_samples + the
+         largest clip's frames x joints))
+    + read-ahead (at most 2 x workers files, READ_AHEAD_BYTES of text, each with its motion)
+    + the encoder's working memory (its group budget, ``encode_batch(max_bytes=)``: 2 GiB on
+      the CPU; on CUDA most of it is device memory)
+    + the coded bytes of two batches and ~300 bytes of index row per clip of the whole run,
+
+with the defaults (4M samples; 16 workers) under 0.5 GB beside the encoder's budget, however
+large the library (``benchmarks/multi_gpu.py`` and ``throughput.py`` record the peak RSS).
+
+**Threads or processes for reading.** Measured on the 2-core CPU machine (CMU dev files): a
+parse thread holds the GIL for about 40-50 % of its time (header tokenising, line starts,
+array set-up; only the Warp launch and sha256 release it), so a thread pool stops scaling at
+about 2x one core, whatever the host has. A process pool scales with the cores; shipping the
+parsed float64 motion back costs the driver 0.3-0.6 ms a file (pickled copies, ~600 MB/s per
+core), but starting the workers (spawn, imports, Warp's CPU kernels) about 2.5 s. So: threads
+where they are as fast (up to 3 workers) or where the pack is too small to repay the start
+(under :data:`PROCESS_POOL_MIN_BYTES` of BVH), a process pool otherwise (a 16-core GPU host
+packing a library).
+"""
+
+from __future__ import annotations
+
+import os
+from collections import deque
+from collections.abc import Iterator, Sequence
+from concurrent.futures import FIRST_COMPLETED, Executor, Future, ProcessPoolExecutor, ThreadPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+from multiprocessing import get_context
+from time import perf_counter
+from typing import TYPE_CHECKING
+
+from mocap_archive.archive.layout import ShardEntry
+from mocap_archive.archive.shards import ShardWriter
+from mocap_archive.archive.sources import SourceFile
+from mocap_archive.archive.stages import (
+    Batch,
+    Batcher,
+    BatchResult,
+    CodedBatch,
+    ReadFile,
+    encode_stage,
+    read_source,
+    write_stage,
+)
+from mocap_archive.archive.transaction import Transaction
+from mocap_archive.errors import MocapArchiveError
+
+if TYPE_CHECKING:
+    from mocap_archive.codec import Encoder
+
+__all__ = ["READ_AHEAD_BYTES", "PROCESS_POOL_MIN_BYTES", "PROCESS_POOL_MIN_WORKERS", "use_processes", "ReadPool", "run_pipeline"]
+
+#: BVH text being read and parsed ahead of the driver at most (one file always goes)
+READ_AHEAD_BYTES = 256 << 20
+#: a read pool of processes pays for its start (~2.5 s) only past this much BVH text
+PROCESS_POOL_MIN_BYTES = 256 << 20
+#: below this many readers, threads parse as fast as processes (the GIL caps them near 2x)
+PROCESS_POOL_MIN_WORKERS = 4
+
+
+def use_processes(workers: int, total_bytes: int) -> bool:
+    """The read pool's kind when the caller leaves it open (see the module docstring)."""
+    return workers >= PROCESS_POOL_MIN_WORKERS and total_bytes >= PROCESS_POOL_MIN_BYTES
+
+
+def _init_reader() -> None:
+    """A reader process parses on the CPU: hide the GPUs (no CUDA context per process), and
+    load the parse kernel once."""
+    os.environ["CUDA_VISIBLE_DEVICES"] = ""
+    import warp as wp
+
+    from mocap_archive.kernels import parse
+
+    wp.config.quiet = True
+    wp.load_module(parse, device="cpu")
+
+
+class ReadPool:
+    """:func:`read_source` of every file on a pool, yielded in source order, with at most
+    ``2 x workers`` files and ``ahead_bytes`` of text in flight."""
+
+    def __init__(
+        self,
+        files: Sequence[SourceFile],
+        sizes: Sequence[int],
+        workers: int,
+        *,
+        processes: bool,
+        ahead_bytes: int = READ_AHEAD_BYTES,
+    ) -> None:
+        self.files, self.sizes, self.workers, self.ahead_bytes = files, sizes, workers, ahead_bytes
+        self.executor: Executor
+        if processes:
+            self.executor = ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_init_reader)
+        else:
+            import warp as wp
+
+            from mocap_archive.kernels import parse
+
+            wp.load_module(parse, device="cpu")  # once, before threads launch it (loading is not thread-safe)
+            self.executor = ThreadPoolExecutor(workers, thread_name_prefix="mocap-read")
+
+    def __iter__(self) -> Iterator[ReadFile]:
+        pending: deque[Future[ReadFile]] = deque()
+        ahead = nxt = 0
+        while nxt < len(self.files) or pending:
+            while nxt < len(self.files) and (
+                not pending or (len(pending) < 2 * self.workers and ahead + self.sizes[nxt] <= self.ahead_bytes)
+            ):
+                pending.append(self.executor.submit(read_source, nxt, self.files[nxt]))
+                ahead += self.sizes[nxt]
+                nxt += 1
+            i = nxt - len(pending)
+            try:
+                read = pending.popleft().result()
+            except BrokenProcessPool:
+                raise MocapArchiveError(f"a read worker process died while reading {self.files[i].path}") from None
+            ahead -= self.sizes[i]
+            yield read
+
+    def close(self) -> None:
+        self.executor.shutdown(wait=True, cancel_futures=True)
+
+
+def _write_when_coded(coding: Future[CodedBatch], shards: ShardWriter) -> BatchResult:
+    return write_stage(coding.result(), shards)
+
+
+def run_pipeline(
+    txn: Transaction,
+    files: Sequence[SourceFile],
+    encoder: Encoder,
+    *,
+    device: str | None,
+    shard_bytes: int,
+    batcher: Batcher,
+    read_workers: int | None = None,
+    read_processes: bool | None = None,
+) -> list[ShardEntry]:
+    """Read, admit, encode and write every file into ``txn`` (overlapped, see the module
+    docstring); returns the shard files written, ready for :meth:`Transaction.commit`.
+    ``read_workers``: the read pool's size (default every core); ``read_processes``: a
+    process pool (None: :func:`use_processes`)."""
+    workers = max(1, read_workers or os.cpu_count() or 1)
+    processes = use_processes(workers, sum(txn.sizes)) if read_processes is None else read_processes
+    if device is not None:
+        from mocap_archive.codec.stages import load_kernels
+
+        load_kernels(device)  # before the encode thread and the readers launch kernels at once
+    timings = txn.timings
+    timings.read_workers = workers
+    encode_pool = ThreadPoolExecutor(1, thread_name_prefix="mocap-encode")
+    write_pool = ThreadPoolExecutor(1, thread_name_prefix="mocap-write")
+    writes: deque[Future[BatchResult]] = deque()
+    coding: list[Future[CodedBatch]] = []  # the batch being encoded, if any
+
+    def collect(block: bool) -> None:
+        while writes and (block or writes[0].done()):
+            result = writes.popleft().result()
+            timings.busy("encode", result.encode_seconds)
+            timings.busy("write", result.write_seconds)
+            txn.add(result)
+
+    def submit(batch: Batch, shards: ShardWriter) -> None:
+        if coding:  # hand batch k+1 over once batch k is encoded: two batches of motion at most
+            while not coding[0].done():
+                wait([coding[0], writes[0]], return_when=FIRST_COMPLETED)
+                collect(False)
+            coding.pop().result()  # an encode that failed raises here
+        coding.append(encode_pool.submit(encode_stage, encoder, batch, device))
+        writes.append(write_pool.submit(_write_when_coded, coding[0], shards))
+
+    reads = ReadPool(files, txn.sizes, workers, processes=processes)
+    with ShardWriter(txn.root, txn.generation, shard_bytes=shard_bytes) as shards:
+        try:
+            for read in reads:
+                if txn.admit(read) and (batch := batcher.add(read)) is not None:
+                    submit(batch, shards)
+                    del batch
+                collect(False)
+            if (batch := batcher.flush()) is not None:
+                submit(batch, shards)
+                del batch
+            collect(True)
+        finally:
+            reads.close()
+            encode_pool.shutdown(wait=True, cancel_futures=True)
+            write_pool.shutdown(wait=True, cancel_futures=True)
+        t0 = perf_counter()
+        shards.close()  # the last shard's fsync: part of writing
+        closing = perf_counter() - t0
+    timings.add({"write": closing})
+    timings.busy("write", closing)
+    stages = timings.stages
+    timings.busy("read", (stages.get("read", 0.0) + stages.get("parse", 0.0)) / workers)
+    return shards.entries
