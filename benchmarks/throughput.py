@@ -31,6 +31,7 @@ import numpy as np  # noqa: E402
 import warp as wp  # noqa: E402
 
 from mocap_archive.archive import Archive, pack  # noqa: E402
+from mocap_archive.archive.report import LANES  # noqa: E402
 from mocap_archive.archive.shards import ShardWriter  # noqa: E402
 from mocap_archive.bvh import parse_bvh_text, write_bvh  # noqa: E402
 from mocap_archive.codec import CodecSettings, Encoder  # noqa: E402
@@ -228,7 +229,13 @@ def stage_shards(coded: list[bytes], counts, tmp: Path) -> list[dict]:
     return rows
 
 
+PACK_STAGES = ("read", "parse", "analyse", "plan", "search", "predict", "code", "encode", "write", "commit")
+TARGET_PACK_MB_S = 500.0
+
+
 def stage_pack(inputs, counts, backends, settings, clock, tmp: Path, pack_max: int) -> tuple[list[dict], Path | None]:
+    """``pack`` of up to ``pack_max`` distinct BVH files per backend and count, with the
+    pipeline's own stage seconds and busiest lane (``PackReport.timings``)."""
     rows, keep = [], None
     src_root = tmp / "bvh"
     src_root.mkdir()
@@ -254,12 +261,15 @@ def stage_pack(inputs, counts, backends, settings, clock, tmp: Path, pack_max: i
                     rows.append({**row, "note": why, "clips_per_s": 1 / per_clip, "extrapolated": True})
                 continue
             out = tmp / f"arch-{backend}-{n_eff}"
-            t_parse = _timed(lambda: [parse_bvh_text(p.read_bytes(), p) for p in sub])
             t0 = time.perf_counter()
             report = pack(sub, out, settings=settings, device=None if backend == "numpy" else backend)
             t = time.perf_counter() - t0
-            rows.append({**row, "packed": len(report.packed), "failed": len(report.failed), "seconds": t, "clips_per_s": n_eff / t, "bvh_mb_per_s": mb / t,
-                         "parse_seconds": t_parse, "parse_share": t_parse / t})
+            tm = report.timings
+            frames = report.totals()["frames"]
+            rows.append({**row, "packed": len(report.packed), "failed": len(report.failed), "seconds": t,
+                         "clips_per_s": n_eff / t, "bvh_mb_per_s": mb / t, "frames_per_s": frames / t,
+                         "read_workers": tm.read_workers, "stages": tm.stages, "lanes": tm.lanes, "limiting": tm.limiting})
+            print(f"pack {backend} {n_eff} files: {mb / t:.1f} MB/s, limited by {tm.limiting}", flush=True)
             per_clip = t / n_eff
             if keep is None or backend != "numpy":
                 if keep is not None and keep != out:
@@ -335,11 +345,6 @@ def main() -> None:
         res["pack"], arch = stage_pack(inputs, counts, backends, settings, clock, tmp, args.pack_max)
         print("pack done", flush=True)
         res["decode"] = stage_decode(arch, args.decodes) if arch else None
-        pack_dev = backends[-1]
-        n_prof = min(len(inputs), 3)
-        res["pack_profile"] = {"backend": pack_dev, "clips": n_prof, "top": top_profile(
-            lambda: pack(sorted((tmp / "bvh").iterdir())[:n_prof], tmp / "prof", settings=settings,
-                         device=None if pack_dev == "numpy" else pack_dev))}
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     res["peak_rss_mb"] = peak_rss_mb()
@@ -373,12 +378,19 @@ def targets(res: dict, backends: list[str]) -> list[dict]:
     packs = [r for r in res["pack"] if r["backend"] == dev and not r.get("extrapolated")]
     if packs:
         r = max(packs, key=lambda r: r["clips"])
-        out.append({"target": f"end-to-end pack ({dev}) limited by BVH parsing",
-                    "measured": f"parse is {100 * r['parse_share']:.0f} % of pack time ({r['bvh_mb_per_s']:.2f} MB/s "
-                                f"of BVH vs parse alone {res['parse']['mb_per_s']:.0f} MB/s)",
-                    "met": r["parse_share"] >= 0.5,
-                    "gap": None if r["parse_share"] >= 0.5 else
-                    f"pack runs {res['parse']['mb_per_s'] / r['bvh_mb_per_s']:.0f}x slower than parsing: the codec limits it"})
+        bound = r["limiting"] in ("read", "write")
+        lanes = ", ".join(f"{k} {v:.1f} s" for k, v in sorted(r["lanes"].items(), key=lambda kv: -kv[1]))
+        out.append({"target": f"end-to-end pack ({dev}) parse- or disk-bound (busiest lane read or write)",
+                    "measured": f"{r['clips']} files, {r['bvh_mb_per_s']:.1f} MB/s of BVH in {r['seconds']:.1f} s; lanes busy: {lanes}",
+                    "met": bound, "gap": None if bound else f"the {r['limiting']} lane limits it"})
+        if dev == "cuda":
+            fast = r["bvh_mb_per_s"] >= TARGET_PACK_MB_S
+            out.append({"target": f"end-to-end pack (cuda, >= 1,000 files) >= {TARGET_PACK_MB_S:.0f} MB/s of BVH",
+                        "measured": f"{r['bvh_mb_per_s']:.1f} MB/s over {r['clips']} files ({r['read_workers']} readers)",
+                        "met": fast and r["clips"] >= 1000,
+                        "gap": None if fast and r["clips"] >= 1000 else
+                        (f"{TARGET_PACK_MB_S / r['bvh_mb_per_s']:.1f}x short; limited by {r['limiting']}" if not fast
+                         else "fewer than 1,000 files: raise --pack-max")})
     if res.get("decode"):
         d = res["decode"]
         out.append({"target": f"decode by id < {TARGET_DECODE_P50_MS} ms p50 on the CPU",
@@ -418,10 +430,16 @@ def render(res: dict, cuda_note: str) -> str:
            "## Shard write", "", md_table(["clips", "MB", "MB/s", "note"],
                                           [[r["clips"], r["mb"], r["mb_per_s"], r["note"]] for r in res["shards"]]),
            "", "## End-to-end pack (BVH files -> archive)", "",
-           md_table(["backend", "clips", "packed", "BVH MB", "seconds", "clips/s", "BVH MB/s", "parse share", "note"],
-                    [[r["backend"], r["clips"], f(r.get("packed")), r["bvh_mb"], f(r.get("seconds")), r["clips_per_s"], f(r.get("bvh_mb_per_s")),
-                      f(r.get("parse_share")), ("extrapolated; " if r.get("extrapolated") else "") + r.get("note", "")]
-                     for r in res["pack"]])]
+           md_table(["backend", "clips", "packed", "BVH MB", "seconds", "clips/s", "BVH MB/s", "frames/s", "limited by", "note"],
+                    [[r["backend"], r["clips"], f(r.get("packed")), r["bvh_mb"], f(r.get("seconds")), r["clips_per_s"],
+                      f(r.get("bvh_mb_per_s")), f(r.get("frames_per_s")), f(r.get("limiting")),
+                      ("extrapolated; " if r.get("extrapolated") else "") + r.get("note", "")] for r in res["pack"]]),
+           "", "Pack stages (seconds, summed over the threads that ran them: read and parse over the read pool, the "
+           "encoder's stages over its CPU threads; encode = wall time inside encode_batch) and lanes (busy wall-seconds "
+           "of each lane of the overlapped pipeline; the busiest bounds the pack):", "",
+           md_table(["backend", "clips", "readers", *PACK_STAGES, *(f"lane {k}" for k in LANES)],
+                    [[r["backend"], r["clips"], r["read_workers"], *(r["stages"].get(k, 0.0) for k in PACK_STAGES),
+                      *(r["lanes"].get(k, 0.0) for k in LANES)] for r in res["pack"] if "stages" in r])]
     d = res.get("decode")
     if d:
         md += ["", f"## Decode by id (CPU, Warp-CPU decoder kernels): p50 {d['p50_ms']:.2f} ms, p99 {d['p99_ms']:.2f} ms over "
@@ -429,9 +447,6 @@ def render(res: dict, cuda_note: str) -> str:
                f"Batch decode (decode_many over {d['batch_clips']} clips): {d['batch_frames_per_s']:.0f} frames/s, "
                f"{d['batch_clips_per_s']:.1f} clips/s.", "", "Decode profile (cProfile over 20 decodes; self time):", "", "```",
                *d["profile"], "```"]
-    p = res.get("pack_profile")
-    if p:
-        md += ["", f"## Pack profile ({p['backend']}, {p['clips']} clips; cProfile, self time)", "", "```", *p["top"], "```"]
     return "\n".join(md)
 
 

@@ -157,13 +157,18 @@ def test_missing_ray_says_how_to_install(monkeypatch, sources: list[Path], tmp_p
     assert INSTALL_HINT in capsys.readouterr().err
 
 
-def test_workerplan_workers() -> None:
+def test_worker_plan() -> None:
     gpu = plan_workers({"CPU": 16, "GPU": 2}, None, None, "auto")
-    assert (gpu.workers, gpu.gpus, gpu.device, gpu.read_cpus) == (2, True, "cuda", 1.0)
+    assert (gpu.workers, gpu.gpus, gpu.device, gpu.read_cpus) == (2, 1.0, "cuda", 1.0)
+    shared = plan_workers({"CPU": 16, "GPU": 1}, None, None, "auto", gpus_per_worker=0.5)
+    assert (shared.workers, shared.gpus, shared.device) == (2, 0.5, "cuda")
     cpu = plan_workers({"CPU": 2}, None, None, "auto")
-    assert (cpu.workers, cpu.gpus, cpu.device, cpu.read_cpus) == (2, False, None, 0.0)
+    assert (cpu.workers, cpu.gpus, cpu.device, cpu.read_cpus) == (2, 0.0, None, 0.0)
     one = plan_workers({"CPU": 2, "GPU": 1}, 1, False, "cpu")
-    assert (one.workers, one.gpus, one.device, one.read_cpus) == (1, False, "cpu", 1.0)
-    for resources, workers, gpus in (({"CPU": 8, "GPU": 1}, 2, None), ({"CPU": 2}, 3, None), ({"CPU": 2}, None, True)):
+    assert (one.workers, one.gpus, one.device, one.read_cpus) == (1, 0.0, "cpu", 1.0)
+    for resources, workers, gpus, share in (
+        ({"CPU": 8, "GPU": 1}, 2, None, 1.0), ({"CPU": 8, "GPU": 1}, 3, None, 0.5), ({"CPU": 2}, 3, None, 1.0),
+        ({"CPU": 2}, None, True, 1.0), ({"CPU": 8, "GPU": 1}, None, None, 0.4), ({"CPU": 8, "GPU": 1}, None, None, 2.0),
+    ):
         with pytest.raises(SettingsError):
-            plan_workers(resources, workers, gpus, "auto")
+            plan_workers(resources, workers, gpus, "auto", share)

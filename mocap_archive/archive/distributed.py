@@ -211,25 +211,35 @@ class WorkerPlan:
     """How many encode actors of which kind, and the CPUs each read task asks for."""
 
     workers: int
-    gpus: bool
+    gpus: float  # per actor; 0 for CPU actors
     device: str | None
     read_cpus: float  # per read task; 0 when the actors hold every CPU
 
 
-def plan_workers(resources: dict[str, float], workers: int | None, use_gpus: bool | None, device: str | None) -> WorkerPlan:
-    """One encode actor per GPU of the cluster (``use_gpus``, default when it has any), else
-    one per CPU; ``workers`` caps them."""
-    gpus = int(resources.get("GPU", 0))
+def plan_workers(
+    resources: dict[str, float],
+    workers: int | None,
+    use_gpus: bool | None,
+    device: str | None,
+    gpus_per_worker: float = 1.0,
+) -> WorkerPlan:
+    """One encode actor per GPU of the cluster (``use_gpus``, default when it has any; with
+    ``gpus_per_worker`` 0.5, two share each GPU), else one per CPU; ``workers`` caps them."""
+    gpus = resources.get("GPU", 0)
     cpus = int(resources.get("CPU", 0))
     on_gpus = gpus > 0 if use_gpus is None else use_gpus
     if workers is not None and workers < 1:
         raise SettingsError(f"workers must be at least 1, got {workers}")
+    if not 0 < gpus_per_worker <= 1 or (gpus_per_worker < 1 and round(1 / gpus_per_worker) * gpus_per_worker != 1):
+        raise SettingsError(f"gpus_per_worker must be 1, 1/2, 1/3, ..., got {gpus_per_worker}")
     if on_gpus:
         if gpus < 1:
             raise SettingsError("use_gpus=True, but the Ray cluster has no GPUs")
-        n = workers or gpus
-        if n > gpus:
-            raise SettingsError(f"{n} GPU workers asked for, but the Ray cluster has {gpus} GPUs")
+        most = int(gpus / gpus_per_worker + 1e-9)
+        n = workers or most
+        if n > most:
+            share = "" if gpus_per_worker == 1 else f" at {gpus_per_worker:g} GPU per worker"
+            raise SettingsError(f"{n} GPU workers asked for, but the Ray cluster has {gpus:g} GPUs{share}")
     else:
         if cpus < 1:
             raise SettingsError("the Ray cluster has no CPUs")
@@ -239,7 +249,7 @@ def plan_workers(resources: dict[str, float], workers: int | None, use_gpus: boo
     if device == "auto":
         device = "cuda" if on_gpus else None
     # each actor holds one CPU; reads get CPUs of their own where some are left, else share them
-    return WorkerPlan(n, on_gpus, device, 1.0 if cpus - n >= 1 else 0.0)
+    return WorkerPlan(n, gpus_per_worker if on_gpus else 0.0, device, 1.0 if cpus - n >= 1 else 0.0)
 
 
 @contextmanager
@@ -271,6 +281,7 @@ def pack_distributed(
     settings: CodecSettings | None = None,
     workers: int | None = None,
     use_gpus: bool | None = None,
+    gpus_per_worker: float = 1.0,
     device: str | None = "auto",
     shard_bytes: int = DEFAULT_SHARD_BYTES,
     clip_ids: Sequence[str] | None = None,
@@ -293,6 +304,8 @@ def pack_distributed(
             address. A Ray connection already made in this process is used as it is.
         workers: encode actors (default one per GPU, else one per CPU of the cluster).
         use_gpus: GPU actors (None: when the cluster has GPUs).
+        gpus_per_worker: each GPU actor's share of a GPU (0.5: two actors per GPU, so one's
+            host work overlaps the other's kernels).
         device: the encoder device inside the actors; ``"auto"``: ``"cuda"`` (the actor's own
             GPU) on GPU actors, None (the numpy reference path, as :func:`pack`'s default) on
             CPU actors.
@@ -316,7 +329,7 @@ def pack_distributed(
             root, settings, start=State.empty(), committed=committed, files=files, created=created, on_progress=on_progress
         )
         with txn.aborting(), _connected(ray, address):
-            plan = plan_workers(ray.cluster_resources(), workers, use_gpus, device)
+            plan = plan_workers(ray.cluster_resources(), workers, use_gpus, device, gpus_per_worker)
             run = _Run(ray, plan, txn, files, shard_bytes, retries, _fault)
             try:
                 run.go(batcher, read_files)
@@ -342,7 +355,7 @@ class _Run:
         self.shards: dict[int, list[ShardEntry]] = {}  # per batch, from its one result
         opts: dict[str, Any] = {"max_restarts": retries, "max_task_retries": retries, "num_cpus": 1}
         if plan.gpus:
-            opts["num_gpus"] = 1
+            opts["num_gpus"] = plan.gpus
         actor_cls = ray.remote(_EncodeWorker).options(**opts)
         self.actors = [
             actor_cls.remote(str(txn.root), txn.generation, txn.settings.to_dict(), plan.device, k, shard_bytes, fault)

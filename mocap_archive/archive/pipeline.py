@@ -15,25 +15,35 @@ Double-buffered: while batch k encodes, batch k+1 is being parsed and batch k-1 
 driver hands batch k+1 over only once batch k is encoded, so at most two batches of parsed
 motion exist. Host memory of a pack is therefore about
 
-    2 x (batch motion: 8 bytes x channels x frames, at most 48 bytes x (batch_samples + the
-         largest clip's frames x joints))
-    + read-ahead (at most 2 x workers files, READ_AHEAD_BYTES of text, each with its motion)
+    2 x batch motion (8 bytes x channels x frames: at most 48 bytes x (batch_samples + the
+        largest clip's frames x joints), ~18.5 bytes a sample on CMU rigs)
+    + the read-ahead (at most 2 x workers files and READ_AHEAD_BYTES of text, each with its
+      motion, about 0.6x its text)
     + the encoder's working memory (its group budget, ``encode_batch(max_bytes=)``: 2 GiB on
       the CPU; on CUDA most of it is device memory)
-    + the coded bytes of two batches and ~300 bytes of index row per clip of the whole run,
+    + the coded bytes of two batches and ~300 bytes of index row per clip of the whole run
+    + with a process pool, ~225 MB RSS per reader process (its imports; much of it shared
+      libraries),
 
-with the defaults (4M samples; 16 workers) under 0.5 GB beside the encoder's budget, however
-large the library (``benchmarks/multi_gpu.py`` and ``throughput.py`` record the peak RSS).
+with the defaults (4M samples, 16 threads) at most 2 x 200 MB + 256 MB of text with its motion,
+~160 MB + the read-ahead on CMU clips, however large the library. Measured (2-core CPU machine,
+``device="cpu"``): 60 CMU files with 1M-sample batches held at most 47.9 MB of parsed motion at
+once (the formula: 55.2 MB); 120 files (300 MB of BVH) peaked at 1.73-1.76 GB RSS, against
+1.66-1.73 GB for the sequential pack it replaced: the encoder's budget dominates.
 
-**Threads or processes for reading.** Measured on the 2-core CPU machine (CMU dev files): a
-parse thread holds the GIL for about 40-50 % of its time (header tokenising, line starts,
-array set-up; only the Warp launch and sha256 release it), so a thread pool stops scaling at
-about 2x one core, whatever the host has. A process pool scales with the cores; shipping the
-parsed float64 motion back costs the driver 0.3-0.6 ms a file (pickled copies, ~600 MB/s per
-core), but starting the workers (spawn, imports, Warp's CPU kernels) about 2.5 s. So: threads
-where they are as fast (up to 3 workers) or where the pack is too small to repay the start
-(under :data:`PROCESS_POOL_MIN_BYTES` of BVH), a process pool otherwise (a 16-core GPU host
-packing a library).
+**Threads or processes for reading.** Measured on the 2-core CPU machine (120 replicated CMU
+files, 300 MB, the read stage alone, best of 2, loaded): threads 112 MB/s with one, 155 MB/s
+with two (1.39x); processes 81-84 MB/s with one and 116-128 MB/s with two once started, but
+starting two took 1.8-1.95 s (spawn, imports, Warp's CPU kernels), and shipping the parsed
+float64 motion back costs a process about a quarter of its rate. Threads stop scaling early: a
+parse thread holds the GIL for about 40-50 % of its time (header tokenising, line starts, array
+set-up; only the Warp launch, file reads and sha256 release it, measured with a counting
+probe thread), so a thread pool tops out near 2-2.5x one core, about 250-450 MB/s on the GPU
+host's 16 cores (one core parses 199 MB/s there), below the 500 MB/s a pack must reach, while
+16 processes give about 16 x 0.75 cores. So: threads up to 3 workers, or where the pack is too
+small to repay the start (under :data:`PROCESS_POOL_MIN_BYTES` of BVH: at ~1 GB/s against
+~250 MB/s, 2 s of start pay back after ~600 MB); a process pool otherwise (a library on a
+16-core GPU host).
 """
 
 from __future__ import annotations
@@ -70,8 +80,8 @@ __all__ = ["READ_AHEAD_BYTES", "PROCESS_POOL_MIN_BYTES", "PROCESS_POOL_MIN_WORKE
 
 #: BVH text being read and parsed ahead of the driver at most (one file always goes)
 READ_AHEAD_BYTES = 256 << 20
-#: a read pool of processes pays for its start (~2.5 s) only past this much BVH text
-PROCESS_POOL_MIN_BYTES = 256 << 20
+#: a read pool of processes pays for its start (~2 s) only past this much BVH text
+PROCESS_POOL_MIN_BYTES = 512 << 20
 #: below this many readers, threads parse as fast as processes (the GIL caps them near 2x)
 PROCESS_POOL_MIN_WORKERS = 4
 
