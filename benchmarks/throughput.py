@@ -345,6 +345,11 @@ def main() -> None:
         res["pack"], arch = stage_pack(inputs, counts, backends, settings, clock, tmp, args.pack_max)
         print("pack done", flush=True)
         res["decode"] = stage_decode(arch, args.decodes) if arch else None
+        pack_dev = backends[-1]
+        n_prof = min(len(inputs), 3)
+        res["pack_profile"] = {"backend": pack_dev, "clips": n_prof, "top": top_profile(
+            lambda: pack(sorted((tmp / "bvh").iterdir())[:n_prof], tmp / "prof", settings=settings,
+                         device=None if pack_dev == "numpy" else pack_dev))}
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     res["peak_rss_mb"] = peak_rss_mb()
@@ -447,6 +452,9 @@ def render(res: dict, cuda_note: str) -> str:
                f"Batch decode (decode_many over {d['batch_clips']} clips): {d['batch_frames_per_s']:.0f} frames/s, "
                f"{d['batch_clips_per_s']:.1f} clips/s.", "", "Decode profile (cProfile over 20 decodes; self time):", "", "```",
                *d["profile"], "```"]
+    p = res.get("pack_profile")
+    if p:
+        md += ["", f"## Pack profile ({p['backend']}, {p['clips']} clips; cProfile, self time)", "", "```", *p["top"], "```"]
     return "\n".join(md)
 
 

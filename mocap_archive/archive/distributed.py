@@ -129,7 +129,7 @@ def worker_device(device: str | None, gpu_ids: Sequence[str], visible: str | Non
     return f"cuda:{listed.index(gpu)}"
 
 
-class _EncodeWorker:
+class _EncodeActor:
     """Encode actor: one per GPU (or CPU). Holds an :class:`Encoder`; runs the encode and the
     write stage of a batch, into shard files of its own."""
 
@@ -356,7 +356,7 @@ class _Run:
         opts: dict[str, Any] = {"max_restarts": retries, "max_task_retries": retries, "num_cpus": 1}
         if plan.gpus:
             opts["num_gpus"] = plan.gpus
-        actor_cls = ray.remote(_EncodeWorker).options(**opts)
+        actor_cls = ray.remote(_EncodeActor).options(**opts)
         self.actors = [
             actor_cls.remote(str(txn.root), txn.generation, txn.settings.to_dict(), plan.device, k, shard_bytes, fault)
             for k in range(plan.workers)
@@ -407,7 +407,7 @@ class _Run:
         while min(self.load) >= 2:  # keep at most two tasks queued per actor: memory stays bounded
             self._poll(None)
         k = self.load.index(min(self.load))
-        reads = [replace(f, clip=None) for f in batch.files]
+        reads = [replace(f, clip=None, skeleton=None) for f in batch.files]  # the clips travel as objects
         fut = self.actors[k].encode.remote(batch.number, reads, *clip_refs)
         self.in_flight[fut] = k
         self.load[k] += 1
