@@ -9,8 +9,8 @@ It runs the stages of :func:`pack` (:mod:`mocap_archive.archive.stages`) in othe
 * the **driver** feeds the very :class:`~.transaction.Transaction` of :func:`pack`: it admits
   the files in source order (duplicates, aliases, id collisions, failures) and groups the
   admitted ones with a :class:`~.stages.Batcher`;
-* **encode actors**, one per GPU (``num_gpus=1``, Warp initialised inside the actor, its
-  device the GPU Ray assigned it) or, on a cluster without GPUs, one per CPU (``num_cpus=1``,
+* **encode actors**, one per GPU (``num_gpus=1``, or a share with ``gpus_per_worker``; Warp
+  initialised inside the actor, its device the GPU Ray assigned it) or, on a cluster without GPUs, one per CPU (``num_cpus=1``,
   the numpy path), run :func:`~.stages.encode_stage` and :func:`~.stages.write_stage` on a
   batch, into shard files of their own straight in the archive folder
   (``shards/shard-w<worker>-<batch>-<generation>-<part>-<token>.bin``), fsynced, and return
@@ -174,23 +174,27 @@ class _EncodeActor:
         coded = encode_stage(self.encoder, batch, self.info.device)
         del batch, clips
         t0 = time.perf_counter()
-        stem = f"shard-w{self.info.worker:02d}-{number:05d}"
-        writer = _FaultyShards if self.fault and self.fault["batch"] == number else ShardWriter
-        with writer(self.root, self.generation, shard_bytes=self.shard_bytes, stem=stem) as shards:
-            if isinstance(shards, _FaultyShards):
-                shards.fault, shards.label = self.fault, f"worker {self.info.worker}, batch {number}"
+        with self._shards(number) as shards:
             result = write_stage(coded, shards, worker=self.info.worker)
         result.write_seconds = time.perf_counter() - t0  # the fsyncs included
         result.shards = list(shards.entries)
         return result
+
+    def _shards(self, number: int) -> ShardWriter:
+        stem = f"shard-w{self.info.worker:02d}-{number:05d}"
+        if self.fault and self.fault["batch"] == number:
+            label = f"worker {self.info.worker}, batch {number}"
+            return _FaultyShards(self.root, self.generation, self.fault, label, shard_bytes=self.shard_bytes, stem=stem)
+        return ShardWriter(self.root, self.generation, shard_bytes=self.shard_bytes, stem=stem)
 
 
 class _FaultyShards(ShardWriter):
     """Test hook: after the first clip of a batch is written, die (``crash``, once per marker
     file: Ray restarts the actor and retries) or raise (``raise``: a failure for good)."""
 
-    fault: dict
-    label: str
+    def __init__(self, root: Path, generation: int, fault: dict, label: str, **kw: Any) -> None:
+        super().__init__(root, generation, **kw)
+        self.fault, self.label = fault, label
 
     def write(self, data: bytes) -> tuple[str, int]:
         place = super().write(data)
