@@ -229,13 +229,16 @@ def stage_shards(coded: list[bytes], counts, tmp: Path) -> list[dict]:
     return rows
 
 
-PACK_STAGES = ("read", "parse", "analyse", "plan", "search", "predict", "code", "encode", "write", "commit")
+PACK_STAGES = ("first_read", "read", "parse", "analyse", "plan", "search", "predict", "code", "encode", "write", "commit")
 TARGET_PACK_MB_S = 500.0
 
 
-def stage_pack(inputs, counts, backends, settings, clock, tmp: Path, pack_max: int) -> tuple[list[dict], Path | None]:
+def stage_pack(inputs, counts, backends, settings, clock, tmp: Path, pack_max: int,
+               readers: str = "auto") -> tuple[list[dict], Path | None]:
     """``pack`` of up to ``pack_max`` distinct BVH files per backend and count, with the
-    pipeline's own stage seconds and busiest lane (``PackReport.timings``)."""
+    pipeline's own stage seconds and busiest lane (``PackReport.timings``); ``readers``: the
+    read pool ("auto": pack's own choice, "threads", "processes")."""
+    read_processes = {"auto": None, "threads": False, "processes": True}[readers]
     rows, keep = [], None
     src_root = tmp / "bvh"
     src_root.mkdir()
@@ -262,13 +265,15 @@ def stage_pack(inputs, counts, backends, settings, clock, tmp: Path, pack_max: i
                 continue
             out = tmp / f"arch-{backend}-{n_eff}"
             t0 = time.perf_counter()
-            report = pack(sub, out, settings=settings, device=None if backend == "numpy" else backend)
+            report = pack(sub, out, settings=settings, device=None if backend == "numpy" else backend,
+                          read_processes=read_processes)
             t = time.perf_counter() - t0
             tm = report.timings
             frames = report.totals()["frames"]
             rows.append({**row, "packed": len(report.packed), "failed": len(report.failed), "seconds": t,
                          "clips_per_s": n_eff / t, "bvh_mb_per_s": mb / t, "frames_per_s": frames / t,
-                         "read_workers": tm.read_workers, "stages": tm.stages, "lanes": tm.lanes, "limiting": tm.limiting})
+                         "read_workers": tm.read_workers, "read_pool": tm.read_pool, "stages": tm.stages, "lanes": tm.lanes,
+                         "limiting": tm.limiting})
             print(f"pack {backend} {n_eff} files: {mb / t:.1f} MB/s, limited by {tm.limiting}", flush=True)
             per_clip = t / n_eff
             if keep is None or backend != "numpy":
@@ -308,6 +313,8 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=RESULTS)
     parser.add_argument("--numpy-max", type=int, default=3, help="clips the numpy reference encoder runs")
     parser.add_argument("--pack-max", type=int, default=20, help="most BVH files packed end to end")
+    parser.add_argument("--pack-readers", choices=("auto", "threads", "processes"), default="auto",
+                        help="the end-to-end pack's read pool (auto: pack's own choice by cores and size)")
     parser.add_argument("--stage-budget", type=float, default=90.0, help="seconds one timed run may take")
     parser.add_argument("--deadline", type=float, default=270.0, help="seconds for the whole run")
     parser.add_argument("--decodes", type=int, default=200)
@@ -342,7 +349,7 @@ def main() -> None:
     tmp = Path(tempfile.mkdtemp(prefix="mocap-throughput-"))
     try:
         res["shards"] = stage_shards(coded, counts, tmp)
-        res["pack"], arch = stage_pack(inputs, counts, backends, settings, clock, tmp, args.pack_max)
+        res["pack"], arch = stage_pack(inputs, counts, backends, settings, clock, tmp, args.pack_max, args.pack_readers)
         print("pack done", flush=True)
         res["decode"] = stage_decode(arch, args.decodes) if arch else None
         pack_dev = backends[-1]
@@ -391,7 +398,8 @@ def targets(res: dict, backends: list[str]) -> list[dict]:
         if dev == "cuda":
             fast = r["bvh_mb_per_s"] >= TARGET_PACK_MB_S
             out.append({"target": f"end-to-end pack (cuda, >= 1,000 files) >= {TARGET_PACK_MB_S:.0f} MB/s of BVH",
-                        "measured": f"{r['bvh_mb_per_s']:.1f} MB/s over {r['clips']} files ({r['read_workers']} readers)",
+                        "measured": f"{r['bvh_mb_per_s']:.1f} MB/s over {r['clips']} files ({r['read_workers']} "
+                                    f"{r['read_pool']} reading, {r['stages'].get('first_read', 0):.1f} s to the first file)",
                         "met": fast and r["clips"] >= 1000,
                         "gap": None if fast and r["clips"] >= 1000 else
                         (f"{TARGET_PACK_MB_S / r['bvh_mb_per_s']:.1f}x short; limited by {r['limiting']}" if not fast
@@ -443,7 +451,8 @@ def render(res: dict, cuda_note: str) -> str:
            "encoder's stages over its CPU threads; encode = wall time inside encode_batch) and lanes (busy wall-seconds "
            "of each lane of the overlapped pipeline; the busiest bounds the pack):", "",
            md_table(["backend", "clips", "readers", *PACK_STAGES, *(f"lane {k}" for k in LANES)],
-                    [[r["backend"], r["clips"], r["read_workers"], *(r["stages"].get(k, 0.0) for k in PACK_STAGES),
+                    [[r["backend"], r["clips"], f"{r['read_workers']} {r['read_pool']}",
+                      *(r["stages"].get(k, 0.0) for k in PACK_STAGES),
                       *(r["lanes"].get(k, 0.0) for k in LANES)] for r in res["pack"] if "stages" in r])]
     d = res.get("decode")
     if d:

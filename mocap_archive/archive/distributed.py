@@ -402,10 +402,11 @@ class _Run:
         self.txn.progress()
         stages = self.txn.timings.stages
         readers = max(1, int(self.ray.cluster_resources().get("CPU", 1)) - (self.plan.workers if self.plan.read_cpus else 0))
-        self.txn.timings.read_workers, self.txn.timings.encode_workers = readers, self.plan.workers
-        self.txn.timings.busy("read", (stages.get("read", 0.0) + stages.get("parse", 0.0)) / readers)
+        timings = self.txn.timings
+        timings.read_workers, timings.read_pool, timings.encode_workers = readers, "ray", self.plan.workers
+        timings.busy("read", (stages.get("read", 0.0) + stages.get("parse", 0.0)) / readers)
         # an actor encodes, then writes its batch: one lane per actor
-        self.txn.timings.busy("encode", (stages.get("encode", 0.0) + stages.get("write", 0.0)) / self.plan.workers)
+        timings.busy("encode", (stages.get("encode", 0.0) + stages.get("write", 0.0)) / self.plan.workers)
 
     def _submit(self, batch: Batch, clip_refs: list[Any]) -> None:
         while min(self.load) >= 2:  # keep at most two tasks queued per actor: memory stays bounded

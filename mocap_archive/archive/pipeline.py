@@ -76,7 +76,9 @@ from mocap_archive.errors import MocapArchiveError
 if TYPE_CHECKING:
     from mocap_archive.codec import Encoder
 
-__all__ = ["READ_AHEAD_BYTES", "PROCESS_POOL_MIN_BYTES", "PROCESS_POOL_MIN_WORKERS", "use_processes", "ReadPool", "run_pipeline"]
+__all__ = [
+    "READ_AHEAD_BYTES", "PROCESS_POOL_MIN_BYTES", "PROCESS_POOL_MIN_WORKERS", "use_processes", "ReadPool", "run_pipeline"
+]
 
 #: BVH text being read and parsed ahead of the driver at most (one file always goes)
 READ_AHEAD_BYTES = 256 << 20
@@ -105,7 +107,8 @@ def _init_reader() -> None:
 
 class ReadPool:
     """:func:`read_source` of every file on a pool, yielded in source order, with at most
-    ``2 x workers`` files and ``ahead_bytes`` of text in flight."""
+    ``2 x workers`` files and ``ahead_bytes`` of text in flight. A process pool is handed its
+    first files at once, so its workers start while the caller gets ready."""
 
     def __init__(
         self,
@@ -117,9 +120,12 @@ class ReadPool:
         ahead_bytes: int = READ_AHEAD_BYTES,
     ) -> None:
         self.files, self.sizes, self.workers, self.ahead_bytes = files, sizes, workers, ahead_bytes
+        self.pending: deque[Future[ReadFile]] = deque()
+        self.ahead = self.next = 0
         self.executor: Executor
         if processes:
             self.executor = ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_init_reader)
+            self._fill()
         else:
             import warp as wp
 
@@ -128,22 +134,26 @@ class ReadPool:
             wp.load_module(parse, device="cpu")  # once, before threads launch it (loading is not thread-safe)
             self.executor = ThreadPoolExecutor(workers, thread_name_prefix="mocap-read")
 
+    def _fill(self) -> None:
+        files, sizes = self.files, self.sizes
+        while self.next < len(files) and (
+            not self.pending or (len(self.pending) < 2 * self.workers and self.ahead + sizes[self.next] <= self.ahead_bytes)
+        ):
+            self.pending.append(self.executor.submit(read_source, self.next, files[self.next]))
+            self.ahead += sizes[self.next]
+            self.next += 1
+
     def __iter__(self) -> Iterator[ReadFile]:
-        pending: deque[Future[ReadFile]] = deque()
-        ahead = nxt = 0
-        while nxt < len(self.files) or pending:
-            while nxt < len(self.files) and (
-                not pending or (len(pending) < 2 * self.workers and ahead + self.sizes[nxt] <= self.ahead_bytes)
-            ):
-                pending.append(self.executor.submit(read_source, nxt, self.files[nxt]))
-                ahead += self.sizes[nxt]
-                nxt += 1
-            i = nxt - len(pending)
+        while True:
+            self._fill()
+            if not self.pending:
+                return
+            i = self.next - len(self.pending)
             try:
-                read = pending.popleft().result()
+                read = self.pending.popleft().result()
             except BrokenProcessPool:
                 raise MocapArchiveError(f"a read worker process died while reading {self.files[i].path}") from None
-            ahead -= self.sizes[i]
+            self.ahead -= self.sizes[i]
             yield read
 
     def close(self) -> None:
@@ -152,6 +162,54 @@ class ReadPool:
 
 def _write_when_coded(coding: Future[CodedBatch], shards: ShardWriter) -> BatchResult:
     return write_stage(coding.result(), shards)
+
+
+class _Lanes:
+    """The driver's side of the overlapped stages: admission on the calling thread, one encode
+    thread, one write thread, joined by the hand-off that keeps two batches of motion at most."""
+
+    def __init__(self, txn: Transaction, encoder: Encoder, device: str | None, shards: ShardWriter) -> None:
+        self.txn, self.encoder, self.device, self.shards = txn, encoder, device, shards
+        self.encode_pool = ThreadPoolExecutor(1, thread_name_prefix="mocap-encode")
+        self.write_pool = ThreadPoolExecutor(1, thread_name_prefix="mocap-write")
+        self.writes: deque[Future[BatchResult]] = deque()
+        self.coding: Future[CodedBatch] | None = None  # the batch being encoded, if any
+
+    def run(self, reads: Iterator[ReadFile], batcher: Batcher, started: float) -> None:
+        """Admit every file read, encode and write its batches; returns once all are written
+        (on an error, once the stages have stopped, so the shard writer may be removed)."""
+        txn = self.txn
+        try:
+            for read in reads:
+                if read.index == 0:
+                    txn.timings.add({"first_read": perf_counter() - started})
+                if txn.admit(read) and (batch := batcher.add(read)) is not None:
+                    self._submit(batch)
+                    del batch
+                self._collect(block=False)
+            if (batch := batcher.flush()) is not None:
+                self._submit(batch)
+                del batch
+            self._collect(block=True)
+        finally:
+            self.encode_pool.shutdown(wait=True, cancel_futures=True)
+            self.write_pool.shutdown(wait=True, cancel_futures=True)
+
+    def _collect(self, block: bool) -> None:
+        while self.writes and (block or self.writes[0].done()):
+            result = self.writes.popleft().result()
+            self.txn.timings.busy("encode", result.encode_seconds)
+            self.txn.timings.busy("write", result.write_seconds)
+            self.txn.add(result)
+
+    def _submit(self, batch: Batch) -> None:
+        if self.coding is not None:  # hand batch k+1 over once batch k is encoded
+            while not self.coding.done():
+                wait([self.coding, self.writes[0]], return_when=FIRST_COMPLETED)
+                self._collect(block=False)
+            self.coding.result()  # an encode that failed raises here
+        self.coding = self.encode_pool.submit(encode_stage, self.encoder, batch, self.device)
+        self.writes.append(self.write_pool.submit(_write_when_coded, self.coding, self.shards))
 
 
 def run_pipeline(
@@ -171,52 +229,22 @@ def run_pipeline(
     process pool (None: :func:`use_processes`)."""
     workers = max(1, read_workers or os.cpu_count() or 1)
     processes = use_processes(workers, sum(txn.sizes)) if read_processes is None else read_processes
-    if device is not None:
-        from mocap_archive.codec.stages import load_kernels
-
-        load_kernels(device)  # before the encode thread and the readers launch kernels at once
     timings = txn.timings
-    timings.read_workers = workers
-    encode_pool = ThreadPoolExecutor(1, thread_name_prefix="mocap-encode")
-    write_pool = ThreadPoolExecutor(1, thread_name_prefix="mocap-write")
-    writes: deque[Future[BatchResult]] = deque()
-    coding: list[Future[CodedBatch]] = []  # the batch being encoded, if any
+    timings.read_workers, timings.read_pool = workers, "processes" if processes else "threads"
+    started = perf_counter()
+    reads = ReadPool(files, txn.sizes, workers, processes=processes)  # reader processes start now ...
+    try:
+        if device is not None:
+            from mocap_archive.codec.stages import load_kernels
 
-    def collect(block: bool) -> None:
-        while writes and (block or writes[0].done()):
-            result = writes.popleft().result()
-            timings.busy("encode", result.encode_seconds)
-            timings.busy("write", result.write_seconds)
-            txn.add(result)
-
-    def submit(batch: Batch, shards: ShardWriter) -> None:
-        if coding:  # hand batch k+1 over once batch k is encoded: two batches of motion at most
-            while not coding[0].done():
-                wait([coding[0], writes[0]], return_when=FIRST_COMPLETED)
-                collect(False)
-            coding.pop().result()  # an encode that failed raises here
-        coding.append(encode_pool.submit(encode_stage, encoder, batch, device))
-        writes.append(write_pool.submit(_write_when_coded, coding[0], shards))
-
-    reads = ReadPool(files, txn.sizes, workers, processes=processes)
-    with ShardWriter(txn.root, txn.generation, shard_bytes=shard_bytes) as shards:
-        try:
-            for read in reads:
-                if txn.admit(read) and (batch := batcher.add(read)) is not None:
-                    submit(batch, shards)
-                    del batch
-                collect(False)
-            if (batch := batcher.flush()) is not None:
-                submit(batch, shards)
-                del batch
-            collect(True)
-        finally:
-            reads.close()
-            encode_pool.shutdown(wait=True, cancel_futures=True)
-            write_pool.shutdown(wait=True, cancel_futures=True)
-        t0 = perf_counter()
-        shards.close()  # the last shard's fsync: part of writing
-        closing = perf_counter() - t0
+            load_kernels(device)  # ... while this loads, before the encode thread and reader threads launch any
+        with ShardWriter(txn.root, txn.generation, shard_bytes=shard_bytes) as shards:
+            _Lanes(txn, encoder, device, shards).run(reads, batcher, started)
+            t0 = perf_counter()
+            shards.close()  # the last shard's fsync: part of writing
+            closing = perf_counter() - t0
+    finally:
+        reads.close()
     timings.add({"write": closing})
     timings.busy("write", closing)
     stages = timings.stages

@@ -78,8 +78,9 @@ class StageTimes:
     ``stages``: seconds per stage, summed over the threads or processes that ran it: "read"
     (bytes and sha256) and "parse" (BVH text to a clip) on the read pool; the encoder's own
     stages as ``Encoder.encode_batch(timings=...)`` reports them ("analyse", "plan", "search",
-    "predict", "code"; on a CPU device summed over its threads); "write" (shard files) and
-    "commit" (index tables and manifest).
+    "predict", "code"; on a CPU device summed over its threads), "encode" (the wall time inside
+    ``encode_batch``), "write" (shard files), "commit" (index tables and manifest) and, for a
+    local pack, "first_read" (from the start to the first file read: the read pool's start).
 
     ``lanes``: busy wall-seconds of each lane of the pipeline (:data:`LANES`): "read" is the
     read and parse seconds divided by the pool's workers (their share of the wall clock when
@@ -90,6 +91,7 @@ class StageTimes:
     stages: dict[str, float] = field(default_factory=dict)
     lanes: dict[str, float] = field(default_factory=dict)
     read_workers: int = 1
+    read_pool: str = ""  # "threads", "processes" or "ray"
     encode_workers: int = 1
 
     def add(self, stages: dict[str, float]) -> None:

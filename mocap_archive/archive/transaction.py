@@ -151,7 +151,8 @@ class Transaction:
         for i, d in self.admission.duplicates:  # a copy of a clip that failed to encode fails with it
             if d.duplicate_of in lost:
                 f = lost[d.duplicate_of]
-                failed.append((i, FailedFile(d.source_path, d.clip_id, f.error, f"same bytes as {d.duplicate_of!r}: {f.reason}", f.line)))
+                reason = f"same bytes as {d.duplicate_of!r}: {f.reason}"
+                failed.append((i, FailedFile(d.source_path, d.clip_id, f.error, reason, f.line)))
             else:
                 duplicates.append(d)
         report.failed = [f for _, f in sorted(failed, key=lambda kf: kf[0])]
@@ -208,7 +209,8 @@ class Transaction:
         if not aliases:
             return []
         wanted = pa.array(sorted({d.duplicate_of for d in aliases}), pa.string())
-        hits = index.filter(pc.and_(pc.is_in(index.column("clip_id"), value_set=wanted), pc.is_null(index.column("alias_of"))))
+        stored_rows = pc.and_(pc.is_in(index.column("clip_id"), value_set=wanted), pc.is_null(index.column("alias_of")))
+        hits = index.filter(stored_rows)
         stored = {r["clip_id"]: r for r in hits.to_pylist()}
         packed_at = now_utc()
         return [alias_row(stored[d.duplicate_of], d.clip_id, d.source_path, packed_at) for d in aliases]
