@@ -42,7 +42,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import RESULTS, cpu_name, cuda_available, md_table, peak_rss_mb, write_results  # noqa: E402
-from throughput import base_inputs, variant  # noqa: E402
+from throughput import base_inputs, write_replicas  # noqa: E402
 
 from mocap_archive.archive import Archive, pack  # noqa: E402
 from mocap_archive.archive.distributed import pack_distributed  # noqa: E402
@@ -50,18 +50,6 @@ from mocap_archive.archive.report import LANES  # noqa: E402
 
 PLACE = ("shard", "offset", "packed_at")
 TARGET_EFFICIENCY = 0.9
-
-
-def write_inputs(count: int, folder: Path) -> tuple[list[Path], str]:
-    inputs, source = base_inputs()
-    folder.mkdir(parents=True)
-    files = []
-    for i in range(count):
-        name, data = inputs[i % len(inputs)]
-        path = folder / f"{i:05d}_{Path(name).stem}.bvh"
-        path.write_bytes(variant(data, i // len(inputs)))
-        files.append(path)
-    return files, source
 
 
 def content(root: Path) -> tuple[list[dict], dict[str, bytes]]:
@@ -146,7 +134,8 @@ def main() -> None:
     tmp = Path(tempfile.mkdtemp(prefix="multi-gpu-"))
     note = ""
     try:
-        files, source = write_inputs(clips, tmp / "bvh")
+        inputs, source = base_inputs()
+        files = write_replicas(inputs, clips, tmp / "bvh")
         bvh_mb = sum(p.stat().st_size for p in files) / 1e6
         print(f"{len(files)} files, {bvh_mb:.0f} MB of BVH; device {device}; GPUs {gpus or 'none'}; workers {counts}", flush=True)
         probe = files[: min(len(files), 8)]

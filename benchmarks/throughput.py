@@ -233,6 +233,19 @@ PACK_STAGES = ("first_read", "read", "parse", "analyse", "plan", "search", "pred
 TARGET_PACK_MB_S = 500.0
 
 
+def write_replicas(inputs: list[tuple[str, bytes]], count: int, folder: Path) -> list[Path]:
+    """``count`` BVH files in ``folder`` replicating ``inputs``, each replica's bytes distinct
+    (:func:`variant`), so a pack sees no duplicates."""
+    folder.mkdir(parents=True)
+    files = []
+    for i in range(count):
+        name, data = inputs[i % len(inputs)]
+        path = folder / f"{i:05d}_{Path(name).stem}.bvh"
+        path.write_bytes(variant(data, i // len(inputs)))
+        files.append(path)
+    return files
+
+
 def stage_pack(inputs, counts, backends, settings, clock, tmp: Path, pack_max: int,
                readers: str = "auto") -> tuple[list[dict], Path | None]:
     """``pack`` of up to ``pack_max`` distinct BVH files per backend and count, with the
@@ -240,15 +253,7 @@ def stage_pack(inputs, counts, backends, settings, clock, tmp: Path, pack_max: i
     read pool ("auto": pack's own choice, "threads", "processes")."""
     read_processes = {"auto": None, "threads": False, "processes": True}[readers]
     rows, keep = [], None
-    src_root = tmp / "bvh"
-    src_root.mkdir()
-    need = min(max(counts), pack_max)
-    files = []
-    for i in range(need):
-        name, data = inputs[i % len(inputs)]
-        p = src_root / f"{i:05d}_{Path(name).stem}.bvh"
-        p.write_bytes(variant(data, i // len(inputs)))
-        files.append(p)
+    files = write_replicas(inputs, min(max(counts), pack_max), tmp / "bvh")
     for backend in backends:
         per_clip = None
         for n in counts:

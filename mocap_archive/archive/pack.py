@@ -34,7 +34,7 @@ from mocap_archive.archive.report import (
     StageTimes,
 )
 from mocap_archive.archive.shards import DEFAULT_SHARD_BYTES
-from mocap_archive.archive.sources import discover
+from mocap_archive.archive.sources import SourceFile, discover
 from mocap_archive.archive.stages import DEFAULT_BATCH_CLIPS, DEFAULT_BATCH_SAMPLES, Batcher
 from mocap_archive.archive.state import State, begin_write
 from mocap_archive.archive.transaction import Transaction
@@ -148,7 +148,15 @@ def append(
         return _run(txn, files, device, shard_bytes, Batcher(batch_samples, batch_clips), read_workers, read_processes)
 
 
-def _run(txn: Transaction, files, device, shard_bytes, batcher, read_workers, read_processes) -> PackReport:
+def _run(
+    txn: Transaction,
+    files: list[SourceFile],
+    device: str | None,
+    shard_bytes: int,
+    batcher: Batcher,
+    read_workers: int | None,
+    read_processes: bool | None,
+) -> PackReport:
     """The local write: the pipeline, then the commit (or, on any failure, the abort)."""
     from mocap_archive.codec.encoder import Encoder  # imports Warp, which index readers never need
 
@@ -157,7 +165,7 @@ def _run(txn: Transaction, files, device, shard_bytes, batcher, read_workers, re
             txn, files, Encoder(txn.settings), device=device, shard_bytes=shard_bytes, batcher=batcher,
             read_workers=read_workers, read_processes=read_processes,
         )
-        txn.report.workers = [EncodeWorker(0, device, pid=os.getpid())]
+        txn.report.workers = [EncodeWorker(0, None if device is None else str(device), pid=os.getpid())]
         return txn.commit(shards)
 
 
