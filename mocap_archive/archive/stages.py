@@ -90,8 +90,8 @@ class ReadFile:
         return self.frames * self.skeleton["joints"] if self.skeleton else 0
 
 
-#: skeleton rows by fingerprint: a library has few skeletons, and writing one's HIERARCHY text
-#: per file would cost more Python time than the rest of the header
+#: skeleton rows by fingerprint: a library has few skeletons, and writing the HIERARCHY text
+#: of each file's would cost Python time (the GIL, on a thread pool) for every file
 _SKELETON_ROWS: dict[str, dict | ValueError] = {}
 _SKELETON_ROWS_MAX = 1024
 
