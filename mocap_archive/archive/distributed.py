@@ -171,7 +171,7 @@ class _EncodeActor:
         Everything it writes is under fresh names and only referenced through its return value,
         so running it again is harmless."""
         batch = Batch(number, [replace(r, clip=c) for r, c in zip(reads, clips)])
-        coded = encode_stage(self.encoder, batch, self.info.device)
+        coded = encode_stage(self.encoder, batch, self.info.device, threads=1)  # the actor holds one CPU
         del batch, clips
         t0 = time.perf_counter()
         with self._shards(number) as shards:

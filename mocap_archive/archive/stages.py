@@ -276,12 +276,13 @@ class CodedBatch:
     encode_seconds: float
 
 
-def encode_stage(encoder: Encoder, batch: Batch, device: str | None) -> CodedBatch:
-    """``Encoder.encode_batch`` over one batch (on ``device``; None: numpy), with its stage
-    timings; a clip that fails to encode is a :class:`FailedFile`, the others get their row."""
+def encode_stage(encoder: Encoder, batch: Batch, device: str | None, threads: int | None = None) -> CodedBatch:
+    """``Encoder.encode_batch`` over one batch (on ``device``; None: numpy; ``threads``: its
+    CPU threads), with its stage timings; a clip that fails to encode is a
+    :class:`FailedFile`, the others get their row."""
     stages: dict[str, float] = {}
     t0 = time.perf_counter()
-    results = encoder.encode_batch([f.clip for f in batch.files], device=device, timings=stages)
+    results = encoder.encode_batch([f.clip for f in batch.files], device=device, timings=stages, threads=threads)
     seconds = time.perf_counter() - t0
     packed_at = now_utc()
     settings = encoder.settings

@@ -56,6 +56,7 @@ class Encoder:
         max_frames: int = DEFAULT_MAX_FRAMES,
         max_bytes: int | None = None,
         timings: dict[str, float] | None = None,
+        threads: int | None = None,
     ) -> list[EncodedClip | MocapArchiveError]:
         """Encode many clips; a clip that fails yields its error in place of a result, so one
         bad clip never stops a batch.
@@ -69,6 +70,8 @@ class Encoder:
             timings: when given, seconds per stage are added to it (keys "analyse", "plan",
                 "search", "predict", "code"; the device is synchronised after each stage, and
                 CPU groups on several threads add up their threads' times).
+            threads: CPU groups in flight (Warp CPU devices); default the cores this process
+                may run on. A worker given one core (a Ray CPU actor) passes 1.
         """
         dev = None if device is None else wp.get_device(device)
         results: list[EncodedClip | MocapArchiveError | None] = [None] * len(clips)
@@ -78,7 +81,8 @@ class Encoder:
                 results[i] = EncodeError("no frames to encode")
             else:
                 todo.append(i)
-        workers = 1 if dev is None or dev.is_cuda else max(1, min(os.cpu_count() or 1, len(todo)))
+        cores = threads if threads is not None else len(os.sched_getaffinity(0))
+        workers = 1 if dev is None or dev.is_cuda else max(1, min(int(cores), len(todo)))
         frames = sum(clips[i].num_frames for i in todo)
         per_group = min(max(1, int(max_frames)), -(-frames // workers) if frames else 1)
         groups = _groups([clips[i] for i in todo], per_group, _budget(dev, max_bytes) // workers)
