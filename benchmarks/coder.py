@@ -31,8 +31,8 @@ import warp as wp  # noqa: E402
 
 from mocap_archive.bvh import read_bvh  # noqa: E402
 from mocap_archive.codec import CodecSettings, EncodedClip, Encoder  # noqa: E402
+from mocap_archive.codec import varint  # noqa: E402
 from mocap_archive.codec.entropy import (  # noqa: E402
-    _varint_encode,
     coder_from_id,
     entropy_bits,
     get_coder,
@@ -162,7 +162,7 @@ def _lane_bytes(clips: list[ClipStreams], target: int) -> int:
     nb, _ = cc.encode(wp.array(values, dtype=wp.int64), lanes, wp.array(np.cumsum(cap) - cap, dtype=wp.int64),
                       wp.array(cap, dtype=wp.int64), out)
     nb = nb.numpy()
-    return int(nb.sum()) + len(_varint_encode(nb.astype(np.uint64)))
+    return int(nb.sum()) + len(varint.encode(nb.astype(np.uint64)))
 
 
 def measure_set(name: str, clips: list[ClipStreams]) -> dict:

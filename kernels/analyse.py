@@ -96,9 +96,13 @@ class ChannelBatch:
     TABLES = ("parents", "offsets", "rot_chan", "rot_axis", "pos_chan", "rest_axis")
 
     @classmethod
-    def from_parts(cls, motions: Sequence[np.ndarray], tables: Sequence[dict[str, np.ndarray]]) -> "ChannelBatch":
+    def from_parts(
+        cls, motions: Sequence[np.ndarray], tables: Sequence[dict[str, np.ndarray]], *, pinned: bool = False
+    ) -> "ChannelBatch":
         """Pack per-clip ``motion (F, K)`` float64 arrays and per-skeleton ``tables`` (dicts
-        with the :attr:`TABLES` fields, ``(J, ...)`` each)."""
+        with the :attr:`TABLES` fields, ``(J, ...)`` each). ``pinned``: gather the channel
+        values in page-locked memory (reused across batches), which a GPU reads several times
+        faster than pageable memory."""
         if len(motions) != len(tables):
             raise ValueError(f"{len(motions)} motions but {len(tables)} skeleton tables")
         frames = [int(m.shape[0]) for m in motions]
@@ -123,8 +127,7 @@ class ChannelBatch:
             rot_axis=cat["rot_axis"].astype(np.int32),
             pos_chan=cat["pos_chan"].astype(np.int32),
             rest_axis=cat["rest_axis"].astype(np.float64),
-            motion=np.concatenate([np.ascontiguousarray(m, np.float64).reshape(-1) for m in motions])
-            if motions else np.zeros(0),
+            motion=_gather_motion(motions, pinned),
         )
 
     @property
@@ -155,10 +158,50 @@ class ChannelBatch:
             if f.name in ("offsets", "rest_axis"):
                 setattr(a, f.name, wp.array(value, dtype=wp.vec3d, device=device))
             elif f.name == "motion":
-                setattr(a, f.name, wp.array(value, dtype=wp.float64, device=device))
+                staged = _PINNED.owner(value)
+                if staged is not None and wp.get_device(device).is_cuda:
+                    dst = wp.empty(value.size, dtype=wp.float64, device=device)
+                    wp.copy(dst, staged, count=value.size)
+                    setattr(a, f.name, dst)
+                else:
+                    setattr(a, f.name, wp.array(value, dtype=wp.float64, device=device))
             else:
                 setattr(a, f.name, wp.array(value, dtype=wp.int32, device=device))
         return DeviceChannels(a, wp.get_device(device), self.num_frames, self.num_joints, self.num_samples)
+
+
+class _PinnedBuffer:
+    """One growing page-locked float64 buffer: batches gather their channel values in it (page-
+    locking is slow, so it is kept); one batch at a time (the GPU encodes one group at a time)."""
+
+    def __init__(self) -> None:
+        self.array: wp.array | None = None
+
+    def view(self, n: int) -> np.ndarray:
+        if self.array is None or self.array.shape[0] < n:
+            self.array = wp.empty(max(n, 1), dtype=wp.float64, device="cpu", pinned=True)
+        return self.array.numpy()[:n]
+
+    def owner(self, values: np.ndarray) -> wp.array | None:
+        """The pinned array ``values`` is a view of, else None."""
+        if self.array is None or values.size == 0:
+            return None
+        base = self.array.numpy()
+        return self.array if np.shares_memory(values, base) and values.ctypes.data == base.ctypes.data else None
+
+
+_PINNED = _PinnedBuffer()
+
+
+def _gather_motion(motions: Sequence[np.ndarray], pinned: bool) -> np.ndarray:
+    parts = [np.ascontiguousarray(m, np.float64).reshape(-1) for m in motions]
+    if not parts:
+        return np.zeros(0)
+    if not pinned:
+        return np.concatenate(parts)
+    out = _PINNED.view(sum(p.size for p in parts))
+    np.concatenate(parts, out=out)
+    return out
 
 
 @wp.struct

@@ -27,6 +27,7 @@ import numpy as np
 import zstandard
 
 from ..errors import CorruptClipError, SettingsError
+from . import varint
 from ..ids import ZSTD_ESCAPE as ESC
 
 __all__ = [
@@ -50,7 +51,6 @@ CODER_IDS: dict[str, int] = {"zstd": 1, "rans": 2, "ctx": 3}
 DEFAULT_CODER = "zstd"
 
 _ESC = ESC  # zstd coder: byte value that announces an escaped (large) value
-_MAX_VARINT = 10  # LEB128 bytes of a 64-bit value
 
 
 @runtime_checkable
@@ -94,63 +94,13 @@ def _check_lengths(lengths: Sequence[int]) -> list[int]:
     return ls
 
 
-def _zigzag(x: np.ndarray) -> np.ndarray:
-    return ((x << 1) ^ (x >> 63)).view(np.uint64)
-
-
-def _unzigzag(u: np.ndarray) -> np.ndarray:
-    return (u >> np.uint64(1)).view(np.int64) ^ -(u & np.uint64(1)).view(np.int64)
-
-
-def _varint_encode(v: np.ndarray) -> bytes:
-    """LEB128 (7 bits a byte, little end first, high bit = more) of uint64 values, vectorised."""
-    if v.size == 0:
-        return b""
-    v = v.astype(np.uint64, copy=False)
-    nbytes = np.ones(v.size, np.int64)
-    for k in range(1, _MAX_VARINT):
-        nbytes += v >= np.uint64(1 << (7 * k))
-    starts = np.cumsum(nbytes) - nbytes
-    out = np.empty(int(nbytes.sum()), np.uint8)
-    for j in range(int(nbytes.max())):
-        m = nbytes > j
-        byte = (v[m] >> np.uint64(7 * j)) & np.uint64(0x7F)
-        byte |= np.where(nbytes[m] - 1 > j, np.uint64(0x80), np.uint64(0))
-        out[starts[m] + j] = byte.astype(np.uint8)
-    return out.tobytes()
-
-
-def _varint_decode(buf: np.ndarray, count: int, what: str = "escape section") -> np.ndarray:
+def _decode_all(buf: np.ndarray, count: int, what: str = "escape section") -> np.ndarray:
     """Exactly ``count`` canonical LEB128 values filling all of ``buf``, else CorruptClipError
     (naming ``what`` it was reading)."""
-    if count == 0:
-        if buf.size:
-            raise CorruptClipError(f"trailing bytes after the {what}")
-        return np.zeros(0, np.uint64)
-    ends = np.flatnonzero(buf < 0x80)
-    if ends.size != count or ends[-1] != buf.size - 1:
-        raise CorruptClipError(f"{what} does not hold the expected number of values")
-    starts = np.concatenate(([0], ends[:-1] + 1))
-    glen = ends - starts + 1
-    last = buf[ends]
-    if glen.max() > _MAX_VARINT or np.any((glen == _MAX_VARINT) & (last > 1)) or np.any((glen > 1) & (last == 0)):
-        raise CorruptClipError(f"malformed value in the {what}")
-    shift = (np.arange(buf.size) - np.repeat(starts, glen)).astype(np.uint64) * np.uint64(7)
-    parts = (buf.astype(np.uint64) & np.uint64(0x7F)) << shift
-    return np.bitwise_or.reduceat(parts, starts)
-
-
-def _read_varint(data: bytes, pos: int) -> tuple[int, int]:
-    """One LEB128 value at ``pos`` (header fields); returns (value, next position)."""
-    value = 0
-    for i in range(_MAX_VARINT):
-        if pos + i >= len(data):
-            raise CorruptClipError("truncated header")
-        b = data[pos + i]
-        value |= (b & 0x7F) << (7 * i)
-        if b < 0x80:
-            return value, pos + i + 1
-    raise CorruptClipError("malformed header varint")
+    values, n = varint.decode(buf, count, what)
+    if n != buf.size:
+        raise CorruptClipError(f"trailing bytes after the {what}" if count else f"{what} holds unexpected bytes")
+    return values
 
 
 def _split(flat: np.ndarray, lengths: list[int]) -> list[np.ndarray]:
@@ -197,7 +147,7 @@ class ZstdStreamCoder:
         return self._local.dctx
 
     def encode(self, streams: Sequence[np.ndarray]) -> bytes:
-        zz = [_zigzag(s) for s in _as_streams(streams)]
+        zz = [varint.zigzag(s) for s in _as_streams(streams)]
         mains = [np.minimum(z, _ESC).astype(np.uint8) for z in zz]
         groups = np.array([np.searchsorted(self._EDGES, m.mean()) if m.size else 0 for m in mains], np.uint8)
         out = [_pack2(groups)]
@@ -206,7 +156,7 @@ class ZstdStreamCoder:
             main = np.concatenate([mains[i] for i in idx]) if idx.size else np.zeros(0, np.uint8)
             if main.size:
                 z = np.concatenate([zz[i] for i in idx])
-                out.append(self._cctx.compress(main.tobytes() + _varint_encode(z[z >= _ESC] - np.uint64(_ESC))))
+                out.append(self._cctx.compress(main.tobytes() + varint.encode(z[z >= _ESC] - np.uint64(_ESC))))
         return b"".join(out)
 
     def decode(self, data: bytes, lengths: Sequence[int]) -> list[np.ndarray]:
@@ -253,7 +203,7 @@ class ZstdStreamCoder:
             total = int(lens[idx].sum())
             if not total:
                 continue
-            raw, rest = self._decompress(dctx, rest, total, total + _MAX_VARINT * total)
+            raw, rest = self._decompress(dctx, rest, total, total + varint.MAX_BYTES * total)
             out.append((idx, np.frombuffer(raw, np.uint8)))
         if rest:
             raise CorruptClipError("trailing bytes after the last zstd frame")
@@ -288,7 +238,7 @@ def _small_values(main: np.ndarray) -> np.ndarray:
 def _escapes(content: np.ndarray, total: int) -> tuple[np.ndarray, np.ndarray]:
     """Positions of the escape bytes in ``content[:total]`` and the int64 values they stand for."""
     esc = np.flatnonzero(content[:total] == _ESC)
-    return esc, _unzigzag(_varint_decode(content[total:], esc.size) + np.uint64(_ESC))
+    return esc, varint.unzigzag(_decode_all(content[total:], esc.size) + np.uint64(_ESC))
 
 
 def _pack2(groups: np.ndarray) -> bytes:
@@ -420,7 +370,7 @@ class RansStreamCoder(StreamCoder):
                 coder.encode_reverse((np.clip(s, -r, r) + r).astype(np.int32), self._model(p))
         words = coder.get_compressed().astype("<u4")
         esc = np.concatenate(escapes) if escapes else np.zeros(0, np.uint64)
-        return bytes(params) + _varint_encode(np.array([words.size], np.uint64)) + words.tobytes() + _varint_encode(esc)
+        return bytes(params) + varint.encode(np.array([words.size], np.uint64)) + words.tobytes() + varint.encode(esc)
 
     def decode(self, data: bytes, lengths: Sequence[int]) -> list[np.ndarray]:
         ls = _check_lengths(lengths)
@@ -429,7 +379,7 @@ class RansStreamCoder(StreamCoder):
         if len(data) < n:
             raise CorruptClipError("truncated rANS parameters")
         params = data[:n]
-        nwords, pos = _read_varint(data, n)
+        nwords, pos = varint.read_uint(data, n, "rANS body")
         if pos + 4 * nwords > len(data):
             raise CorruptClipError("truncated rANS body")
         words = np.frombuffer(data, "<u4", nwords, pos).astype(np.uint32)
@@ -448,7 +398,7 @@ class RansStreamCoder(StreamCoder):
         radii = [_radius(p) if p != _P_ZERO else 0 for p in params]
         is_esc = [(np.abs(s) == r) & (r > 0) for s, r in zip(syms, radii)]
         nesc = sum(int(m.sum()) for m in is_esc)
-        extra = _varint_decode(np.frombuffer(data, np.uint8, offset=pos), nesc)
+        extra = _decode_all(np.frombuffer(data, np.uint8, offset=pos), nesc)
         out, i = [], 0
         for s, r, m in zip(syms, radii, is_esc):
             k = int(m.sum())
@@ -519,7 +469,7 @@ class CtxStreamCoder(StreamCoder):
         out = []
         for c in range(len(clip_stream) - 1):
             nb, data = coded.clip(c)
-            out.append(_varint_encode(nb.astype(np.uint64)) + data.tobytes())
+            out.append(varint.encode(nb.astype(np.uint64)) + data.tobytes())
         return out
 
     def decode(self, data: bytes, lengths: Sequence[int]) -> list[np.ndarray]:
@@ -534,7 +484,7 @@ class CtxStreamCoder(StreamCoder):
         if ends.size < count:
             raise CorruptClipError("truncated ctx lane table")
         head = int(ends[-1]) + 1 if count else 0
-        nb = _varint_decode(buf[:head], count, "ctx lane table").astype(np.int64)
+        nb = _decode_all(buf[:head], count, "ctx lane table").astype(np.int64)
         if head + int(nb.sum()) != buf.size:
             raise CorruptClipError(f"ctx payload holds {buf.size} bytes, its lane table says {head + int(nb.sum())}")
         dev = self.device

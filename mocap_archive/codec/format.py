@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 import zstandard
 
+from mocap_archive.codec import varint
 from mocap_archive.errors import CorruptClipError, FormatVersionError
 from mocap_archive.ids import PREDICTOR_IDS, REPRESENTATION_IDS
 
@@ -114,12 +115,11 @@ class ByteWriter:
         self._parts: list[bytes] = []
 
     def uint(self, v: int) -> None:
-        self._parts.append(_leb128(np.array([v], dtype=np.uint64)))
+        self._parts.append(varint.encode(np.array([v], dtype=np.uint64)))
 
     def ints(self, values: np.ndarray) -> None:
         """Signed integers as zigzag LEB128 varints (count not stored)."""
-        v = np.asarray(values, dtype=np.int64)
-        self._parts.append(_leb128(((v << 1) ^ (v >> 63)).astype(np.uint64)))
+        self._parts.append(varint.encode(varint.zigzag(values)))
 
     def text(self, s: str) -> None:
         b = s.encode("utf-8")
@@ -141,18 +141,13 @@ class ByteReader:
         self._pos = 0
 
     def uint(self) -> int:
-        """One varint, read in Python: a numpy call costs more than a short varint."""
-        value = 0
-        for k in range(10):
-            b = self._take(1)[0]
-            value |= (b & 0x7F) << (7 * k)
-            if b < 0x80:
-                return value
-        raise CorruptClipError("coded clip header holds an oversized varint")
+        value, self._pos = varint.read_uint(self._data, self._pos, "coded clip header")
+        return value
 
     def ints(self, count: int) -> np.ndarray:
-        u = self._varints(count)
-        return (u >> np.uint64(1)).astype(np.int64) ^ -(u & np.uint64(1)).astype(np.int64)
+        u, n = varint.decode(self._buf[self._pos :], count, "coded clip header")
+        self._pos += n
+        return varint.unzigzag(u)
 
     def text(self) -> str:
         n = self.uint()
@@ -177,40 +172,6 @@ class ByteReader:
         self._pos += n
         return out
 
-    def _varints(self, count: int) -> np.ndarray:
-        if count == 0:
-            return np.zeros(0, dtype=np.uint64)
-        buf = self._buf[self._pos :]
-        ends = np.flatnonzero(buf < 0x80)
-        if len(ends) < count:
-            raise CorruptClipError("coded clip header is truncated (varints)")
-        ends = ends[:count]
-        starts = np.empty(count, np.int64)
-        starts[0] = 0
-        starts[1:] = ends[:-1] + 1
-        if np.any(ends - starts > 9):
-            raise CorruptClipError("coded clip header holds an oversized varint")
-        n = int(ends[-1]) + 1
-        shift = (np.arange(n) - np.repeat(starts, ends - starts + 1)).astype(np.uint64) * np.uint64(7)
-        out = np.bitwise_or.reduceat((buf[:n].astype(np.uint64) & np.uint64(0x7F)) << shift, starts)
-        self._pos += n
-        return out
-
-
-def _leb128(u: np.ndarray) -> bytes:
-    """Vectorised unsigned LEB128 of a uint64 array."""
-    u = np.asarray(u, dtype=np.uint64)
-    if u.size == 0:
-        return b""
-    nbytes = np.ones(u.shape, dtype=np.int64)
-    for k in range(1, 10):
-        nbytes += u >= (np.uint64(1) << np.uint64(7 * k))
-    out = np.zeros((u.size, 10), dtype=np.uint8)
-    for k in range(10):
-        out[:, k] = ((u >> np.uint64(7 * k)) & np.uint64(0x7F)).astype(np.uint8)
-        out[:, k] |= np.where(nbytes > k + 1, 0x80, 0).astype(np.uint8)
-    mask = np.arange(10)[None, :] < nbytes[:, None]
-    return out[mask].tobytes()
 
 
 # ---- step sizes: 1/256-octave log codes, always rounded down (finer is safe) -------------

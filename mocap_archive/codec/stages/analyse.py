@@ -106,7 +106,8 @@ class Analysis:
 def analyse(clips: Sequence[Clip], device: wp.DeviceLike | None = None) -> Analysis:
     """Stage 1 over ``clips`` (each with at least one frame) on Warp ``device`` (None: numpy)."""
     tables = [skeleton_tables(c.skeleton) for c in clips]
-    batch = ka.ChannelBatch.from_parts([c.motion for c in clips], [t.channels for t in tables])
+    on_gpu = device is not None and wp.get_device(device).is_cuda
+    batch = ka.ChannelBatch.from_parts([c.motion for c in clips], [t.channels for t in tables], pinned=on_gpu)
     if device is None:
         lrot, ltrans = ka.local_transforms(batch)
         scan = ka.scan_joints(batch, lrot, ltrans)

@@ -1,0 +1,93 @@
+"""The one LEB128 varint and zigzag of the codec (container headers and stream coders).
+
+LEB128: 7 bits a byte, low bits first, the high bit set on every byte but the last; at most
+10 bytes for a uint64. Zigzag maps signed integers to unsigned ones, small magnitudes to small
+codes (0, -1, 1, -2, ... -> 0, 1, 2, 3, ...). Everything is vectorised over numpy arrays, and
+decoding refuses what an encoder never writes (truncation, non-canonical or oversized
+values), so damaged bytes raise :class:`CorruptClipError` instead of decoding to garbage.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from mocap_archive.errors import CorruptClipError
+
+__all__ = ["MAX_BYTES", "zigzag", "unzigzag", "encode", "decode", "read_uint"]
+
+MAX_BYTES = 10  # LEB128 bytes of a 64-bit value
+
+
+def zigzag(x: np.ndarray) -> np.ndarray:
+    """int64 -> uint64 (0, -1, 1, -2 -> 0, 1, 2, 3)."""
+    x = np.asarray(x, np.int64)
+    return ((x << 1) ^ (x >> 63)).view(np.uint64)
+
+
+def unzigzag(u: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`zigzag`."""
+    u = np.asarray(u, np.uint64)
+    return (u >> np.uint64(1)).view(np.int64) ^ -(u & np.uint64(1)).view(np.int64)
+
+
+def encode(values: np.ndarray) -> bytes:
+    """LEB128 of unsigned values, back to back (one pass a byte position, so a short array of
+    small values costs a few numpy calls)."""
+    v = np.asarray(values, np.uint64).reshape(-1)
+    if v.size == 0:
+        return b""
+    nbytes = np.ones(v.size, np.int64)
+    for k in range(1, MAX_BYTES):
+        more = v >= np.uint64(1 << (7 * k))
+        if not more.any():
+            break
+        nbytes += more
+    if nbytes.max() == 1:
+        return v.astype(np.uint8).tobytes()
+    starts = np.cumsum(nbytes) - nbytes
+    out = np.empty(int(nbytes.sum()), np.uint8)
+    for j in range(int(nbytes.max())):
+        m = nbytes > j
+        byte = (v[m] >> np.uint64(7 * j)) & np.uint64(0x7F)
+        byte |= np.where(nbytes[m] - 1 > j, np.uint64(0x80), np.uint64(0))
+        out[starts[m] + j] = byte.astype(np.uint8)
+    return out.tobytes()
+
+
+def decode(buf: np.ndarray, count: int, what: str) -> tuple[np.ndarray, int]:
+    """The first ``count`` LEB128 values of uint8 ``buf`` and the bytes they took; damaged or
+    missing values raise :class:`CorruptClipError` naming ``what`` was being read."""
+    if count == 0:
+        return np.zeros(0, np.uint64), 0
+    ends = np.flatnonzero(buf < 0x80)[:count]
+    if ends.size < count:
+        raise CorruptClipError(f"{what} is truncated")
+    starts = np.empty(count, np.int64)
+    starts[0] = 0
+    starts[1:] = ends[:-1] + 1
+    glen = ends - starts + 1
+    last = buf[ends]
+    if glen.max() > MAX_BYTES or np.any((glen == MAX_BYTES) & (last > 1)) or np.any((glen > 1) & (last == 0)):
+        raise CorruptClipError(f"{what} holds a malformed varint")
+    n = int(ends[-1]) + 1
+    if n == count:  # every value one byte
+        return buf[:n].astype(np.uint64), n
+    shift = (np.arange(n) - np.repeat(starts, glen)).astype(np.uint64) * np.uint64(7)
+    parts = (buf[:n].astype(np.uint64) & np.uint64(0x7F)) << shift
+    return np.bitwise_or.reduceat(parts, starts), n
+
+
+def read_uint(data: bytes | memoryview, pos: int, what: str) -> tuple[int, int]:
+    """One LEB128 value at ``pos``, read in Python (a numpy call costs more than a short
+    varint); returns (value, next position)."""
+    value = 0
+    for i in range(MAX_BYTES):
+        if pos + i >= len(data):
+            raise CorruptClipError(f"{what} is truncated")
+        b = data[pos + i]
+        value |= (b & 0x7F) << (7 * i)
+        if b < 0x80:
+            if i and b == 0 or i == MAX_BYTES - 1 and b > 1:
+                raise CorruptClipError(f"{what} holds a malformed varint")
+            return value, pos + i + 1
+    raise CorruptClipError(f"{what} holds a malformed varint")
