@@ -1,50 +1,58 @@
-"""Context-modelled adaptive binary range coding of int64 streams, one thread per lane.
+"""Context-modelled adaptive rANS coding of int64 streams, one thread per lane.
 
-A *lane* is a run of consecutive streams that share one range coder and so one byte string;
-lanes are independent (no lane reads another's data), so a batch of many clips' lanes encodes
-in parallel on a GPU and one clip's lanes decode anywhere, the CPU included. Streams use the
-flat ``start``/``length``/``stride`` layout of :class:`~mocap_archive.kernels.predict.StreamLayout`
-(value ``n`` of stream ``i`` at ``start[i] + n * stride[i]``); lane ``l`` holds streams
-``lane_first[l] .. lane_first[l + 1] - 1``. Every stream starts from the same model state, so
-grouping streams into lanes changes only the per-lane overhead (flush bytes, one length each),
-never how a value is modelled.
+A *lane* is a run of consecutive streams that share one byte string; lanes are independent (no
+lane reads another's data), so a batch of many clips' lanes encodes in parallel on a GPU and one
+clip's lanes decode anywhere, the CPU included. Streams use the flat ``start``/``length``/
+``stride`` layout of :class:`~mocap_archive.kernels.predict.StreamLayout` (value ``n`` of stream
+``i`` at ``start[i] + n * stride[i]``); lane ``l`` holds streams ``lane_first[l] ..
+lane_first[l + 1] - 1``. Every stream starts from the same model state, so grouping streams
+into lanes changes only the per-lane overhead (a 4-byte state, one length each), never how a
+value is modelled.
 
-Per value ``r`` (all integer arithmetic, so every device writes the same bytes):
+Per stream (with values): one raw flag bit, set when every value is zero; such a stream codes
+nothing else (a quarter of the dev corpus' values and 44 % of the 1,950-frame CMU clip's sit
+in them). Per value ``r`` of the other streams (integer arithmetic only, so every device writes
+the same bytes):
 
-1. An adaptive predictor (sign-sign LMS, order 2, weights in 1/64) takes out what is left of
-   the residual's correlation with the two previous ones: ``e = r - p`` (mod 2**64).
-2. ``e`` is binarised: a zero flag; if non-zero a sign and the magnitude class
-   ``k = floor(log2 |e|)`` in unary (an escape to 6 raw bits after 20 ones), then the ``k``
-   bits below the leading one raw (bypass bins).
-3. Modelled bins are coded with adaptive probabilities chosen by context: the zero flag and
-   the unary bins by the magnitude class of ``|e[n-1]| + |e[n-2]|`` (6 classes; the unary
-   bins also by their position), the sign by the signs of ``e[n-1]`` and ``e[n-2]`` (9).
-   Each probability is the mean of a fast and a slow estimator (15-bit, shift updates with
-   rates 4 and 7) that start from a trained prior (``_PRIOR_P0``) and adapt at rate
-   ``min(log2(count + 2) - 1, rate)`` while the context is young, so short streams learn fast.
+1. an adaptive predictor (sign-sign LMS, order 2, weights in 1/64) takes out what is left of
+   the residual's correlation with the two previous ones: ``e = r - p`` (mod 2**64);
+2. the magnitude class ``c = bitlen(|e|)`` (0 for zero, up to 64) is one adaptive symbol
+   ``s = min(c, 15)`` of a 16-letter alphabet; ``s = 15`` escapes to 6 raw bits of ``c - 15``;
+   for ``c > 0`` the sign and the ``c - 1`` bits below the leading one follow as raw bits;
+3. the symbol's model is chosen by context: the larger class of ``e[n-1]`` and ``e[n-2]``,
+   capped at 7 (``NUM_CONTEXTS`` models a stream). A model is a cumulative frequency table
+   of 15-bit probabilities, every letter keeping at least 1/32768; after each symbol every
+   entry moves towards the coded letter's step by a shift ``rate = bitlen(count + 2) - 1``
+   (1 at first, 6 from the 62nd symbol on), so young contexts learn fast. The tables start
+   from trained priors (``_PRIOR_CUM``, count ``_PRIOR_COUNT``).
 
-The range coder is LZMA's (32-bit range, carry by cache and pending bytes) without its leading
-zero byte. Raw bits bypass it: they go to a bit string of their own, whose bytes the encoder
-writes down from the top of the lane's buffer, so a field of ``k`` raw bits costs a few
-instructions instead of ``k`` coder steps. A lane's bytes are its range-coder bytes (flushed
-whole, so the decoder reads exactly them) followed by its raw bytes last-first: the decoder
-reads from both ends towards the middle, and no length is stored inside a lane. A lane
-without values has no bytes. ``benchmarks/coder.py`` records the measurements behind each of
-these choices.
+Symbols are coded with rANS (32-bit state, 16-bit renormalisation words): the decoder needs
+one table search (15 compares, one SIMD compare on the CPU), one multiply and a table update
+per value, no division and no per-bit loop. rANS codes in reverse, so the encoder runs each lane
+twice: forward to model the symbols (their frequency and cumulative frequency go to a scratch
+array, the raw bits to the lane's top), then backward to code them. A lane's bytes are the
+rANS bytes (the final state, 4 bytes, then the words the decoder reads forward) followed by
+the raw bytes last-first: the decoder reads from both ends towards the middle, and no length
+is stored inside a lane. A lane without values has no bytes. ``benchmarks/coder.py`` records
+the measurements behind each of these choices.
 
 Decoding checks what it can without a checksum (the container has one): the two readers must
-meet exactly, the raw padding bits be zero, the range decoder end on the top of its interval
-(where the flush leaves it, so a wrong value count fails), and no magnitude pass 2**63;
-otherwise the lane is CORRUPT. No read leaves the lane's
-bytes and every loop is bounded by the lane's value count.
+meet exactly, the raw padding bits be zero, the rANS state end where the encoder started it
+(so a wrong value count fails), and no class pass 64 (or 64 stand for anything but -2**63);
+otherwise the lane is CORRUPT. No read leaves the lane's bytes and every loop is bounded by
+the lane's value count.
 
-``encode_numpy`` / ``decode_numpy`` are the references: all lanes step in lockstep over their
-values with masks, and give the kernels' bytes and values exactly.
+The decoder's hot loop is a native snippet (Warp's array indexing and vector code cost about
+3x in it); on the CPU one thread decodes two lanes interleaved (their dependency chains
+overlap), on a GPU one lane. ``encode_numpy`` / ``decode_numpy`` are the references: all lanes
+step in lockstep over their values with masks, and give the kernels' bytes and values exactly.
 """
 
 from __future__ import annotations
 
+import string
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -80,52 +88,54 @@ OK, OVERFLOW, CORRUPT = 0, 1, 2
 
 _PROB_BITS = 15
 _ONE = 1 << _PROB_BITS
-_RATE_FAST, _RATE_SLOW = 4, 7
-_COUNT_MAX = 126  # a context's count stops where the slow rate is reached
-_ZERO_CTX, _SIGN_CTX, _UNARY_PER = 6, 9, 12
-_SIGN_BASE = _ZERO_CTX
-_UNARY_BASE = _ZERO_CTX + _SIGN_CTX
-NUM_CONTEXTS = _UNARY_BASE + _ZERO_CTX * _UNARY_PER  # 87 adaptive bit models per stream
-_UNARY_MAX = 20  # unary class bins before the escape
-_ESC_BITS = 6  # raw bits of (class - _UNARY_MAX) after the escape
+_SYMBOLS = 16  # magnitude classes 0..14 and the escape
+_ESC = _SYMBOLS - 1
+_ESC_BITS = 6  # raw bits of (class - _ESC) after the escape
+_ADAPT = _ONE - _SYMBOLS  # the adaptive share of the probability mass (each letter keeps 1)
+NUM_CONTEXTS = 8  # models a stream: the larger class of e[n-1], e[n-2], capped
+_COUNT_TOP = 64  # a model's count + 2 stops here: rate 6
 _LMS_SHIFT = 6
 _LMS_MAX = 1 << _LMS_SHIFT  # weights stay in [-1, 1]
 _HIST_MAX = 1 << 31  # |previous residual| seen by the predictor
-_MAG_MAX = 1 << 20  # |previous e| kept for the contexts
-_TOP = 1 << 24
-#: Initial probability of a 0 bin per context (15 bits): the pooled frequencies of the 266 dev
-#: clips' residuals at eps 0.01 (1/2 where a context saw fewer than 64 bins). A format
-#: constant: fitted once, never refitted. Started with count 6 (first rates 3), they saved
-#: 1.0 % on the dev corpus cross-validated (fitted on half the clips, coding the other half).
-_PRIOR_P0 = (
-    29994, 15425, 10698, 4745, 2378, 988,  # zero flag by magnitude class 0..5
-    12913, 19076, 15301, 16314, 16249, 16471, 17232, 13938, 19951,  # sign by the previous two signs
-    26692, 18415, 9460, 6506, 6692, 7588, 7853, 8832, 12531, 14897, 17609, 24125,  # unary bins 0..11, class 0
-    25426, 26385, 22101, 17659, 18167, 21736, 24232, 25559, 16384, 16384, 16384, 16384,  # class 1
-    19863, 23974, 23845, 20232, 19203, 22332, 24871, 26145, 16384, 16384, 16384, 16384,  # class 2
-    9606, 16702, 22735, 24728, 23599, 23502, 23106, 26423, 16384, 16384, 16384, 16384,  # class 3
-    4665, 9008, 15847, 22842, 25529, 25331, 24634, 24517, 25614, 16384, 16384, 16384,  # class 4
-    1458, 2693, 4909, 8523, 12682, 15342, 17330, 19552, 21859, 23546, 22722, 16353,  # class 5
+_STATE_LOW = 1 << 16  # rANS state interval [2**16, 2**32); the encoder starts (and the decoder ends) here
+#: Initial cumulative frequencies ``C[1..15]`` per context (``C[0] = 0``, ``C[16] = 2**15``;
+#: letter ``k`` has ``C[k + 1] - C[k]``): the pooled class frequencies of the 266 dev clips'
+#: residuals at eps 0.01, after the predictor (``benchmarks/coder.py --fit-priors`` prints
+#: them). A format constant: fitted once, never refitted. Started with count 14 (first rate
+#: 4), they saved 1.4 % against flat tables (benchmarks/results/coder.md).
+_PRIOR_CUM = (
+    (29968, 32238, 32530, 32594, 32628, 32655, 32680, 32700, 32717, 32734, 32748, 32757, 32763, 32766, 32767),
+    (14525, 28264, 31833, 32461, 32621, 32699, 32740, 32755, 32760, 32762, 32763, 32764, 32765, 32766, 32767),
+    (7421, 18828, 28023, 31541, 32384, 32621, 32713, 32747, 32758, 32762, 32763, 32764, 32765, 32766, 32767),
+    (3375, 9359, 18381, 27249, 31408, 32436, 32679, 32739, 32756, 32761, 32762, 32763, 32765, 32766, 32767),
+    (1806, 4983, 10415, 18476, 27247, 31505, 32498, 32702, 32748, 32759, 32761, 32763, 32764, 32765, 32766),
+    (1057, 2845, 5869, 11094, 19035, 27869, 31727, 32567, 32722, 32753, 32760, 32762, 32763, 32765, 32766),
+    (685, 1718, 3452, 6468, 11763, 19965, 28448, 31892, 32598, 32734, 32757, 32760, 32762, 32765, 32766),
+    (909, 1351, 2146, 3469, 5765, 9799, 16115, 23575, 28857, 31438, 32402, 32644, 32711, 32739, 32754),
 )
-_PRIOR_COUNT = 6
-_INIT_STATES = np.array([p | (p << 16) | (_PRIOR_COUNT << 32) for p in _PRIOR_P0], np.int64)
+_PRIOR_COUNT = 14
+_ROW = 32  # uint16 entries a model row: C[0..16], count + 2, padding to 64 bytes
 
-#: Worst case of one value: 22 modelled bins of at most 15.003 bits and 69 bypass bits.
-MAX_BYTES_PER_VALUE = 50
-_LANE_SLACK = 8  # range-coder flush, raw padding
 
-_W_ONE = wp.constant(wp.int64(_ONE))
-_W_TOP = wp.constant(wp.uint32(_TOP))
-_W_ALL = wp.constant(wp.uint32(0xFFFFFFFF))
-_W_LOW24 = wp.constant(wp.uint64(0x00FFFFFF))
-_W_LOW32 = wp.constant(wp.uint64(0xFFFFFFFF))
-_W_HIGH8 = wp.constant(wp.uint64(0xFF000000))
-_W_MATURE = wp.constant(wp.int64(_COUNT_MAX << 32))  # states at or past it adapt at full rates
-_W_HIST = wp.constant(wp.int64(_HIST_MAX))
-_W_MAG = wp.constant(wp.uint64(_MAG_MAX))
+def _model_rows(cum: Sequence[Sequence[int]], count: int) -> np.ndarray:
+    """The decoder's model rows (uint16 ``(NUM_CONTEXTS, _ROW)``) for priors ``cum``."""
+    rows = np.zeros((NUM_CONTEXTS, _ROW), np.uint16)
+    rows[:, 1:_SYMBOLS] = np.asarray(cum, np.int64)
+    rows[:, _SYMBOLS] = _ONE
+    rows[:, _SYMBOLS + 1] = count + 2
+    return rows
+
+
+#: ``_model_rows`` of the priors; :func:`bin_stats` and the benchmarks may pass others
+_INIT_ROWS = _model_rows(_PRIOR_CUM, _PRIOR_COUNT)
+
+#: Worst case of one value: a letter of probability 1/32768 (15 bits), the escape's 6 bits, a
+#: sign and 63 bits, and a stream flag.
+MAX_BYTES_PER_VALUE = 11
+_LANE_SLACK = 8  # rANS state, last word, raw padding
+
 _W_LMS_MAX = wp.constant(wp.int64(_LMS_MAX))
-_W_ROUND = wp.constant(wp.int64(1 << (_LMS_SHIFT - 1)))
-_W_HALF64 = wp.constant(wp.uint64(1 << 63))
+_W_HIST = wp.constant(wp.int64(_HIST_MAX))
 
 
 def lane_capacity(values: np.ndarray | int, per_value: int = MAX_BYTES_PER_VALUE) -> np.ndarray:
@@ -174,6 +184,7 @@ class LaneLayout:
         self.first_host = first
         self.lane_first = wp.array(first, dtype=wp.int32, device=streams.device)
         self.values = _lane_values_host(streams.length.numpy(), first)
+        self._value_start: wp.array | None = None
 
     @property
     def num_lanes(self) -> int:
@@ -183,91 +194,38 @@ class LaneLayout:
     def device(self) -> wp.Device:
         return self.streams.device
 
-
-# ---- Warp: adaptive bit models --------------------------------------------------------
-
-
-@wp.func
-def _p0(state: wp.int64) -> wp.uint32:
-    """Probability of a 0 bin (15 bits, 1..32767): the mean of the two estimators."""
-    return wp.uint32(((state & wp.int64(0xFFFF)) + ((state >> wp.int64(16)) & wp.int64(0xFFFF))) >> wp.int64(1))
-
-
-@wp.func
-def _adapt(state: wp.int64, bit: int) -> wp.int64:
-    pa = state & wp.int64(0xFFFF)
-    pb = (state >> wp.int64(16)) & wp.int64(0xFFFF)
-    n = state >> wp.int64(32)
-    ra = wp.int64(_RATE_FAST)
-    rb = wp.int64(_RATE_SLOW)
-    if state < _W_MATURE:  # young context: rate min(log2(n + 2) - 1, rate)
-        rb = wp.int64(1 + int(n >= wp.int64(2)) + int(n >= wp.int64(6)) + int(n >= wp.int64(14)) + int(n >= wp.int64(30)) + int(n >= wp.int64(62)))
-        ra = wp.min(rb, ra)
-        n = n + wp.int64(1)
-    if bit == 0:
-        pa = pa + ((_W_ONE - pa) >> ra)
-        pb = pb + ((_W_ONE - pb) >> rb)
-    else:
-        pa = pa - (pa >> ra)
-        pb = pb - (pb >> rb)
-    return pa | (pb << wp.int64(16)) | (n << wp.int64(32))
+    @property
+    def value_start(self) -> wp.array:
+        """int64 (L,): each lane's first slot in the encoder's symbol scratch."""
+        if self._value_start is None:
+            start = np.cumsum(self.values) - self.values
+            self._value_start = wp.array(start, dtype=wp.int64, device=self.device)
+        return self._value_start
 
 
-@wp.struct
-class _Past:
-    """What a stream's next value is modelled from (all zero at a stream's start)."""
+# ---- Warp: the encoder ----------------------------------------------------------------
 
-    a1: wp.int64  # |e[n-1]| and |e[n-2]|, capped
-    a2: wp.int64
-    s1: wp.int64  # signs of e[n-1] and e[n-2]
-    s2: wp.int64
-    r1: wp.int64  # r[n-1] and r[n-2], clamped, for the predictor
-    r2: wp.int64
-    w1: wp.int64  # predictor weights (1/64)
-    w2: wp.int64
+_U16 = wp.types.vector(length=_SYMBOLS, dtype=wp.int16)
+_W_K = wp.constant(_U16(*range(_SYMBOLS)))
+_W_ADAPT = wp.constant(_U16(*([_ADAPT] * _SYMBOLS)))
+_W_SIGN = wp.constant(_U16(*([15] * _SYMBOLS)))
 
 
 @wp.func
-def _new_stream(model: wp.array(dtype=wp.int64), mb: int, init: wp.array(dtype=wp.int64)) -> _Past:
-    for c in range(NUM_CONTEXTS):
-        model[mb + c] = init[c]
-    return _Past()
-
-
-@wp.func
-def _predict(h: _Past) -> wp.int64:
-    return (h.w1 * h.r1 + h.w2 * h.r2 + _W_ROUND) >> wp.int64(_LMS_SHIFT)
-
-
-@wp.func
-def _zero_ctx(h: _Past) -> int:
-    """Magnitude class of |e[n-1]| + |e[n-2]|: 0, 1, 2-3, 4-7, 8-15, 16+."""
-    x = h.a1 + h.a2
-    return int(x >= wp.int64(1)) + int(x >= wp.int64(2)) + int(x >= wp.int64(4)) + int(x >= wp.int64(8)) + int(x >= wp.int64(16))
-
-
-@wp.func
-def _sign_ctx(h: _Past) -> int:
-    return _SIGN_BASE + int((h.s1 + wp.int64(1)) * wp.int64(3) + h.s2 + wp.int64(1))
+def _adapt(c: _U16, s: int) -> _U16:
+    """One model row after coding letter ``s``: entry ``k`` (1..15) moves towards ``k`` (``k <=
+    s``) or ``_ADAPT + k`` by the count's rate; entry 0 holds the count + 2."""
+    u = int(c[0])
+    rate = 1 + int(u >= 4) + int(u >= 8) + int(u >= 16) + int(u >= 32) + int(u >= 64)
+    t = wp.bit_and((_U16(wp.int16(s)) - _W_K) >> _W_SIGN, _W_ADAPT) + _W_K  # _ADAPT where k > s
+    c = c + ((t - c) >> _U16(wp.int16(rate)))
+    c[0] = wp.int16(wp.min(u + 1, _COUNT_TOP))
+    return c
 
 
 @wp.func
 def _sgn(x: wp.int64) -> wp.int64:
     return wp.int64(int(x > wp.int64(0)) - int(x < wp.int64(0)))
-
-
-@wp.func
-def _advance(h: _Past, r: wp.int64, m: wp.uint64, se: wp.int64) -> _Past:
-    """After coding ``r`` (``e``'s magnitude ``m``, sign ``se``): sign-sign LMS step, shift."""
-    h.w1 = wp.clamp(h.w1 + se * _sgn(h.r1), -_W_LMS_MAX, _W_LMS_MAX)
-    h.w2 = wp.clamp(h.w2 + se * _sgn(h.r2), -_W_LMS_MAX, _W_LMS_MAX)
-    h.a2 = h.a1
-    h.a1 = wp.int64(wp.min(m, _W_MAG))
-    h.s2 = h.s1
-    h.s1 = se
-    h.r2 = h.r1
-    h.r1 = wp.clamp(r, -_W_HIST, _W_HIST)
-    return h
 
 
 @wp.func
@@ -279,52 +237,10 @@ def _bitlen(m: wp.uint64) -> int:
     return k
 
 
-# ---- Warp: encoder (range-coder bytes up from the lane's start, raw bytes down from its top) --
-
-
-@wp.func
-def _emit(out: wp.array(dtype=wp.uint8), b: wp.uint64, pos: wp.int64, limit: wp.int64, skip: int):
-    """One range-coder byte at ``pos`` unless it reaches the raw bytes at ``limit``; the
-    coder's first byte (always 0) is dropped."""
-    if skip != 0:
-        return pos, 0
-    if pos < limit:
-        out[pos] = wp.uint8(b & wp.uint64(0xFF))
-    return pos + wp.int64(1), 0
-
-
-@wp.func
-def _shift_low(out: wp.array(dtype=wp.uint8), low: wp.uint64, cache: wp.uint64, pending: int, pos: wp.int64, limit: wp.int64, skip: int):
-    if (low & _W_LOW32) < _W_HIGH8 or (low >> wp.uint64(32)) != wp.uint64(0):
-        carry = low >> wp.uint64(32)
-        pos, skip = _emit(out, cache + carry, pos, limit, skip)
-        for _i in range(pending - 1):
-            pos, skip = _emit(out, wp.uint64(0xFF) + carry, pos, limit, skip)
-        pending = 0
-        cache = (low >> wp.uint64(24)) & wp.uint64(0xFF)
-    return (low & _W_LOW24) << wp.uint64(8), cache, pending + 1, pos, skip
-
-
-@wp.func
-def _enc_bit(
-    out: wp.array(dtype=wp.uint8), low: wp.uint64, rng: wp.uint32, cache: wp.uint64, pending: int,
-    pos: wp.int64, limit: wp.int64, skip: int, p0: wp.uint32, bit: int,
-):
-    bound = (rng >> wp.uint32(_PROB_BITS)) * p0
-    if bit == 0:
-        rng = bound
-    else:
-        low = low + wp.uint64(bound)
-        rng = rng - bound
-    while rng < _W_TOP:
-        rng = rng << wp.uint32(8)
-        low, cache, pending, pos, skip = _shift_low(out, low, cache, pending, pos, limit, skip)
-    return low, rng, cache, pending, pos, skip
-
-
 @wp.func
 def _put_raw(out: wp.array(dtype=wp.uint8), buf: wp.uint64, cnt: int, rpos: wp.int64, floor: wp.int64, value: wp.uint64, nbits: int):
-    """Append ``nbits`` <= 32 raw bits, most significant first; whole bytes go down from ``rpos``."""
+    """Append ``nbits`` <= 32 raw bits, most significant first; whole bytes go down from ``rpos``
+    (not below ``floor``)."""
     buf = (buf << wp.uint64(nbits)) | (value & ((wp.uint64(1) << wp.uint64(nbits)) - wp.uint64(1)))
     cnt = cnt + nbits
     while cnt >= 8:
@@ -335,56 +251,12 @@ def _put_raw(out: wp.array(dtype=wp.uint8), buf: wp.uint64, cnt: int, rpos: wp.i
     return buf & ((wp.uint64(1) << wp.uint64(cnt)) - wp.uint64(1)), cnt, rpos
 
 
-# ---- Warp: decoder ------------------------------------------------------------------
-
-
 @wp.func
-def _byte(data: wp.array(dtype=wp.uint8), pos: wp.int64, lo: wp.int64, hi: wp.int64) -> wp.uint32:
-    """The lane's byte at ``pos``, zero outside ``[lo, hi)`` (then the lane fails its final check)."""
-    b = wp.uint32(0)
-    if wp.uint64(pos - lo) < wp.uint64(hi - lo):  # one compare for lo <= pos < hi
-        b = wp.uint32(data[pos])
-    return b
-
-
-@wp.func
-def _dec_bit(data: wp.array(dtype=wp.uint8), code: wp.uint32, rng: wp.uint32, pos: wp.int64, lo: wp.int64, hi: wp.int64, p0: wp.uint32):
-    bound = (rng >> wp.uint32(_PROB_BITS)) * p0
-    bit = int(0)
-    if code < bound:
-        rng = bound
-    else:
-        code = code - bound
-        rng = rng - bound
-        bit = 1
-    while rng < _W_TOP:
-        rng = rng << wp.uint32(8)
-        code = (code << wp.uint32(8)) | _byte(data, pos, lo, hi)
-        pos = pos + wp.int64(1)
-    return code, rng, pos, bit
-
-
-@wp.func
-def _get_raw(data: wp.array(dtype=wp.uint8), buf: wp.uint64, cnt: int, rpos: wp.int64, lo: wp.int64, hi: wp.int64, nbits: int):
-    """``nbits`` <= 32 raw bits, reading bytes down from ``rpos``."""
-    while cnt < nbits:
-        rpos = rpos - wp.int64(1)
-        buf = (buf << wp.uint64(8)) | wp.uint64(_byte(data, rpos, lo, hi))
-        cnt = cnt + 8
-    cnt = cnt - nbits
-    value = (buf >> wp.uint64(cnt)) & ((wp.uint64(1) << wp.uint64(nbits)) - wp.uint64(1))
-    return buf & ((wp.uint64(1) << wp.uint64(cnt)) - wp.uint64(1)), cnt, rpos, value
-
-
-# ---- Warp kernels ----------------------------------------------------------------------
-
-
-@wp.func
-def _lane_values(lane: int, lane_first: wp.array(dtype=wp.int32), stream_length: wp.array(dtype=wp.int32)) -> int:
-    total = int(0)
-    for s in range(lane_first[lane], lane_first[lane + 1]):
-        total += stream_length[s]
-    return total
+def _all_zero(values: wp.array(dtype=wp.int64), start: int, length: int, stride: int) -> int:
+    for n in range(length):
+        if values[start + n * stride] != wp.int64(0):
+            return 0
+    return 1
 
 
 @wp.kernel
@@ -394,10 +266,12 @@ def encode_kernel(
     stream_length: wp.array(dtype=wp.int32),
     stream_stride: wp.array(dtype=wp.int32),
     lane_first: wp.array(dtype=wp.int32),
-    init: wp.array(dtype=wp.int64),
+    value_start: wp.array(dtype=wp.int64),
+    init: wp.array(dtype=_U16),
     out_offset: wp.array(dtype=wp.int64),
     out_capacity: wp.array(dtype=wp.int64),
-    model: wp.array(dtype=wp.int64),
+    model: wp.array(dtype=_U16),
+    symbols: wp.array(dtype=wp.uint32),
     # outputs
     out: wp.array(dtype=wp.uint8),
     nbytes: wp.array(dtype=wp.int64),
@@ -406,72 +280,338 @@ def encode_kernel(
     """One lane's streams into ``out[out_offset[l] :]``: ``nbytes[l]`` bytes, or OVERFLOW
     (nothing is written outside the lane's capacity)."""
     lane = wp.tid()
-    mb = lane * NUM_CONTEXTS  # this lane's bit models
+    mb = lane * NUM_CONTEXTS  # this lane's models
     base = out_offset[lane]
     top = base + out_capacity[lane]
     nbytes[lane] = wp.int64(0)
     status[lane] = OK
-    if _lane_values(lane, lane_first, stream_length) == 0:
-        return
-    low = wp.uint64(0)
-    rng = _W_ALL
-    cache = wp.uint64(0)
-    pending = int(1)
-    pos = base
-    skip = int(1)
+    v0 = value_start[lane]
+    vi = v0  # next symbol slot
     rbuf = wp.uint64(0)
     rcnt = int(0)
     rpos = top
-    for s in range(lane_first[lane], lane_first[lane + 1]):
-        h = _new_stream(model, mb, init)
-        start = stream_start[s]
-        stride = stream_stride[s]
-        for n in range(stream_length[s]):
+    coded = int(0)
+    # pass 1, forward: model every value; letters to the scratch, raw bits down from the top
+    for st in range(lane_first[lane], lane_first[lane + 1]):
+        start = stream_start[st]
+        length = stream_length[st]
+        stride = stream_stride[st]
+        if length == 0:
+            continue
+        coded = 1
+        zero = _all_zero(values, start, length, stride)
+        rbuf, rcnt, rpos = _put_raw(out, rbuf, rcnt, rpos, base, wp.uint64(zero), 1)
+        if zero != 0:
+            continue
+        for ci in range(NUM_CONTEXTS):
+            model[mb + ci] = init[ci]
+        k1 = int(0)
+        kmax = int(0)
+        r1 = wp.int64(0)
+        r2 = wp.int64(0)
+        w1 = wp.int64(0)
+        w2 = wp.int64(0)
+        for n in range(length):
             r = values[start + n * stride]
-            eu = wp.uint64(r) - wp.uint64(_predict(h))
-            neg = wp.int64(eu) < wp.int64(0)
+            p = (w1 * r1 + w2 * r2 + wp.int64(1 << (_LMS_SHIFT - 1))) >> wp.int64(_LMS_SHIFT)
+            eu = wp.uint64(r) - wp.uint64(p)
+            neg = int(wp.int64(eu) < wp.int64(0))
             m = eu
-            if neg:
+            if neg != 0:
                 m = wp.uint64(0) - eu
-            cz = _zero_ctx(h)
-            nz = int(m != wp.uint64(0))
-            st = model[mb + cz]
-            low, rng, cache, pending, pos, skip = _enc_bit(out, low, rng, cache, pending, pos, rpos, skip, _p0(st), nz)
-            model[mb + cz] = _adapt(st, nz)
-            se = wp.int64(0)
-            if nz != 0:
-                sbit = int(neg)
-                se = wp.int64(1 - 2 * sbit)
-                sc = _sign_ctx(h)
-                st = model[mb + sc]
-                low, rng, cache, pending, pos, skip = _enc_bit(out, low, rng, cache, pending, pos, rpos, skip, _p0(st), sbit)
-                model[mb + sc] = _adapt(st, sbit)
-                k = _bitlen(m) - 1
-                for j in range(wp.min(k + 1, _UNARY_MAX)):
-                    more = int(j < k)
-                    uc = _UNARY_BASE + cz * _UNARY_PER + wp.min(j, _UNARY_PER - 1)
-                    st = model[mb + uc]
-                    low, rng, cache, pending, pos, skip = _enc_bit(out, low, rng, cache, pending, pos, rpos, skip, _p0(st), more)
-                    model[mb + uc] = _adapt(st, more)
-                if k >= _UNARY_MAX:
-                    rbuf, rcnt, rpos = _put_raw(out, rbuf, rcnt, rpos, pos, wp.uint64(k - _UNARY_MAX), _ESC_BITS)
+            cls = _bitlen(m)
+            s = wp.min(cls, _ESC)
+            c = model[mb + kmax]
+            lo = int(0)
+            if s > 0:
+                lo = int(c[s])
+            hi = _ONE
+            if s < _ESC:
+                hi = int(c[s + 1])
+            symbols[vi] = wp.uint32(lo) | (wp.uint32(hi - lo) << wp.uint32(16))
+            vi += wp.int64(1)
+            model[mb + kmax] = _adapt(c, s)
+            if s == _ESC:
+                rbuf, rcnt, rpos = _put_raw(out, rbuf, rcnt, rpos, base, wp.uint64(cls - _ESC), _ESC_BITS)
+            if cls > 0:
+                rbuf, rcnt, rpos = _put_raw(out, rbuf, rcnt, rpos, base, wp.uint64(neg), 1)
+                k = cls - 1
                 if k > 32:
-                    rbuf, rcnt, rpos = _put_raw(out, rbuf, rcnt, rpos, pos, m >> wp.uint64(32), k - 32)
+                    rbuf, rcnt, rpos = _put_raw(out, rbuf, rcnt, rpos, base, m >> wp.uint64(32), k - 32)
                     k = 32
-                rbuf, rcnt, rpos = _put_raw(out, rbuf, rcnt, rpos, pos, m, k)
-            h = _advance(h, r, m, se)
+                rbuf, rcnt, rpos = _put_raw(out, rbuf, rcnt, rpos, base, m, k)
+            se = wp.int64(0)
+            if m != wp.uint64(0):
+                se = wp.int64(1 - 2 * neg)
+            w1 = wp.clamp(w1 + se * _sgn(r1), -_W_LMS_MAX, _W_LMS_MAX)
+            w2 = wp.clamp(w2 + se * _sgn(r2), -_W_LMS_MAX, _W_LMS_MAX)
+            r2 = r1
+            r1 = wp.clamp(r, -_W_HIST, _W_HIST)
+            kc = wp.min(cls, NUM_CONTEXTS - 1)
+            kmax = wp.max(kc, k1)
+            k1 = kc
+    if coded == 0:
+        return
     if rcnt > 0:  # pad the last raw byte with zeros
-        rbuf, rcnt, rpos = _put_raw(out, rbuf, rcnt, rpos, pos, wp.uint64(0), 8 - rcnt)
-    low = low + wp.uint64(rng - wp.uint32(1))  # the interval's top: the decoder must end on it
-    for _t in range(5):  # LZMA's flush: all of it
-        low, cache, pending, pos, skip = _shift_low(out, low, cache, pending, pos, rpos, skip)
-    if pos > rpos:
+        rbuf, rcnt, rpos = _put_raw(out, rbuf, rcnt, rpos, base, wp.uint64(0), 8 - rcnt)
+    # pass 2, backward: rANS, 16-bit words down from the raw bytes, the final state below them
+    x = wp.uint32(_STATE_LOW)
+    wpos = rpos
+    j = vi
+    while j > v0:
+        j -= wp.int64(1)
+        sym = symbols[j]
+        f = sym >> wp.uint32(16)
+        if x >= (f << wp.uint32(32 - _PROB_BITS)):
+            wpos -= wp.int64(2)
+            if wpos >= base:
+                out[wpos] = wp.uint8(x & wp.uint32(0xFF))
+                out[wpos + wp.int64(1)] = wp.uint8((x >> wp.uint32(8)) & wp.uint32(0xFF))
+            x = x >> wp.uint32(16)
+        x = ((x / f) << wp.uint32(_PROB_BITS)) + (x % f) + (sym & wp.uint32(0xFFFF))
+    wpos -= wp.int64(4)
+    if wpos < base:
         status[lane] = OVERFLOW
         return
-    raw = top - rpos
-    for i in range(int(raw)):  # the raw bytes down onto the range-coder bytes (dest <= source)
-        out[pos + wp.int64(i)] = out[rpos + wp.int64(i)]
-    nbytes[lane] = pos - base + raw
+    for i in range(4):
+        out[wpos + wp.int64(i)] = wp.uint8((x >> wp.uint32(8 * i)) & wp.uint32(0xFF))
+    total = top - wpos
+    for i in range(int(total)):  # down to the lane's start (dest <= source)
+        out[base + wp.int64(i)] = out[wpos + wp.int64(i)]
+    nbytes[lane] = total
+
+
+# ---- Warp: the decoder (native) ------------------------------------------------------------
+
+_DECODE = string.Template(r"""
+#if defined(__CUDA_ARCH__)
+#define CTX_CLZ32(v) __clz((int)(v))
+#define CTX_INLINE __forceinline__
+#define CTX_COLD __noinline__
+#else
+#define CTX_CLZ32(v) __builtin_clz(v)
+#define CTX_INLINE __attribute__((always_inline))
+#define CTX_COLD __attribute__((noinline, cold))
+#endif
+// the next n <= 57 raw bits (n = 0 gives 0)
+#define CTX_TAKE(dst, n) do { dst = (CtxRaw::raw64(d, len, bits) >> 1) >> (63 - (n)); bits += (n); } while (0)
+// an escaped value: the class in 6 raw bits, then the sign and up to 63 bits
+struct CtxEscape { unsigned long long v, bits; int cls, bad; };
+struct CtxRaw {
+// 64 raw bits from raw bit ``bits`` on, first bit highest: the raw bytes sit last-first at the
+// lane's end, so one little-endian load holds 8 of them in order; zero bytes past the lane
+static CTX_INLINE unsigned long long raw64(const unsigned char* d, unsigned long long len, unsigned long long bits) {
+    const unsigned long long k = bits >> 3;
+    unsigned long long w = 0;
+#if !defined(__CUDA_ARCH__)
+    if (k + 8 <= len) {
+        __builtin_memcpy(&w, d + (len - 8 - k), 8);
+        return w << (bits & 7);
+    }
+#endif
+    for (unsigned long long j = 0; j < 8; ++j) {
+        const unsigned long long p = len - 1 - k - j;  // wraps past the lane's start: read as 0
+        w = (w << 8) | (p < len ? d[p] : 0u);
+    }
+    return w << (bits & 7);
+}
+static CTX_COLD CtxEscape escape(const unsigned char* d, unsigned long long len, unsigned long long bits) {
+    CtxEscape r;
+    unsigned long long t;
+    CTX_TAKE(t, $ESC_BITS);
+    r.cls = $ESC + (int)t;
+    r.bad = r.cls > 64;
+    if (r.bad) r.cls = 64;
+    r.v = 0;
+    for (int k = r.cls; k > 0;) {
+        const int n = k < 32 ? k : 32;
+        CTX_TAKE(t, n);
+        r.v = (r.v << n) | t;
+        k -= n;
+    }
+    if (r.cls == 64 && r.v != 1ull << 63) r.bad = 1;  // only -2**63 has class 64
+    r.bits = bits;
+    return r;
+}
+};
+// one lane's readers and the stream it is on; values go to out as e (before the predictor)
+struct Lane {
+    const unsigned char* d;  // the lane's bytes
+    unsigned long long len, pos, bits;  // rANS reader at pos; raw bits read so far, from the end
+    long long* out;
+    long long stride;
+    unsigned short* model;
+    unsigned x;
+    int bad, kmax, k1, st, s1, left, length, coded;
+    CTX_INLINE unsigned byte_at(unsigned long long p) const { return p < len ? (unsigned)d[p] : 0u; }
+    CTX_INLINE void step() {
+        unsigned short* C = model + $ROW * kmax;
+        const unsigned slot = x & $SLOT;
+        const unsigned u = C[$COUNT];
+        const int rate = 31 - CTX_CLZ32(u);
+#if defined(__CUDA_ARCH__)
+        int s = 0;
+        #pragma unroll
+        for (int k = 1; k < $ESC + 1; ++k) s += C[k] <= slot;
+        const unsigned lo = C[s], hi = C[s + 1];
+        #pragma unroll
+        for (int k = 1; k < $ESC + 1; ++k) {
+            const int t = (k > s ? $ADAPT : 0) + k;
+            C[k] = (unsigned short)((int)C[k] + ((t - (int)C[k]) >> rate));
+        }
+#else
+        typedef short v16 __attribute__((ext_vector_type(16)));
+        typedef bool b16 __attribute__((ext_vector_type(16)));
+        v16 c;
+        __builtin_memcpy(&c, C, 32);
+        const int s = $ESC - __builtin_popcount(__builtin_bit_cast(unsigned short, __builtin_convertvector(c > (short)slot, b16)));
+        const unsigned lo = C[s], hi = C[s + 1];
+        const v16 kv = {0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15};
+        const v16 t = ((kv > (short)s) & (short)$ADAPT) + kv;
+        c += (t - c) >> (short)rate;
+        __builtin_memcpy(C, &c, 32);
+#endif
+        C[$COUNT] = (unsigned short)(u + (u < $COUNT_TOP));
+        x = (hi - lo) * (x >> $PROB_BITS) + slot - lo;
+        if (x < $STATE_LOW) {
+            x = (x << 16) | (pos + 2 <= len ? (unsigned)d[pos] | (unsigned)d[pos + 1] << 8 : byte_at(pos) | byte_at(pos + 1) << 8);
+            pos += 2;
+        }
+        int cls = s;
+        unsigned long long v;
+        if (s == $ESC) {
+            const CtxEscape e = CtxRaw::escape(d, len, bits);
+            bits = e.bits;
+            bad |= e.bad;
+            cls = e.cls;
+            v = e.v;
+        } else {
+            CTX_TAKE(v, s);
+        }
+        // v: the sign, then the bits below the leading one
+        const unsigned long long half = cls ? 1ull << (cls - 1) : 0ull;
+        const unsigned long long neg = 0ull - (unsigned long long)((v & half) != 0);
+        *out = (long long)((((v & (half - 1)) | half) ^ neg) - neg);
+        out += stride;
+        const int kc = cls < $CTX_TOP ? cls : $CTX_TOP;
+        kmax = kc > k1 ? kc : k1;
+        k1 = kc;
+    }
+    CTX_INLINE void begin(const unsigned char* data, long long lo, long long nbytes, int s0, int s1_) {
+        d = data + lo; len = (unsigned long long)nbytes; st = s0; s1 = s1_; left = length = coded = bad = 0;
+        x = byte_at(0) | byte_at(1) << 8 | byte_at(2) << 16 | byte_at(3) << 24;
+        pos = 4; bits = 0;
+    }
+    // moves to the next stream holding coded values; false when the lane has none left
+    // (all-zero streams are written here)
+    CTX_INLINE bool next(const unsigned short* init, long long* values, const int* sstart, const int* slen, const int* sstride) {
+        while (left == 0) {
+            if (st >= s1) return false;
+            const int n = slen[st];
+            out = values + sstart[st];
+            stride = sstride[st];
+            ++st;
+            if (n == 0) continue;
+            coded = 1;
+            unsigned long long zero;
+            CTX_TAKE(zero, 1);
+            if (zero) {
+                for (int i = 0; i < n; ++i) out[i * stride] = 0;
+                continue;
+            }
+            left = length = n;
+            for (int i = 0; i < $ROWS; ++i) model[i] = init[i];
+            kmax = k1 = 0;
+        }
+        return true;
+    }
+    // the readers meet exactly, the padding bits are zero and the state is where the encoder began
+    CTX_INLINE int status() const {
+        const unsigned long long raw = (bits + 7) >> 3;
+        const unsigned long long padding = (CtxRaw::raw64(d, len, bits) >> 1) >> (63 - (raw * 8 - bits));
+        return bad || x != $STATE_LOW || pos + raw != len || padding;
+    }
+};
+// the predictor over a stream whose residuals e are decoded, in place: e -> r
+struct Lms {
+    long long* o;
+    long long stride, r1, r2, w1, w2, g1, g2;
+    CTX_INLINE Lms(const Lane& l) : o(l.out - l.length * l.stride), stride(l.stride), r1(0), r2(0), w1(0), w2(0), g1(0), g2(0) {}
+    CTX_INLINE void step() {
+        const long long e = *o;
+        const long long r = (long long)((unsigned long long)e + (unsigned long long)((w1 * r1 + w2 * r2 + $LMS_ROUND) >> $LMS_SHIFT));
+        *o = r;
+        o += stride;
+        const long long se = (e > 0) - (e < 0);
+        w1 += se * g1; w1 = w1 < -$LMS_MAX ? -$LMS_MAX : (w1 > $LMS_MAX ? $LMS_MAX : w1);
+        w2 += se * g2; w2 = w2 < -$LMS_MAX ? -$LMS_MAX : (w2 > $LMS_MAX ? $LMS_MAX : w2);
+        r2 = r1;
+        r1 = r < -$HIST ? -$HIST : (r > $HIST ? $HIST : r);
+        g2 = g1;
+        g1 = (r1 > 0) - (r1 < 0);
+    }
+};
+const unsigned short* in = init.data;
+long long* vals = values.data;
+const int* sst = stream_start.data;
+const int* sln = stream_length.data;
+const int* ssd = stream_stride.data;
+Lane L[2];
+unsigned short models[2][$ROWS];
+L[0].model = models[0];
+L[1].model = models[1];
+const int nl = lane_b >= 0 ? 2 : 1;
+const int lanes[2] = {lane_a, lane_b};
+for (int j = 0; j < nl; ++j)
+    L[j].begin(data.data, lane_offset.data[lanes[j]], lane_bytes.data[lanes[j]], lane_first.data[lanes[j]], lane_first.data[lanes[j] + 1]);
+if (nl == 2) {  // both lanes a value at a time while both have values
+    while (L[0].next(in, vals, sst, sln, ssd) && L[1].next(in, vals, sst, sln, ssd)) {
+        const int n = L[0].left < L[1].left ? L[0].left : L[1].left;
+        Lane a = L[0], b = L[1];
+        for (int i = 0; i < n; ++i) { a.step(); b.step(); }
+        a.left -= n;
+        b.left -= n;
+        if (a.left == 0 && b.left == 0 && a.length == b.length) {  // both streams done: their predictors together
+            Lms p(a), q(b);
+            for (int i = a.length; i > 0; --i) { p.step(); q.step(); }
+        } else {
+            if (a.left == 0) { Lms p(a); for (int i = a.length; i > 0; --i) p.step(); }
+            if (b.left == 0) { Lms q(b); for (int i = b.length; i > 0; --i) q.step(); }
+        }
+        L[0] = a;
+        L[1] = b;
+    }
+}
+for (int j = 0; j < nl; ++j) {
+    while (L[j].next(in, vals, sst, sln, ssd)) {
+        Lane a = L[j];
+        for (int i = a.left; i > 0; --i) a.step();
+        a.left = 0;
+        Lms p(a);
+        for (int i = a.length; i > 0; --i) p.step();
+        L[j] = a;
+    }
+    // a lane without values has no bytes
+    status.data[lanes[j]] = (L[j].coded ? L[j].status() : L[j].len != 0) ? $CORRUPT : $OK;
+}
+#undef CTX_TAKE
+#undef CTX_CLZ32
+#undef CTX_INLINE
+#undef CTX_COLD
+""").substitute(
+    ROW=_ROW, ROWS=_ROW * NUM_CONTEXTS, COUNT=_SYMBOLS + 1, COUNT_TOP=_COUNT_TOP, SLOT=_ONE - 1, ESC=_ESC,
+    ESC_BITS=_ESC_BITS, ADAPT=_ADAPT, PROB_BITS=_PROB_BITS, STATE_LOW=f"{_STATE_LOW}u", CTX_TOP=NUM_CONTEXTS - 1,
+    LMS_SHIFT=_LMS_SHIFT, LMS_ROUND=1 << (_LMS_SHIFT - 1), LMS_MAX=_LMS_MAX, HIST=f"{_HIST_MAX}ll", OK=OK, CORRUPT=CORRUPT,
+)
+
+
+@wp.func_native(_DECODE)
+def _decode_lanes(
+    data: wp.array(dtype=wp.uint8), lane_offset: wp.array(dtype=wp.int64), lane_bytes: wp.array(dtype=wp.int64),
+    stream_start: wp.array(dtype=wp.int32), stream_length: wp.array(dtype=wp.int32), stream_stride: wp.array(dtype=wp.int32),
+    lane_first: wp.array(dtype=wp.int32), init: wp.array(dtype=wp.uint16), values: wp.array(dtype=wp.int64),
+    status: wp.array(dtype=wp.int32), lane_a: int, lane_b: int,
+): ...
 
 
 @wp.kernel
@@ -483,100 +623,38 @@ def decode_kernel(
     stream_length: wp.array(dtype=wp.int32),
     stream_stride: wp.array(dtype=wp.int32),
     lane_first: wp.array(dtype=wp.int32),
-    init: wp.array(dtype=wp.int64),
-    model: wp.array(dtype=wp.int64),
+    init: wp.array(dtype=wp.uint16),
+    first_lane: int,
+    end_lane: int,
+    per_thread: int,
     # outputs
     values: wp.array(dtype=wp.int64),
     status: wp.array(dtype=wp.int32),
 ):
-    """Inverse of :func:`encode_kernel`: one lane's bytes into its streams' values."""
-    lane = wp.tid()
-    mb = lane * NUM_CONTEXTS  # this lane's bit models
-    lo = lane_offset[lane]
-    hi = lo + lane_bytes[lane]
-    status[lane] = OK
-    if _lane_values(lane, lane_first, stream_length) == 0:
-        if hi != lo:
-            status[lane] = CORRUPT
-        return
-    pos = lo
-    code = wp.uint32(0)
-    for _i in range(4):
-        code = (code << wp.uint32(8)) | _byte(data, pos, lo, hi)
-        pos = pos + wp.int64(1)
-    rng = _W_ALL
-    rbuf = wp.uint64(0)
-    rcnt = int(0)
-    rpos = hi
-    bad = int(0)
-    for s in range(lane_first[lane], lane_first[lane + 1]):
-        h = _new_stream(model, mb, init)
-        start = stream_start[s]
-        stride = stream_stride[s]
-        for n in range(stream_length[s]):
-            p = _predict(h)
-            cz = _zero_ctx(h)
-            st = model[mb + cz]
-            code, rng, pos, nz = _dec_bit(data, code, rng, pos, lo, hi, _p0(st))
-            model[mb + cz] = _adapt(st, nz)
-            m = wp.uint64(0)
-            se = wp.int64(0)
-            eu = wp.uint64(0)
-            if nz != 0:
-                sc = _sign_ctx(h)
-                st = model[mb + sc]
-                code, rng, pos, sbit = _dec_bit(data, code, rng, pos, lo, hi, _p0(st))
-                model[mb + sc] = _adapt(st, sbit)
-                k = int(0)
-                more = int(1)
-                while more != 0 and k < _UNARY_MAX:
-                    uc = _UNARY_BASE + cz * _UNARY_PER + wp.min(k, _UNARY_PER - 1)
-                    st = model[mb + uc]
-                    code, rng, pos, more = _dec_bit(data, code, rng, pos, lo, hi, _p0(st))
-                    model[mb + uc] = _adapt(st, more)
-                    k += more
-                if k == _UNARY_MAX:
-                    rbuf, rcnt, rpos, esc = _get_raw(data, rbuf, rcnt, rpos, lo, hi, _ESC_BITS)
-                    k = _UNARY_MAX + int(esc)
-                    if k > 63:
-                        bad = 1
-                        k = 63
-                m = wp.uint64(1) << wp.uint64(k)
-                if k > 32:
-                    rbuf, rcnt, rpos, top_bits = _get_raw(data, rbuf, rcnt, rpos, lo, hi, k - 32)
-                    m = m | (top_bits << wp.uint64(32))
-                    k = 32
-                rbuf, rcnt, rpos, bits = _get_raw(data, rbuf, rcnt, rpos, lo, hi, k)
-                m = m | bits
-                se = wp.int64(1 - 2 * sbit)
-                eu = m
-                if sbit != 0:
-                    eu = wp.uint64(0) - m
-                if m > _W_HALF64 or (m == _W_HALF64 and sbit == 0):
-                    bad = 1
-            r = wp.int64(eu + wp.uint64(p))
-            values[start + n * stride] = r
-            h = _advance(h, r, m, se)
-    # the two readers meet exactly, the padding bits are zero, and the range decoder ends on
-    # the top of its interval, where the encoder's flush put it (so too few or too many
-    # values requested fail here)
-    if pos != rpos or rbuf != wp.uint64(0) or code != rng - wp.uint32(1):
-        bad = 1
-    if bad != 0:
-        status[lane] = CORRUPT
+    """Inverse of :func:`encode_kernel` for lanes ``first_lane .. end_lane - 1``, ``per_thread``
+    (1 or 2, interleaved) a thread."""
+    a = first_lane + wp.tid() * per_thread
+    b = a + 1
+    if per_thread == 1 or b >= end_lane:
+        b = -1
+    _decode_lanes(data, lane_offset, lane_bytes, stream_start, stream_length, stream_stride, lane_first, init, values,
+                  status, a, b)
 
 
 # ---- launch wrappers ---------------------------------------------------------------------
 
+_INIT_ARRAYS: dict[tuple[str, bytes], wp.array] = {}
+_pool: ThreadPoolExecutor | None = None
 
-_INIT_ARRAYS: dict[str, wp.array] = {}
 
-
-def _init(device: wp.Device) -> wp.array:
-    """The initial bit-model states on ``device`` (uploaded once per device)."""
-    key = str(device)
+def _init(device: wp.Device, rows: np.ndarray, dtype) -> wp.array:
+    """Model rows on ``device`` (uploaded once per device and table)."""
+    key = (f"{device}:{dtype.__name__}", rows.tobytes())
     if key not in _INIT_ARRAYS:
-        _INIT_ARRAYS[key] = wp.array(_INIT_STATES, dtype=wp.int64, device=device)
+        data = rows[:, :_SYMBOLS].copy().view(np.int16) if dtype is _U16 else rows.reshape(-1)
+        if dtype is _U16:  # the encoder's rows keep the count + 2 in entry 0
+            data[:, 0] = rows[:, _SYMBOLS + 1]
+        _INIT_ARRAYS[key] = wp.array(data, dtype=dtype, device=device)
     return _INIT_ARRAYS[key]
 
 
@@ -588,7 +666,8 @@ def encode(
 
     Returns ``nbytes`` (int64, per lane) and ``status`` (int32, per lane: OK, or OVERFLOW
     where a lane needed more than its capacity; :func:`lane_capacity` never overflows), so a
-    caller can compact the lanes on the device and download only coded bytes.
+    caller can compact the lanes on the device and download only coded bytes. A scratch of
+    4 bytes a value holds the modelled symbols between the encoder's two passes.
     """
     dev = values.device
     s = lanes.streams
@@ -598,11 +677,13 @@ def encode(
     check_array("out", out, wp.uint8, dev, 0)
     nbytes = wp.empty(lanes.num_lanes, dtype=wp.int64, device=dev)
     status = wp.empty(lanes.num_lanes, dtype=wp.int32, device=dev)
-    model = wp.empty(lanes.num_lanes * NUM_CONTEXTS, dtype=wp.int64, device=dev)
+    model = wp.empty(lanes.num_lanes * NUM_CONTEXTS, dtype=_U16, device=dev)
+    symbols = wp.empty(max(int(lanes.values.sum()), 1), dtype=wp.uint32, device=dev)
     wp.launch(
         encode_kernel,
         dim=lanes.num_lanes,
-        inputs=[values, s.start, s.length, s.stride, lanes.lane_first, _init(dev), out_offset, out_capacity, model],
+        inputs=[values, s.start, s.length, s.stride, lanes.lane_first, lanes.value_start, _init(dev, _INIT_ROWS, _U16),
+                out_offset, out_capacity, model, symbols],
         outputs=[out, nbytes, status],
         device=dev,
     )
@@ -610,12 +691,18 @@ def encode(
 
 
 def decode(
-    data: wp.array, lane_offset: wp.array, lane_bytes: wp.array, lanes: LaneLayout, values: wp.array | None = None
+    data: wp.array, lane_offset: wp.array, lane_bytes: wp.array, lanes: LaneLayout, values: wp.array | None = None,
+    *, threads: int = 1,
 ) -> tuple[wp.array, wp.array]:
     """Inverse of :func:`encode`: ``(values, status)`` with values (int64) in the layout's
     positions and a per-lane status (OK or CORRUPT). Lane ``l``'s bytes are
     ``data[lane_offset[l] : lane_offset[l] + lane_bytes[l]]``, which the caller keeps inside
-    ``data`` (the kernel reads nothing outside them)."""
+    ``data`` (the kernel reads nothing outside them).
+
+    On the CPU a thread decodes two lanes at a time, and ``threads`` > 1 splits the lanes over
+    that many Warp launches on a thread pool (a CPU launch runs on one thread and releases the
+    GIL).
+    """
     dev = data.device
     s = lanes.streams
     check_array("data", data, wp.uint8, lanes.device, 0)
@@ -625,39 +712,44 @@ def decode(
         values = wp.zeros(s.extent, dtype=wp.int64, device=dev)
     check_array("values", values, wp.int64, dev, s.extent)
     status = wp.empty(lanes.num_lanes, dtype=wp.int32, device=dev)
-    model = wp.empty(lanes.num_lanes * NUM_CONTEXTS, dtype=wp.int64, device=dev)
-    wp.launch(
-        decode_kernel,
-        dim=lanes.num_lanes,
-        inputs=[data, lane_offset, lane_bytes, s.start, s.length, s.stride, lanes.lane_first, _init(dev), model],
-        outputs=[values, status],
-        device=dev,
-    )
+    per = 2 if dev.is_cpu else 1
+    inputs = [data, lane_offset, lane_bytes, s.start, s.length, s.stride, lanes.lane_first, _init(dev, _INIT_ROWS, wp.uint16)]
+
+    def run(span: tuple[int, int]) -> None:
+        a, b = span
+        wp.launch(decode_kernel, dim=(b - a + per - 1) // per, inputs=[*inputs, a, b, per], outputs=[values, status], device=dev)
+
+    spans = _spans(lanes.values, threads if dev.is_cpu else 1, per)
+    if len(spans) > 1:
+        global _pool
+        if _pool is None:
+            _pool = ThreadPoolExecutor(thread_name_prefix="mocap-ctx")
+        list(_pool.map(run, spans))
+    elif spans:
+        run(spans[0])
     return values, status
+
+
+def _spans(lane_values: np.ndarray, threads: int, per: int) -> list[tuple[int, int]]:
+    """Lane ranges of about equal value counts, one a thread (pairs kept together)."""
+    lanes = len(lane_values)
+    parts = max(1, min(threads, lanes // per))
+    if parts == 1:
+        return [(0, lanes)] if lanes else []
+    ends = np.searchsorted(np.cumsum(lane_values), np.arange(1, parts) * lane_values.sum() / parts)
+    cuts = sorted({0, lanes, *(min(lanes, per * int(-(-e // per))) for e in ends)})
+    return [(a, b) for a, b in zip(cuts[:-1], cuts[1:]) if b > a]
 
 
 # ---- numpy references: all lanes in lockstep over their values ------------------------------
 
 _U = np.uint64
-
-
-def _np_p0(state: np.ndarray) -> np.ndarray:
-    return (((state & 0xFFFF) + ((state >> 16) & 0xFFFF)) >> 1).astype(np.uint64)
-
-
-def _np_adapt(state: np.ndarray, bit: np.ndarray) -> np.ndarray:
-    pa, pb, n = state & 0xFFFF, (state >> 16) & 0xFFFF, state >> 32
-    rb = 1 + sum((n >= t).astype(np.int64) for t in (2, 6, 14, 30, 62, _COUNT_MAX))
-    ra = np.minimum(rb, _RATE_FAST)
-    one = bit != 0
-    pa = np.where(one, pa - (pa >> ra), pa + ((_ONE - pa) >> ra))
-    pb = np.where(one, pb - (pb >> rb), pb + ((_ONE - pb) >> rb))
-    return pa | (pb << 16) | (np.minimum(n + 1, _COUNT_MAX) << 32)
+_K = np.arange(_SYMBOLS, dtype=np.int64)
 
 
 def _np_bitlen(m: np.ndarray) -> np.ndarray:
     k = np.zeros(m.shape, np.int64)
-    m = m.copy()
+    m = m.astype(np.uint64, copy=True)
     for sh in (32, 16, 8, 4, 2, 1):
         big = m >= _U(1 << sh)
         k[big] += sh
@@ -665,334 +757,310 @@ def _np_bitlen(m: np.ndarray) -> np.ndarray:
     return k + (m > 0)
 
 
-def _np_zero_ctx(a1: np.ndarray, a2: np.ndarray) -> np.ndarray:
-    return np.minimum(_np_bitlen((a1 + a2).astype(np.uint64)), _ZERO_CTX - 1)
-
-
-class _History:
-    """Per-lane bit models and :class:`_Past` (as arrays) of the stream each lane is on."""
-
-    def __init__(self, lanes: int) -> None:
-        self.model = np.tile(_INIT_STATES, (lanes, 1))
-        self.a1, self.a2, self.s1, self.s2, self.r1, self.r2, self.w1, self.w2 = (np.zeros(lanes, np.int64) for _ in range(8))
-
-    def reset(self, idx: np.ndarray) -> None:
-        self.model[idx] = _INIT_STATES
-        for a in (self.a1, self.a2, self.s1, self.s2, self.r1, self.r2, self.w1, self.w2):
-            a[idx] = 0
-
-    def predict(self, idx: np.ndarray) -> np.ndarray:
-        return (self.w1[idx] * self.r1[idx] + self.w2[idx] * self.r2[idx] + (1 << (_LMS_SHIFT - 1))) >> _LMS_SHIFT
-
-    def update(self, idx: np.ndarray, r: np.ndarray, m: np.ndarray, se: np.ndarray) -> None:
-        self.w1[idx] = np.clip(self.w1[idx] + se * np.sign(self.r1[idx]), -_LMS_MAX, _LMS_MAX)
-        self.w2[idx] = np.clip(self.w2[idx] + se * np.sign(self.r2[idx]), -_LMS_MAX, _LMS_MAX)
-        self.a2[idx] = self.a1[idx]
-        self.a1[idx] = np.minimum(m, _U(_MAG_MAX)).astype(np.int64)
-        self.s2[idx] = self.s1[idx]
-        self.s1[idx] = se
-        self.r2[idx] = self.r1[idx]
-        self.r1[idx] = np.clip(r, -_HIST_MAX, _HIST_MAX)
-
-    def sign_ctx(self, idx: np.ndarray) -> np.ndarray:
-        return _SIGN_BASE + (self.s1[idx] + 1) * 3 + self.s2[idx] + 1
-
-    def code(self, idx: np.ndarray, ctx: np.ndarray, coder, bit: np.ndarray | None = None) -> np.ndarray:
-        """One modelled bin per lane of ``idx`` (encoded if ``bit`` is given, else decoded)."""
-        st = self.model[idx, ctx]
-        bit = coder.bit(idx, _np_p0(st), bit)
-        self.model[idx, ctx] = _np_adapt(st, bit)
-        return bit
-
-
 class _Sequences:
-    """Each lane's values in coding order: flat positions, stream starts, offsets per lane."""
+    """Each lane's values in coding order: flat positions, stream starts and all-zero streams."""
 
-    def __init__(self, start, length, stride, lane_first) -> None:
+    def __init__(self, values: np.ndarray | None, start, length, stride, lane_first) -> None:
         start, length, stride, first = (np.asarray(a, np.int64).reshape(-1) for a in (start, length, stride, lane_first))
         per_stream = [s + np.arange(n) * d for s, n, d in zip(start.tolist(), length.tolist(), stride.tolist())]
         self.pos = np.concatenate(per_stream) if per_stream else np.zeros(0, np.int64)
-        self.reset = np.zeros(self.pos.size, bool)
-        stream_off = np.cumsum(length) - length
-        self.reset[stream_off[length > 0]] = True
+        self.stream = np.repeat(np.arange(length.size), length)
+        self.begin = np.zeros(self.pos.size, bool)
+        self.begin[(np.cumsum(length) - length)[length > 0]] = True
+        if values is not None:  # the encoder's flags: streams whose values are all zero
+            nonzero = np.zeros(length.size, bool)
+            np.logical_or.at(nonzero, self.stream, values[self.pos] != 0)
+            self.zero = ~nonzero
+        self.starts, self.lengths, self.strides = start, length, stride
         self.lane_len = _lane_values_host(length, first)
         self.lane_off = np.concatenate([[0], np.cumsum(length)])[first[:-1]]
         self.lanes = first.size - 1
 
     def steps(self):
-        """(step, active lanes, their flat sequence indices) for every step of the longest lane."""
+        """(active lanes, their flat sequence indices) for every step of the longest lane."""
         for t in range(int(self.lane_len.max(initial=0))):
             idx = np.flatnonzero(self.lane_len > t)
             yield idx, self.lane_off[idx] + t
 
 
-class _NpEncoder:
-    """Range-coder and raw-bit writers of many lanes, as :func:`encode_kernel` writes them."""
+class _Models:
+    """Per lane: the models (``C[0..15]`` and count + 2 a context) and the predictor's and the
+    contexts' state of the stream the lane is on."""
 
-    def __init__(self, lanes: int, size: int) -> None:
-        self.rc = np.zeros((lanes, size), np.uint8)
-        self.raw_bytes = np.zeros((lanes, size), np.uint8)
-        self.low = np.zeros(lanes, np.uint64)
-        self.rng = np.full(lanes, 0xFFFFFFFF, np.uint64)
-        self.cache = np.zeros(lanes, np.uint64)
-        self.pending = np.ones(lanes, np.int64)
-        self.pos = np.zeros(lanes, np.int64)
-        self.skip = np.ones(lanes, bool)
-        self.rbuf = np.zeros(lanes, np.uint64)
-        self.rcnt = np.zeros(lanes, np.int64)
-        self.rlen = np.zeros(lanes, np.int64)
+    def __init__(self, lanes: int, rows: np.ndarray) -> None:
+        self.rows = rows.astype(np.int64)
+        self.cum = np.tile(self.rows[None, :, :_SYMBOLS], (lanes, 1, 1))
+        self.count = np.tile(self.rows[None, :, _SYMBOLS + 1], (lanes, 1))
+        self.r1, self.r2, self.w1, self.w2, self.k1, self.kmax = (np.zeros(lanes, np.int64) for _ in range(6))
 
-    def _emit(self, idx: np.ndarray, b: np.ndarray) -> None:
-        drop = self.skip[idx]
-        self.skip[idx] = False
-        idx = idx[~drop]
-        self.rc[idx, self.pos[idx]] = (b[~drop] & _U(0xFF)).astype(np.uint8)
-        self.pos[idx] += 1
+    def reset(self, idx: np.ndarray) -> None:
+        self.cum[idx] = self.rows[:, :_SYMBOLS]
+        self.count[idx] = self.rows[:, _SYMBOLS + 1]
+        for a in (self.r1, self.r2, self.w1, self.w2, self.k1, self.kmax):
+            a[idx] = 0
 
-    def _shift_low(self, idx: np.ndarray) -> None:
-        low = self.low[idx]
-        carry = low >> _U(32)
-        go = ((low & _U(0xFFFFFFFF)) < _U(0xFF000000)) | (carry != 0)
-        g, c = idx[go], carry[go]
-        self._emit(g, self.cache[g] + c)
-        for q in range(int(self.pending[g].max(initial=1)) - 1):
-            more = self.pending[g] - 1 > q
-            self._emit(g[more], _U(0xFF) + c[more])
-        self.pending[g] = 0
-        self.cache[g] = (low[go] >> _U(24)) & _U(0xFF)
-        self.pending[idx] += 1
-        self.low[idx] = (low & _U(0x00FFFFFF)) << _U(8)
+    def table(self, idx: np.ndarray) -> np.ndarray:
+        return self.cum[idx, self.kmax[idx]]
 
-    def bit(self, idx: np.ndarray, p0: np.ndarray, bit: np.ndarray) -> np.ndarray:
-        rng = self.rng[idx]
-        bound = (rng >> _U(_PROB_BITS)) * p0
-        one = bit != 0
-        self.low[idx] += np.where(one, bound, _U(0))
-        self.rng[idx] = np.where(one, rng - bound, bound)
-        while True:
-            small = idx[self.rng[idx] < _U(_TOP)]
-            if small.size == 0:
-                return bit
-            self.rng[small] <<= _U(8)
-            self._shift_low(small)
+    def adapt(self, idx: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(lo, frequency) of letter ``s`` in each lane's current model, which then adapts."""
+        ctx = self.kmax[idx]
+        c = self.cum[idx, ctx]
+        rows = np.arange(idx.size)
+        lo = c[rows, s]
+        hi = np.where(s < _ESC, c[rows, np.minimum(s + 1, _ESC)], _ONE)
+        u = self.count[idx, ctx]
+        rate = _np_bitlen(u) - 1
+        t = np.where(_K[None, :] > s[:, None], _ADAPT, 0) + _K
+        self.cum[idx, ctx] = c + ((t - c) >> rate[:, None])
+        self.count[idx, ctx] = np.minimum(u + 1, _COUNT_TOP)
+        return lo, hi - lo
 
-    def raw(self, idx: np.ndarray, value: np.ndarray, nbits: np.ndarray) -> None:
-        """``nbits`` (0..63) raw bits of ``value`` per lane, most significant first."""
-        nbits = np.asarray(nbits, np.int64)
+    def next_class(self, idx: np.ndarray, cls: np.ndarray) -> None:
+        kc = np.minimum(cls, NUM_CONTEXTS - 1)
+        self.kmax[idx] = np.maximum(kc, self.k1[idx])
+        self.k1[idx] = kc
+
+
+def _lms_predict(w1: np.ndarray, r1: np.ndarray, w2: np.ndarray, r2: np.ndarray) -> np.ndarray:
+    return (w1 * r1 + w2 * r2 + (1 << (_LMS_SHIFT - 1))) >> _LMS_SHIFT
+
+
+def _lms_update(w1, r1, w2, r2, e: np.ndarray, r: np.ndarray):
+    """Sign-sign LMS step after ``r`` (residual ``e``): the new (w1, r1, w2, r2)."""
+    se = np.sign(e)
+    w1 = np.clip(w1 + se * np.sign(r1), -_LMS_MAX, _LMS_MAX)
+    w2 = np.clip(w2 + se * np.sign(r2), -_LMS_MAX, _LMS_MAX)
+    return w1, np.clip(r, -_HIST_MAX, _HIST_MAX), w2, r1
+
+
+class _RawWriter:
+    """Each lane's raw bit string, bytes in the order the kernel writes them (down from the top)."""
+
+    def __init__(self, lanes: int) -> None:
+        self.bytes: list[list[int]] = [[] for _ in range(lanes)]
+        self.buf = np.zeros(lanes, np.uint64)
+        self.cnt = np.zeros(lanes, np.int64)
+        self.bits = np.zeros(lanes, np.int64)
+
+    def put(self, idx: np.ndarray, value: np.ndarray, nbits: np.ndarray) -> None:
+        """``nbits`` (0..64) raw bits of ``value`` per lane, most significant first."""
+        nbits = np.broadcast_to(np.asarray(nbits, np.int64), idx.shape)
+        value = np.broadcast_to(np.asarray(value, np.uint64), idx.shape)
         high = nbits > 32
         self._put(idx[high], value[high] >> _U(32), nbits[high] - 32)
         self._put(idx, value, np.minimum(nbits, 32))
 
     def _put(self, idx: np.ndarray, value: np.ndarray, nbits: np.ndarray) -> None:
         n = nbits.astype(np.uint64)
-        self.rbuf[idx] = (self.rbuf[idx] << n) | (value & ((_U(1) << n) - _U(1)))
-        self.rcnt[idx] += nbits
+        self.buf[idx] = (self.buf[idx] << n) | (value & ((_U(1) << n) - _U(1)))
+        self.cnt[idx] += nbits
+        self.bits[idx] += nbits
         while True:
-            full = idx[self.rcnt[idx] >= 8]
+            full = idx[self.cnt[idx] >= 8]
             if full.size == 0:
                 return
-            self.rcnt[full] -= 8
-            self.raw_bytes[full, self.rlen[full]] = ((self.rbuf[full] >> self.rcnt[full].astype(np.uint64)) & _U(0xFF)).astype(np.uint8)
-            self.rlen[full] += 1
-            self.rbuf[full] &= (_U(1) << self.rcnt[full].astype(np.uint64)) - _U(1)
+            self.cnt[full] -= 8
+            for i, b in zip(full.tolist(), ((self.buf[full] >> self.cnt[full].astype(np.uint64)) & _U(0xFF)).tolist()):
+                self.bytes[i].append(b)
+            self.buf[full] &= (_U(1) << self.cnt[full].astype(np.uint64)) - _U(1)
 
-    def finish(self, has_values: np.ndarray) -> list[bytes]:
-        """Flush as :func:`encode_kernel` does: each lane's range-coder bytes, then its raw
-        bytes last-first (b"" for a lane without values)."""
-        idx = np.arange(self.low.size)
-        pad = idx[self.rcnt > 0]
-        self._put(pad, np.zeros(pad.size, np.uint64), 8 - self.rcnt[pad])
-        self.low += self.rng - _U(1)
-        for _ in range(5):
-            self._shift_low(idx)
-        return [
-            self.rc[i, : self.pos[i]].tobytes() + self.raw_bytes[i, : self.rlen[i]][::-1].tobytes() if has_values[i] else b""
-            for i in idx
-        ]
+    def finish(self) -> list[bytes]:
+        """Pad each lane's last byte with zeros; each lane's raw bytes as they sit in the lane."""
+        pad = np.flatnonzero(self.cnt > 0)
+        self._put(pad, np.zeros(pad.size, np.uint64), 8 - self.cnt[pad])
+        return [bytes(b[::-1]) for b in self.bytes]
 
 
-class _NpDecoder:
-    """Range-coder and raw-bit readers of many lanes, as :func:`decode_kernel` reads them."""
-
-    def __init__(self, data: np.ndarray, offset: np.ndarray, nbytes: np.ndarray) -> None:
-        self.data = data
-        self.lo, self.hi = offset, offset + nbytes
-        self.pos = offset.copy()
-        self.code = np.zeros(offset.size, np.uint64)
-        every = np.arange(offset.size)
-        for _ in range(4):
-            self.code = (self.code << _U(8)) | self._byte(every, self.pos)
-            self.pos += 1
-        self.rng = np.full(offset.size, 0xFFFFFFFF, np.uint64)
-        self.rbuf = np.zeros(offset.size, np.uint64)
-        self.rcnt = np.zeros(offset.size, np.int64)
-        self.rpos = self.hi.copy()
-
-    def _byte(self, idx: np.ndarray, p: np.ndarray) -> np.ndarray:
-        """Bytes at positions ``p`` of lanes ``idx``, zero outside each lane."""
-        inside = (p >= self.lo[idx]) & (p < self.hi[idx])
-        b = np.zeros(idx.size, np.uint64)
-        b[inside] = self.data[p[inside]]
-        return b
-
-    def bit(self, idx: np.ndarray, p0: np.ndarray, _unused=None) -> np.ndarray:
-        rng, code = self.rng[idx], self.code[idx]
-        bound = (rng >> _U(_PROB_BITS)) * p0
-        one = code >= bound
-        self.code[idx] = np.where(one, code - bound, code)
-        self.rng[idx] = np.where(one, rng - bound, bound)
-        while True:
-            small = idx[self.rng[idx] < _U(_TOP)]
-            if small.size == 0:
-                return one.astype(np.int64)
-            self.rng[small] <<= _U(8)
-            self.code[small] = ((self.code[small] << _U(8)) & _U(0xFFFFFFFF)) | self._byte(small, self.pos[small])
-            self.pos[small] += 1
-
-    def raw(self, idx: np.ndarray, nbits: np.ndarray) -> np.ndarray:
-        nbits = np.asarray(nbits, np.int64)
-        high = np.flatnonzero(nbits > 32)
-        value = np.zeros(idx.size, np.uint64)
-        value[high] = self._get(idx[high], nbits[high] - 32) << _U(32)
-        return value | self._get(idx, np.minimum(nbits, 32))
-
-    def _get(self, idx: np.ndarray, nbits: np.ndarray) -> np.ndarray:
-        while True:
-            short = idx[self.rcnt[idx] < nbits] if idx.size else idx
-            if short.size == 0:
-                break
-            self.rpos[short] -= 1
-            self.rbuf[short] = (self.rbuf[short] << _U(8)) | self._byte(short, self.rpos[short])
-            self.rcnt[short] += 8
-        self.rcnt[idx] -= nbits
-        sh = self.rcnt[idx].astype(np.uint64)
-        value = (self.rbuf[idx] >> sh) & ((_U(1) << nbits.astype(np.uint64)) - _U(1))
-        self.rbuf[idx] &= (_U(1) << sh) - _U(1)
-        return value
-
-
-def _magnitude_bins(h: _History, idx: np.ndarray, cz: np.ndarray, coder, k: np.ndarray | None = None) -> np.ndarray:
-    """The unary class bins (and escape) of lanes ``idx``; encodes ``k`` if given, else decodes it."""
-    encoding = k is not None
-    k_out = np.zeros(idx.size, np.int64)
-    live = np.arange(idx.size)
-    for j in range(_UNARY_MAX):
-        if live.size == 0:
-            break
-        ctx = _UNARY_BASE + cz[live] * _UNARY_PER + min(j, _UNARY_PER - 1)
-        more = h.code(idx[live], ctx, coder, (k[live] > j).astype(np.int64) if encoding else None)
-        k_out[live] += more
-        live = live[more != 0]
-    esc = np.flatnonzero(k_out == _UNARY_MAX)
-    if encoding:
-        coder.raw(idx[esc], (k[esc] - _UNARY_MAX).astype(np.uint64), np.full(esc.size, _ESC_BITS))
-        return k
-    k_out[esc] += coder.raw(idx[esc], np.full(esc.size, _ESC_BITS)).astype(np.int64)
-    return k_out
-
-
-def _code_values(values: np.ndarray, seq: _Sequences, coder) -> None:
-    """Every lane's values through ``coder`` (an encoder, or a counter of bins)."""
-    h = _History(seq.lanes)
+def _model_values(values: np.ndarray, seq: _Sequences, rows: np.ndarray) -> tuple[list[list[int]], _RawWriter]:
+    """The encoder's first pass: each lane's symbols (``lo | frequency << 16``) and raw bits."""
+    models = _Models(seq.lanes, rows)
+    raw = _RawWriter(seq.lanes)
+    symbols: list[list[int]] = [[] for _ in range(seq.lanes)]
     for idx, flat in seq.steps():
-        h.reset(idx[seq.reset[flat]])
+        first = seq.begin[flat]
+        zero = seq.zero[seq.stream[flat]]
+        raw.put(idx[first], zero[first].astype(np.uint64), 1)
+        models.reset(idx[first])
+        live = ~zero
+        idx, flat = idx[live], flat[live]
         r = values[seq.pos[flat]]
-        eu = r.view(np.uint64) - h.predict(idx).view(np.uint64)
-        neg = eu.view(np.int64) < 0
+        w1, r1, w2, r2 = models.w1[idx], models.r1[idx], models.w2[idx], models.r2[idx]
+        eu = r.view(np.uint64) - _lms_predict(w1, r1, w2, r2).view(np.uint64)
+        e = eu.view(np.int64)
+        neg = e < 0
         m = np.where(neg, _U(0) - eu, eu)
-        cz = _np_zero_ctx(h.a1[idx], h.a2[idx])
-        nz = (m != 0).astype(np.int64)
-        h.code(idx, cz, coder, nz)
-        sel = np.flatnonzero(nz)
-        li = idx[sel]
-        h.code(li, h.sign_ctx(li), coder, neg[sel].astype(np.int64))
-        k = _np_bitlen(m[sel]) - 1
-        _magnitude_bins(h, li, cz[sel], coder, k)
-        coder.raw(li, m[sel], k)
-        h.update(idx, r, m, np.where(nz == 0, 0, np.where(neg, -1, 1)))
+        cls = _np_bitlen(m)
+        s = np.minimum(cls, _ESC)
+        lo, f = models.adapt(idx, s)
+        for i, v in zip(idx.tolist(), (lo | (f << 16)).tolist()):
+            symbols[i].append(v)
+        esc = s == _ESC
+        raw.put(idx[esc], (cls[esc] - _ESC).astype(np.uint64), _ESC_BITS)
+        nz = cls > 0
+        raw.put(idx[nz], neg[nz].astype(np.uint64), 1)
+        raw.put(idx[nz], m[nz], cls[nz] - 1)
+        models.w1[idx], models.r1[idx], models.w2[idx], models.r2[idx] = _lms_update(w1, r1, w2, r2, e, r)
+        models.next_class(idx, cls)
+    return symbols, raw
+
+
+def _rans_bytes(symbols: list[int]) -> bytes:
+    """The encoder's second pass over one lane's symbols: the final state, then the words as
+    the decoder reads them."""
+    x = _STATE_LOW
+    words: list[int] = []
+    for sym in reversed(symbols):
+        lo, f = sym & 0xFFFF, sym >> 16
+        if x >= f << (32 - _PROB_BITS):
+            words.append(x & 0xFFFF)
+            x >>= 16
+        x = ((x // f) << _PROB_BITS) + x % f + lo
+    return np.array([x], "<u4").tobytes() + np.array(words[::-1], "<u2").tobytes()
 
 
 def encode_numpy(values: np.ndarray, start, length, stride, lane_first, capacity: np.ndarray | None = None) -> tuple[list[bytes], np.ndarray]:
     """Reference of :func:`encode_kernel`: (each lane's bytes, b"" where it overflowed; status per lane)."""
-    seq = _Sequences(start, length, stride, lane_first)
+    values = np.asarray(values, np.int64)
+    seq = _Sequences(values, start, length, stride, lane_first)
     cap = lane_capacity(seq.lane_len) if capacity is None else np.asarray(capacity, np.int64)
-    enc = _NpEncoder(seq.lanes, int(lane_capacity(seq.lane_len).max(initial=0)))
-    _code_values(np.asarray(values, np.int64), seq, enc)
-    lanes = enc.finish(seq.lane_len > 0)
+    symbols, raw = _model_values(values, seq, _INIT_ROWS)
+    coded = np.array([np.any(seq.lengths[a:b] > 0) for a, b in zip(np.asarray(lane_first)[:-1], np.asarray(lane_first)[1:])], bool)
+    lanes = [_rans_bytes(sy) + rw if c else b"" for sy, rw, c in zip(symbols, raw.finish(), coded)]
     status = np.where(np.array([len(b) for b in lanes], np.int64) > cap, OVERFLOW, OK).astype(np.int32)
-    return [b if s == OK else b"" for b, s in zip(lanes, status)], status
+    return [b if st == OK else b"" for b, st in zip(lanes, status)], status
+
+
+class _NpDecoder:
+    """Every lane's readers, as :func:`decode_kernel`'s ``Lane`` reads them."""
+
+    def __init__(self, data: np.ndarray, offset: np.ndarray, nbytes: np.ndarray) -> None:
+        self.data, self.lo, self.len = data, offset, nbytes
+        every = np.arange(offset.size)
+        self.x = sum(self.byte(every, np.full(offset.size, i)) << _U(8 * i) for i in range(4))
+        self.pos = np.full(offset.size, 4, np.int64)
+        self.rpos = nbytes.copy()
+        self.rb = np.zeros(offset.size, np.uint64)
+        self.rc = np.zeros(offset.size, np.int64)
+
+    def byte(self, idx: np.ndarray, p: np.ndarray) -> np.ndarray:
+        """Bytes at lane positions ``p`` of lanes ``idx``, zero outside each lane."""
+        inside = (p >= 0) & (p < self.len[idx])
+        b = np.zeros(idx.size, np.uint64)
+        b[inside] = self.data[self.lo[idx][inside] + p[inside]]
+        return b
+
+    def refill(self, idx: np.ndarray, when: int = 56) -> None:
+        """Bytes into the raw reader of lanes ``idx`` whose count is below ``when`` until it passes 55."""
+        idx = idx[self.rc[idx] < when]
+        while idx.size:
+            self.rpos[idx] -= 1
+            self.rb[idx] = (self.rb[idx] << _U(8)) | self.byte(idx, self.rpos[idx])
+            self.rc[idx] += 8
+            idx = idx[self.rc[idx] <= 55]
+
+    def take(self, idx: np.ndarray, nbits: np.ndarray) -> np.ndarray:
+        self.rc[idx] -= nbits
+        return (self.rb[idx] >> self.rc[idx].astype(np.uint64)) & ((_U(1) << np.asarray(nbits).astype(np.uint64)) - _U(1))
+
+    def letter(self, idx: np.ndarray, cum: np.ndarray) -> np.ndarray:
+        """Decode one letter per lane of ``idx`` from its table ``cum`` (rows of ``C[0..15]``)."""
+        x = self.x[idx]
+        slot = (x & _U(_ONE - 1)).astype(np.int64)
+        s = _ESC - np.sum(cum > slot[:, None], axis=1)
+        rows = np.arange(idx.size)
+        lo = cum[rows, s]
+        hi = np.where(s < _ESC, cum[rows, np.minimum(s + 1, _ESC)], _ONE)
+        x = ((hi - lo).astype(np.uint64) * (x >> _U(_PROB_BITS)) + slot.astype(np.uint64) - lo.astype(np.uint64)) & _U(0xFFFFFFFF)
+        need = x < _U(_STATE_LOW)
+        n = idx[need]
+        p = self.pos[n]
+        x[need] = (x[need] << _U(16)) | self.byte(n, p) | (self.byte(n, p + 1) << _U(8))
+        self.pos[n] += 2
+        self.x[idx] = x
+        return s
 
 
 def decode_numpy(data: np.ndarray, lane_offset, lane_bytes, start, length, stride, lane_first, extent: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Reference of :func:`decode_kernel`: (values int64 in the layout, status per lane)."""
-    seq = _Sequences(start, length, stride, lane_first)
-    data = np.asarray(data, np.uint8)
+    seq = _Sequences(None, start, length, stride, lane_first)
     off, nb = np.asarray(lane_offset, np.int64), np.asarray(lane_bytes, np.int64)
-    dec = _NpDecoder(data, off, nb)
-    h = _History(seq.lanes)
+    dec = _NpDecoder(np.asarray(data, np.uint8), off, nb)
+    models = _Models(seq.lanes, _INIT_ROWS)
     out = np.zeros(int(seq.pos.max(initial=-1)) + 1 if extent is None else extent, np.int64)
     bad = np.zeros(seq.lanes, bool)
+    zero_stream = np.zeros(seq.lengths.size, bool)  # flags as read
     for idx, flat in seq.steps():
-        h.reset(idx[seq.reset[flat]])
-        p = h.predict(idx)
-        cz = _np_zero_ctx(h.a1[idx], h.a2[idx])
-        nz = h.code(idx, cz, dec)
-        sel = np.flatnonzero(nz)
-        li = idx[sel]
-        neg = h.code(li, h.sign_ctx(li), dec) != 0
-        k = _magnitude_bins(h, li, cz[sel], dec)
-        bad[li[k > 63]] = True
-        k = np.minimum(k, 63)
-        m_nz = (_U(1) << k.astype(np.uint64)) | dec.raw(li, k)
-        half = _U(1 << 63)
-        bad[li[(m_nz > half) | ((m_nz == half) & ~neg)]] = True
-        m = np.zeros(idx.size, np.uint64)
-        m[sel] = m_nz
-        eu = m.copy()
-        eu[sel] = np.where(neg, _U(0) - m_nz, m_nz)
-        r = (eu + p.view(np.uint64)).view(np.int64)
-        out[seq.pos[flat]] = r
-        se = np.zeros(idx.size, np.int64)
-        se[sel] = np.where(neg, -1, 1)
-        h.update(idx, r, m, se)
+        first = seq.begin[flat]
+        fi = idx[first]
+        dec.refill(fi, 32)
+        zero_stream[seq.stream[flat[first]]] = dec.take(fi, np.ones(fi.size, np.int64)) != 0
+        models.reset(fi)
+        live = ~zero_stream[seq.stream[flat]]  # values of all-zero streams stay 0
+        idx, flat = idx[live], flat[live]
+        s = dec.letter(idx, models.table(idx))
+        models.adapt(idx, s)
+        dec.refill(idx, 32)
+        cls = s.copy()
+        v = np.zeros(idx.size, np.uint64)
+        plain = np.flatnonzero(s < _ESC)
+        v[plain] = dec.take(idx[plain], s[plain])
+        for i in np.flatnonzero(s == _ESC).tolist():  # escapes: rare, one lane at a time
+            one = idx[i : i + 1]
+            c = _ESC + int(dec.take(one, np.array([_ESC_BITS]))[0])
+            if c > 64:
+                bad[one] = True
+                c = 64
+            acc, k = 0, c
+            while k > 0:
+                tk = min(k, 32)
+                dec.refill(one)
+                acc = (acc << tk) | int(dec.take(one, np.array([tk]))[0])
+                k -= tk
+            if c == 64 and acc != 1 << 63:
+                bad[one] = True
+            cls[i], v[i] = c, acc
+        half = np.where(cls > 0, _U(1) << np.maximum(cls - 1, 0).astype(np.uint64), _U(0))
+        neg = (v & half) != 0
+        m = (v & (half - _U(1))) | half
+        out[seq.pos[flat]] = np.where(neg, _U(0) - m, m).view(np.int64)
+        models.next_class(idx, cls)
+    # the predictor over every coded stream, all of them in lockstep: e -> r
+    streams = np.flatnonzero(~zero_stream & (seq.lengths > 0))
+    w1, r1, w2, r2 = (np.zeros(streams.size, np.int64) for _ in range(4))
+    for n in range(int(seq.lengths[streams].max(initial=0))):
+        live = seq.lengths[streams] > n
+        at = seq.starts[streams[live]] + n * seq.strides[streams[live]]
+        e = out[at]
+        r = (e.view(np.uint64) + _lms_predict(w1[live], r1[live], w2[live], r2[live]).view(np.uint64)).view(np.int64)
+        out[at] = r
+        w1[live], r1[live], w2[live], r2[live] = _lms_update(w1[live], r1[live], w2[live], r2[live], e, r)
     coded = seq.lane_len > 0
-    bad |= coded & ((dec.pos != dec.rpos) | (dec.rbuf != 0) | (dec.code != dec.rng - _U(1)))
+    pad = dec.rc & 7
+    padding = (dec.rb >> (dec.rc - pad).astype(np.uint64)) & ((_U(1) << pad.astype(np.uint64)) - _U(1))
+    bad |= coded & ((dec.x != _U(_STATE_LOW)) | (dec.pos != dec.rpos + (dec.rc >> 3)) | (padding != 0))
     bad |= ~coded & (nb != 0)
     return out, np.where(bad, CORRUPT, OK).astype(np.int32)
 
 
-class _BinCounter:
-    """Stands in for the range coder: counts the bins a decoder runs and their ideal cost."""
-
-    def __init__(self, lanes: int) -> None:
-        self.modelled = 0
-        self.bypass = 0
-        self.bits = np.zeros(lanes)
-
-    def bit(self, idx: np.ndarray, p0: np.ndarray, bit: np.ndarray) -> np.ndarray:
-        self.modelled += idx.size
-        p = p0.astype(np.float64) / _ONE
-        np.add.at(self.bits, idx, -np.log2(np.where(bit != 0, 1.0 - p, p)))
-        return bit
-
-    def raw(self, idx: np.ndarray, value: np.ndarray, nbits: np.ndarray) -> None:
-        self.bypass += int(np.sum(nbits))
-        np.add.at(self.bits, idx, nbits)
-
-
 @dataclass(frozen=True)
 class BinStats:
-    """What coding some lanes takes: ``modelled`` bins and ``bypass`` (raw) bits, the decoder's
-    work, and each lane's ideal code length in ``bits`` (-log2 p of every modelled bin plus
-    the raw bits; the coded bytes add the range coder's rounding and 4-5 flush bytes a lane)."""
+    """What coding some lanes takes: ``modelled`` rANS letters and ``bypass`` raw bits (the
+    decoder's work), and each lane's ideal code length in ``bits`` (-log2 of every letter's
+    probability plus the raw bits; the coded bytes add the rANS rounding and a 4-byte state a
+    lane)."""
 
     modelled: int
     bypass: int
     bits: np.ndarray
 
 
-def bin_stats(values: np.ndarray, start, length, stride, lane_first) -> BinStats:
-    seq = _Sequences(start, length, stride, lane_first)
-    counter = _BinCounter(seq.lanes)
-    _code_values(np.asarray(values, np.int64), seq, counter)
-    return BinStats(counter.modelled, counter.bypass, counter.bits)
+def bin_stats(values: np.ndarray, start, length, stride, lane_first, priors: np.ndarray | None = None) -> BinStats:
+    """:class:`BinStats` of coding ``values`` in these lanes, with the format's priors or with
+    ``priors`` (model rows as ``_model_rows`` gives them, for measuring the priors)."""
+    values = np.asarray(values, np.int64)
+    seq = _Sequences(values, start, length, stride, lane_first)
+    symbols, raw = _model_values(values, seq, _INIT_ROWS if priors is None else priors)
+    freq = [np.array(s, np.int64) >> 16 for s in symbols]
+    bits = np.array([raw.bits[i] + float(np.sum(_PROB_BITS - np.log2(f))) for i, f in enumerate(freq)])
+    return BinStats(sum(f.size for f in freq), int(raw.bits.sum()), bits)

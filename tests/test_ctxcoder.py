@@ -49,12 +49,13 @@ def _kernel_encode(values, start, length, stride, first, device, capacity=None):
     return [buf[o : o + n].tobytes() if s == cc.OK else b"" for o, n, s in zip(off, nb, status)], status, lanes
 
 
-def _kernel_decode(lane_bytes, lanes, device):
+def _kernel_decode(lane_bytes, lanes, device, threads=1):
     nb = np.array([len(b) for b in lane_bytes], np.int64)
     data = np.frombuffer(b"".join(lane_bytes) or b"\0", np.uint8)
     values, status = cc.decode(
         wp.array(data, dtype=wp.uint8, device=device),
         wp.array(np.cumsum(nb) - nb, dtype=wp.int64, device=device), wp.array(nb, dtype=wp.int64, device=device), lanes,
+        threads=threads,
     )
     return values.numpy(), status.numpy()
 
@@ -79,9 +80,10 @@ def test_kernel_bytes_equal_numpy_and_round_trip(device, target):
     got, status, lanes = _kernel_encode(flat, start, length, stride, first, device)
     assert np.all(ref_status == cc.OK) and np.all(status == cc.OK)
     assert got == ref
-    values, dstatus = _kernel_decode(got, lanes, device)
-    assert np.all(dstatus == cc.OK)
-    np.testing.assert_array_equal(values, flat)
+    for threads in (1, 3):  # the CPU decodes lanes two at a time, on several threads
+        values, dstatus = _kernel_decode(got, lanes, device, threads)
+        assert np.all(dstatus == cc.OK)
+        np.testing.assert_array_equal(values, flat)
     nb = np.array([len(b) for b in ref], np.int64)
     np_values, np_status = cc.decode_numpy(
         np.frombuffer(b"".join(ref), np.uint8), np.cumsum(nb) - nb, nb, start, length, stride, first, flat.size
@@ -194,18 +196,31 @@ def test_wrong_value_counts_are_corrupt():
 
 def test_bin_stats_match_the_binarisation_and_the_bytes():
     zeros = cc.bin_stats(np.zeros(50, np.int64), [0], [50], [1], [0, 1])
-    assert (zeros.modelled, zeros.bypass) == (50, 0)  # one zero flag each
+    assert (zeros.modelled, zeros.bypass) == (0, 1)  # an all-zero stream: its flag only
     fives = np.array([5, -5, 5, -5], np.int64)  # sign flips: the LMS weights stay too small to predict
     st = cc.bin_stats(fives, [0], [4], [1], [0, 1])
-    assert st.bypass == 4 * 2  # |5| = 0b101: two bits below the leading one
-    assert st.modelled == 4 * (1 + 1 + 3)  # zero flag, sign, unary class 2 (two ones and a zero)
+    assert st.modelled == 4  # one letter a value: class 3
+    assert st.bypass == 1 + 4 * 3  # the flag; a sign and the two bits below the leading one of |5| = 0b101
     rng = np.random.default_rng(8)
     streams = [np.round(rng.laplace(0, b, 2000)).astype(np.int64) for b in (0.5, 3, 20)]
     start, length, stride = _layout([2000] * 3)
     first = np.arange(4)
     ideal = cc.bin_stats(np.concatenate(streams), start, length, stride, first).bits / 8
     coded = np.array([len(b) for b in cc.encode_numpy(np.concatenate(streams), start, length, stride, first)[0]])
-    assert np.all(coded >= ideal) and np.all(coded <= ideal * 1.001 + 6)
+    assert np.all(coded >= ideal) and np.all(coded <= ideal * 1.001 + 8)
+
+
+def test_trained_priors_beat_flat_tables():
+    """Short streams of every scale: starting from the trained tables costs fewer bits than
+    starting from flat ones (the models adapt from either)."""
+    rng = np.random.default_rng(9)
+    streams = [np.round(rng.laplace(0, b, 600)).astype(np.int64) for b in (0.3, 1, 4, 30) for _ in range(3)]
+    flat = np.concatenate(streams)
+    start, length, stride = _layout([600] * len(streams))
+    first = np.arange(len(streams) + 1)
+    trained = cc.bin_stats(flat, start, length, stride, first).bits.sum()
+    uniform = cc._model_rows(np.arange(1, cc._SYMBOLS) * (cc._ADAPT // cc._SYMBOLS) + np.arange(1, cc._SYMBOLS), 0)
+    assert trained < cc.bin_stats(flat, start, length, stride, first, priors=uniform).bits.sum()
 
 
 def test_smaller_than_zstd_and_below_h0_on_correlated_residuals():

@@ -7,10 +7,9 @@ The caller knows every stream's length, so coded bytes never store lengths. Thre
 * :class:`RansStreamCoder` (id 2): a per-stream discretised Laplace model (1 byte) coded with
   rANS via the optional ``constriction`` package; wins on short clips where zstd cannot
   learn the statistics.
-* :class:`CtxStreamCoder` (id 3): the context-modelled adaptive range coder of
+* :class:`CtxStreamCoder` (id 3): the context-modelled adaptive rANS coder of
   :mod:`mocap_archive.kernels.ctxcoder` (Warp kernels, one thread per lane of streams); about
-  12 % smaller than zstd-19 on the dev clips, but several times slower to decode
-  (``benchmarks/results/coder.md``).
+  12 % smaller than zstd-19 on the dev clips (``benchmarks/results/coder.md``).
 
 :func:`entropy_bits` and :func:`per_stream_entropy_bits` give the order-0 bounds that
 benchmarks compare coded sizes against.
@@ -474,8 +473,8 @@ def _ctx_kernels() -> tuple[Any, Any]:
 
 
 class CtxStreamCoder:
-    """Adaptive binary range coding with context models (:mod:`mocap_archive.kernels.ctxcoder`),
-    run by Warp on ``device``. Layout::
+    """Context-modelled adaptive rANS (:mod:`mocap_archive.kernels.ctxcoder`), run by Warp on
+    ``device``. Layout::
 
         lane bytes   LEB128 byte count of every lane, lane 0 first
         lanes        each lane's bytes, back to back
@@ -484,29 +483,48 @@ class CtxStreamCoder:
     (:func:`~mocap_archive.kernels.ctxcoder.group_lanes`), so the decoder finds them from the
     stream lengths alone; a device pipeline that groups its lanes the same way writes the same
     bytes. Lanes of 16,384 values cost 0.1 % over one lane a clip on the dev clips (one lane a
-    stream: +3 % on the ACL clips, +7 % on the dev corpus, in flush bytes and lane lengths)
-    and still leave thousands of lanes to a GPU batch.
+    stream: +3 % on the ACL clips, +7 % on the dev corpus, in states and lane lengths) and
+    still leave thousands of lanes to a GPU batch. ``threads`` > 1 decodes a clip's lanes on
+    that many CPU threads.
     """
 
     name = "ctx"
     #: values per lane: a format constant (the decoder regroups the streams with it)
     LANE_VALUES = 16384
+    _LAYOUTS_KEPT = 64
 
-    def __init__(self, device: str = "cpu") -> None:
+    def __init__(self, device: str = "cpu", threads: int = 1) -> None:
         self.device = device
+        self.threads = threads
+        self._layouts: dict[tuple, Any] = {}  # (lengths or (count, length), row stride) -> LaneLayout
 
-    def _lanes(self, lengths: list[int]) -> Any:
+    def lanes(self, lengths: Sequence[int] | np.ndarray, strides: tuple[int, int] | None = None, start: int = 0,
+              device: str | None = None) -> Any:
+        """The :class:`~mocap_archive.kernels.ctxcoder.LaneLayout` of streams of ``lengths``,
+        laid end to end, or (``strides = (row, column)``, in values) value ``n`` of stream ``i``
+        at ``start + i * row + n * column``; on ``device`` (the coder's by default), kept for reuse."""
         ctxcoder, stream_layout = _ctx_kernels()
-        n = np.asarray(lengths, np.int64)
-        streams = stream_layout(np.cumsum(n) - n, n, np.ones(n.size), self.device)
-        return ctxcoder.LaneLayout(streams, ctxcoder.group_lanes(n, self.LANE_VALUES))
+        n = np.asarray(lengths, np.int64).reshape(-1)
+        device = device or self.device
+        same = n.size > 0 and bool(np.all(n == n[0]))
+        key = ((n.size, int(n[0])) if same else n.tobytes(), strides, start, device)
+        lanes = self._layouts.get(key)
+        if lanes is None:
+            row, col = strides if strides else (0, 1)
+            begin = start + (np.arange(n.size) * row if strides else np.cumsum(n) - n)
+            lanes = ctxcoder.LaneLayout(stream_layout(begin, n, np.full(n.size, col), device),
+                                        ctxcoder.group_lanes(n, self.LANE_VALUES))
+            if len(self._layouts) >= self._LAYOUTS_KEPT:
+                self._layouts.clear()
+            self._layouts[key] = lanes
+        return lanes
 
     def encode(self, streams: Sequence[np.ndarray]) -> bytes:
         import warp as wp
 
         ctxcoder, _ = _ctx_kernels()
         arrs = _as_streams(streams)
-        lanes = self._lanes([a.size for a in arrs])
+        lanes = self.lanes([a.size for a in arrs])
         cap = ctxcoder.lane_capacity(lanes.values)
         off = np.cumsum(cap) - cap
         values = np.concatenate(arrs) if arrs else np.zeros(0, np.int64)
@@ -523,14 +541,9 @@ class CtxStreamCoder:
         take = np.repeat(off - (np.cumsum(nb) - nb), nb) + np.arange(int(nb.sum()))
         return _varint_encode(nb.astype(np.uint64)) + buf[take].tobytes()
 
-    def decode(self, data: bytes, lengths: Sequence[int]) -> list[np.ndarray]:
-        import warp as wp
-
-        ctxcoder, _ = _ctx_kernels()
-        ls = _check_lengths(lengths)
-        lanes = self._lanes(ls)
-        buf = np.frombuffer(bytes(data), np.uint8)
-        count = lanes.num_lanes
+    @staticmethod
+    def lane_table(buf: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray]:
+        """Offsets and byte counts (int64) of a payload's ``count`` lanes, checked against its size."""
         ends = np.flatnonzero(buf < 0x80)[:count]
         if ends.size < count:
             raise CorruptClipError("truncated ctx lane table")
@@ -538,15 +551,95 @@ class CtxStreamCoder:
         nb = _varint_decode(buf[:head], count, "ctx lane table").astype(np.int64)
         if head + int(nb.sum()) != buf.size:
             raise CorruptClipError(f"ctx payload holds {buf.size} bytes, its lane table says {head + int(nb.sum())}")
-        dev = self.device
-        values, status = ctxcoder.decode(
-            wp.array(buf, dtype=wp.uint8, device=dev),
-            wp.array(head + np.cumsum(nb) - nb, dtype=wp.int64, device=dev), wp.array(nb, dtype=wp.int64, device=dev), lanes,
-        )
+        return head + np.cumsum(nb) - nb, nb
+
+    def _decode_to(self, data: bytes, lanes: Any, target: Any) -> None:
+        """Every lane of ``data`` into the Warp array ``target`` (``lanes``' positions)."""
+        error = self._launch([data], lanes, [lanes.num_lanes], target)[0]
+        if error:
+            raise CorruptClipError(error)
+
+    def decode_many(self, payloads: Sequence[bytes], streams: Sequence[int], length: Sequence[int],
+                    start: Sequence[int], row_stride: Sequence[int], target: Any) -> list[str | None]:
+        """Many payloads in one launch on ``target``'s device (a Warp int64 array): payload ``k``
+        holds ``streams[k]`` streams of ``length[k]`` values, value ``n`` of stream ``i`` going to
+        ``target[start[k] + i * row_stride[k] + n]`` (the decoder's batches put each clip's streams
+        at its rows). Returns per payload None or what is wrong with it; a damaged payload leaves
+        its positions undefined and stops nothing else."""
+        ctxcoder, stream_layout = _ctx_kernels()
+        dev = str(target.device)
+        if len(payloads) == 1:
+            lanes = self.lanes(np.full(streams[0], length[0]), (row_stride[0], 1), start[0], dev)
+            return self._launch(payloads, lanes, [lanes.num_lanes], target)
+        counts = np.asarray(streams, np.int64)
+        lengths = np.repeat(np.asarray(length, np.int64), counts)
+        begin = (np.repeat(np.asarray(start, np.int64), counts)
+                 + (np.arange(lengths.size) - np.repeat(np.cumsum(counts) - counts, counts)) * np.repeat(row_stride, counts))
+        firsts = [ctxcoder.group_lanes(np.full(c, n), self.LANE_VALUES) for c, n in zip(streams, length)]
+        shift = np.cumsum(counts) - counts
+        lane_first = np.concatenate([[0]] + [f[1:] + d for f, d in zip(firsts, shift)])
+        lanes = ctxcoder.LaneLayout(stream_layout(begin, lengths, np.ones(lengths.size), dev), lane_first)
+        return self._launch(payloads, lanes, [len(f) - 1 for f in firsts], target)
+
+    def _launch(self, payloads: Sequence[bytes], lanes: Any, lane_counts: Sequence[int], target: Any) -> list[str | None]:
+        """:meth:`decode_many`'s launch: the payloads' lanes, ``lane_counts[k]`` of them payload
+        ``k``'s, in order, as ``lanes`` lays them out."""
+        import warp as wp
+
+        ctxcoder, _ = _ctx_kernels()
+        errors: list[str | None] = [None] * len(payloads)
+        offsets, sizes, base = [], [], 0
+        for k, (data, count) in enumerate(zip(payloads, lane_counts)):
+            try:
+                off, nb = self.lane_table(np.frombuffer(data, np.uint8), count)
+            except CorruptClipError as exc:  # its lanes are read as empty
+                errors[k] = str(exc)
+                off, nb = np.zeros(count, np.int64), np.zeros(count, np.int64)
+            offsets.append(off + base)
+            sizes.append(nb)
+            base += len(data)
+        count = lanes.num_lanes
+        if count == 0:  # no streams: the lane tables checked that the payloads are empty
+            return errors
+        buf = np.frombuffer(payloads[0] if len(payloads) == 1 else b"".join(payloads), np.uint8)
+        dev = target.device
+        table = wp.array(np.concatenate(offsets + sizes), dtype=wp.int64, device=dev)
+        _, status = ctxcoder.decode(wp.array(buf if buf.size else np.zeros(1, np.uint8), dtype=wp.uint8, device=dev),
+                                    table[:count], table[count:], lanes, target, threads=self.threads)
         bad = np.flatnonzero(status.numpy() != ctxcoder.OK)
-        if bad.size:
-            raise CorruptClipError(f"ctx lane {int(bad[0])} does not decode ({bad.size} of {count} lanes damaged)")
-        return _split(values.numpy(), ls)
+        first_lane = np.cumsum(lane_counts) - np.asarray(lane_counts, np.int64)
+        owner = np.searchsorted(first_lane, bad, side="right") - 1
+        for k in np.unique(owner).tolist():
+            if errors[k] is None:
+                damaged = bad[owner == k] - first_lane[k]
+                errors[k] = f"ctx lane {int(damaged[0])} does not decode ({damaged.size} of {lane_counts[k]} lanes damaged)"
+        return errors
+
+    def decode(self, data: bytes, lengths: Sequence[int]) -> list[np.ndarray]:
+        import warp as wp
+
+        ls = _check_lengths(lengths)
+        lanes = self.lanes(ls)
+        values = wp.zeros(max(lanes.streams.extent, 1), dtype=wp.int64, device=self.device)
+        self._decode_to(data, lanes, values)
+        return _split(values.numpy()[: sum(ls)], ls)
+
+    def decode_into(self, data: bytes, out: np.ndarray, length: int) -> None:
+        import warp as wp
+
+        rows, cols = out.shape
+        strides = tuple(st // out.itemsize for st in out.strides)
+        if (rows == 0 or length == 0 or cols < length or min(strides) < 1 or not out.flags.writeable
+                or not wp.get_device(self.device).is_cpu):
+            full = np.zeros((rows, length), np.int64)  # whole streams, then a copy
+            streams = self.decode(data, [length] * rows)
+            if streams and length:
+                full[:] = np.stack(streams)
+            out[:] = full[:, :cols]
+            return
+        lanes = self.lanes(np.full(rows, length, np.int64), strides)
+        extent = (rows - 1) * strides[0] + (length - 1) * strides[1] + 1
+        self._decode_to(data, lanes, wp.array(ptr=out.ctypes.data, dtype=wp.int64, shape=(extent,), device="cpu"))
 
 
 # ---------------------------------------------------------------------------- registry, shorthands
