@@ -3,7 +3,8 @@ present) CUDA; the layout of DecodedBatch; damaged clips in a batch.
 
 - ``kernels.reconstruct``: the trig-free rotation vector vs ``rotations.rotvec_to_quat``;
   integration vs ``kernels.predict.integrate_numpy``; geometry + FK vs the numpy decoder;
-  the CPU's task sizes and a GPU's (one stream / one frame a task) give the same bits;
+  the CPU's task sizes and a GPU's (one stream / one frame a task) give the same bits, and
+  ctx clips decoded by the kernels straight into the residual rows equal their host decode;
 - ``kernels.symbols``: the device expansion of zstd symbols vs the coder's numpy decode, and
   damaged escape sections flagged, not decoded;
 - ``DecodedBatch``: offsets, per-clip views, DLPack, frame selections, ``errors="skip"``.
@@ -39,7 +40,9 @@ def _clips():
 
 CASES = [CodecSettings(representation="local"), CodecSettings(representation="two-angle"),
          CodecSettings(representation="two-angle", predictor="ik"), CodecSettings(predictor="damped"),
-         CodecSettings(coder="rans")]  # rANS clips reach the kernels as int64 rows, zstd ones as symbols
+         CodecSettings(coder="rans"),  # rANS clips reach the kernels as int64 rows, zstd ones as symbols
+         CodecSettings(coder="ctx"),  # ctx ones decoded on the device into the rows
+         CodecSettings(coder="ctx", representation="two-angle", predictor="ik")]  # ... or on the host (IK)
 
 
 @pytest.fixture(scope="module")
@@ -286,10 +289,11 @@ def test_batch_layout_views_and_dlpack(coded_items):
     assert np.from_dlpack(batch.positions).shape == (batch.sample_start[-1], 3)
 
 
+@pytest.mark.parametrize("coder", ["zstd", "ctx"])
 @pytest.mark.parametrize("frames", [slice(5, 15), slice(None, None, 3), slice(20, 2, -4), slice(40, 50), slice(0, 1)])
-def test_frame_selections(device, frames):
+def test_frame_selections(device, frames, coder):
     clip = synthetic_humanoid(seed=12, frames=33)
-    data = encode(clip, CodecSettings(representation="two-angle")).data
+    data = encode(clip, CodecSettings(representation="two-angle", coder=coder)).data
     want = Decoder(use_kernels=False).decode(data, clip.skeleton, frames)
     got = Decoder().decode_many([(data, clip.skeleton)] * 2, [frames, None], device=device)
     part = got.clip(0)

@@ -177,3 +177,53 @@ def test_registry_and_ids() -> None:
         coder_from_id(0)
     s = [np.arange(-5, 5)]
     assert entropy.decode(entropy.encode(s), [10])[0].tolist() == list(range(-5, 5))
+
+
+@pytest.mark.parametrize("view", ["rows", "offset", "transposed", "partial"])
+def test_decode_into_fills_the_callers_buffer(coder: entropy.StreamCoder, view: str) -> None:
+    """``decode_into`` (the decoder's entropy stage) writes each stream's first ``out.shape[1]``
+    values into its row of any int64 view: rows of a buffer, rows after a first column (the
+    decoder's residual rows), a transposed (frame-major) view, or fewer columns."""
+    streams = _laplace(np.random.default_rng(8), 9, 120, 0.2, 30)
+    streams[3][:] = 0
+    streams[5][::17] = 2**40
+    data = coder.encode(streams)
+    want = np.stack(streams)
+    buf = np.full((9, 121), -7, np.int64)
+    if view == "rows":
+        out = buf[:, :120]
+    elif view == "offset":
+        out = buf[:, 1:]
+    elif view == "transposed":
+        out = np.full((120, 9), -7, np.int64).T
+    else:
+        out, want = buf[:, :50], want[:, :50]
+    coder.decode_into(data, out, 120)
+    np.testing.assert_array_equal(out, want)
+    if view == "offset":
+        assert np.all(buf[:, 0] == -7)  # nothing written outside the view
+
+
+def test_ctx_decode_many_isolates_damaged_payloads() -> None:
+    """The ctx coder's batched decode (one launch for many clips' lanes) puts every payload's
+    streams where asked and names only the damaged payloads."""
+    import warp as wp
+
+    coder = get_coder("ctx")
+    rng = np.random.default_rng(10)
+    clips = [_laplace(rng, k, n, 0.3, 8) for k, n in ((4, 300), (7, 50), (2, 9000))]
+    payloads = [coder.encode(c) for c in clips]
+    bad = bytearray(payloads[1])
+    bad[2] ^= 0xFF  # inside the first lane's rANS state
+    payloads[1] = bytes(bad)
+    starts = [0, 10_000, 20_000]
+    target = wp.zeros(40_000, dtype=wp.int64)
+    errors = coder.decode_many(payloads, [len(c) for c in clips], [c[0].size for c in clips], starts,
+                               [c[0].size + 3 for c in clips], target)
+    assert errors[0] is None and errors[2] is None and "does not decode" in errors[1]
+    got = target.numpy()
+    for k in (0, 2):
+        for i, s in enumerate(clips[k]):
+            at = starts[k] + i * (s.size + 3)
+            np.testing.assert_array_equal(got[at : at + s.size], s)
+    assert coder.decode_many([b"\x05"], [1], [10], [0], [10], target)[0] == "ctx payload holds 1 bytes, its lane table says 6"

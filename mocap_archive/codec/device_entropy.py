@@ -3,8 +3,11 @@
 zstd-coded clips (the default coder) are decompressed on the host, several at a time on large
 batches (zstd releases the GIL), and their frames go to the device as they are: one byte a
 value. ``kernels.symbols`` decodes their escapes there, and integration reads each value's byte
-directly, on the CPU as on a GPU. Clips of other coders, and IK-predicted clips (integrated on
-the host), are written as int64 rows on the host (one upload on a GPU).
+directly, on the CPU as on a GPU. ctx-coded clips decode on the device: every lane of the
+batch's ctx clips in one launch of ``kernels.ctxcoder``, straight into their rows of ``res``
+(the host writes only each stream's first value). Clips of other coders, IK-predicted clips
+(integrated on the host) and ctx clips decoded to fewer frames are written as int64 rows on the
+host (one upload on a GPU).
 
 A coder that decodes on the device plugs in here: it only has to leave each stream's first
 value and residuals at the stream's rows of ``res`` (``kernels.reconstruct``'s layout).
@@ -22,12 +25,12 @@ import numpy as np
 import warp as wp
 
 from mocap_archive.codec.clips import CodedClip
-from mocap_archive.codec.entropy import ZstdStreamCoder
+from mocap_archive.codec.entropy import CtxStreamCoder, ZstdStreamCoder
 from mocap_archive.errors import MocapArchiveError
 from mocap_archive.kernels.launch import Launcher
 from mocap_archive.kernels.symbols import SymbolArrays, decode_escapes, host_layout
 
-__all__ = ["Residuals", "prepare_residuals", "res_lengths", "as_symbols", "host_map"]
+__all__ = ["Residuals", "prepare_residuals", "res_lengths", "as_symbols", "ctx_rows", "host_map"]
 
 T = TypeVar("T")
 _SERIAL_BELOW = 16  # clips: fewer are not worth a thread hand-off
@@ -96,6 +99,12 @@ def as_symbols(c: CodedClip, length: int) -> bool:
     return bool(length) and c.ik is None and isinstance(c.coder, ZstdStreamCoder)
 
 
+def ctx_rows(c: CodedClip, length: int) -> bool:
+    """Whether the ctx kernels decode the clip's residuals straight into its rows of ``res``
+    (whole ctx-coded clips whose streams integrate on the device)."""
+    return length > 1 and length == c.frames and c.ik is None and isinstance(c.coder, CtxStreamCoder)
+
+
 def res_lengths(coded: Sequence[CodedClip], lengths: np.ndarray, symbols: bool = True) -> np.ndarray:
     """int64 values of ``res`` each clip takes (0 for clips read as symbols)."""
     return np.array([0 if symbols and as_symbols(c, int(n)) else c.num_streams * int(n) for c, n in zip(coded, lengths)],
@@ -115,18 +124,30 @@ def prepare_residuals(
     first = np.concatenate([c.first for c in coded] or [np.zeros(0, np.int64)]).astype(np.int64)
     symbol_clips = [i for i, c in enumerate(coded) if symbols and as_symbols(c, int(lengths[i]))]
     chosen = set(symbol_clips)
+    ctx_clips = [i for i, c in enumerate(coded) if symbols and ctx_rows(c, int(lengths[i]))]
+    on_device = set(ctx_clips)
     total = int(res_start[-1])
     res = buffers.alloc("res", wp.int64, total) if device.is_cpu else None
     rows_of = (res.numpy() if res is not None else np.empty(total, np.int64)) if total else np.zeros(0, np.int64)
     for i, c in enumerate(coded):
         n = int(lengths[i])
         if n and i not in chosen:
+            rows = rows_of[res_start[i] : res_start[i] + c.num_streams * n].reshape(c.num_streams, n)
+            if i in on_device:
+                rows[:, 0] = c.first
+                continue
             try:
-                host_rows(c, n, rows_of[res_start[i] : res_start[i] + c.num_streams * n].reshape(c.num_streams, n))
+                host_rows(c, n, rows)
             except MocapArchiveError as exc:
                 failed[i] = str(exc)
     if res is None:
         res = wp.array(rows_of, dtype=wp.int64, device=device)
+    if ctx_clips:
+        ctx = [coded[i] for i in ctx_clips]
+        errors = ctx[0].coder.decode_many(
+            [c.payload for c in ctx], [c.num_streams for c in ctx], [c.frames - 1 for c in ctx],
+            [int(res_start[i]) + 1 for i in ctx_clips], [int(lengths[i]) for i in ctx_clips], res)
+        failed.update({i: e for i, e in zip(ctx_clips, errors) if e})
     frames = host_map(lambda i: coded[i].coder.group_frames(
         coded[i].payload, np.full(coded[i].num_streams, coded[i].frames - 1, np.int64)), symbol_clips)
     good = [(i, groups) for i, groups in zip(symbol_clips, frames) if not isinstance(groups, MocapArchiveError)]
