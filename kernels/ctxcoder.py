@@ -77,6 +77,7 @@ __all__ = [
     "decode_numpy",
     "BinStats",
     "bin_stats",
+    "letters",
 ]
 
 wp.set_module_options({"enable_backward": False})
@@ -99,12 +100,13 @@ _LMS_MAX = 1 << _LMS_SHIFT  # weights stay in [-1, 1]
 _HIST_MAX = 1 << 31  # |previous residual| seen by the predictor
 _STATE_LOW = 1 << 16  # rANS state interval [2**16, 2**32); the encoder starts (and the decoder ends) here
 #: Initial cumulative frequencies ``C[1..15]`` per context (``C[0] = 0``, ``C[16] = 2**15``;
-#: letter ``k`` has ``C[k + 1] - C[k]``): the pooled class frequencies of the 266 dev clips'
-#: residuals at eps 0.01, after the predictor (``benchmarks/coder.py --fit-priors`` prints
-#: them). A format constant: fitted once, never refitted. Started with count 14 (first rate
-#: 4), they saved 1.4 % against flat tables (benchmarks/results/coder.md).
+#: letter ``k`` has ``C[k + 1] - C[k]``): the pooled letter frequencies of the 266 dev clips'
+#: coded residuals at eps 0.01 (all-zero streams code none), after the predictor
+#: (``benchmarks/coder.py --fit-priors`` prints them). A format constant: fitted once, never
+#: refitted. Started with count 14 (first rate 4); fitted on half the dev clips, they coded
+#: the other half in 2.419 bits/value (benchmarks/results/coder.md: against flat tables).
 _PRIOR_CUM = (
-    (29968, 32238, 32530, 32594, 32628, 32655, 32680, 32700, 32717, 32734, 32748, 32757, 32763, 32766, 32767),
+    (26336, 31564, 32238, 32384, 32460, 32521, 32577, 32622, 32660, 32698, 32728, 32748, 32760, 32765, 32767),
     (14525, 28264, 31833, 32461, 32621, 32699, 32740, 32755, 32760, 32762, 32763, 32764, 32765, 32766, 32767),
     (7421, 18828, 28023, 31541, 32384, 32621, 32713, 32747, 32758, 32762, 32763, 32764, 32765, 32766, 32767),
     (3375, 9359, 18381, 27249, 31408, 32436, 32679, 32739, 32756, 32761, 32762, 32763, 32765, 32766, 32767),
@@ -386,8 +388,8 @@ def encode_kernel(
 _DECODE = string.Template(r"""
 #if defined(__CUDA_ARCH__)
 #define CTX_CLZ32(v) __clz((int)(v))
-#define CTX_INLINE __forceinline__
-#define CTX_COLD __noinline__
+#define CTX_INLINE __device__ __forceinline__
+#define CTX_COLD __device__ __noinline__
 #else
 #define CTX_CLZ32(v) __builtin_clz(v)
 #define CTX_INLINE __attribute__((always_inline))
@@ -872,8 +874,10 @@ class _RawWriter:
         return [bytes(b[::-1]) for b in self.bytes]
 
 
-def _model_values(values: np.ndarray, seq: _Sequences, rows: np.ndarray) -> tuple[list[list[int]], _RawWriter]:
-    """The encoder's first pass: each lane's symbols (``lo | frequency << 16``) and raw bits."""
+def _model_values(values: np.ndarray, seq: _Sequences, rows: np.ndarray,
+                  record: list | None = None) -> tuple[list[list[int]], _RawWriter]:
+    """The encoder's first pass: each lane's symbols (``lo | frequency << 16``) and raw bits;
+    ``record`` collects each coded value's (context, letter) arrays, step by step."""
     models = _Models(seq.lanes, rows)
     raw = _RawWriter(seq.lanes)
     symbols: list[list[int]] = [[] for _ in range(seq.lanes)]
@@ -892,6 +896,8 @@ def _model_values(values: np.ndarray, seq: _Sequences, rows: np.ndarray) -> tupl
         m = np.where(neg, _U(0) - eu, eu)
         cls = _np_bitlen(m)
         s = np.minimum(cls, _ESC)
+        if record is not None:
+            record.append((models.kmax[idx].copy(), s))
         lo, f = models.adapt(idx, s)
         for i, v in zip(idx.tolist(), (lo | (f << 16)).tolist()):
             symbols[i].append(v)
@@ -1053,6 +1059,18 @@ class BinStats:
     modelled: int
     bypass: int
     bits: np.ndarray
+
+
+def letters(values: np.ndarray, start, length, stride) -> tuple[np.ndarray, np.ndarray]:
+    """(context, letter) int64 of every value the coder models (all-zero streams code none):
+    the statistics the priors are fitted to."""
+    values = np.asarray(values, np.int64)
+    seq = _Sequences(values, start, length, stride, np.arange(np.asarray(length).size + 1))
+    record: list = []
+    _model_values(values, seq, _INIT_ROWS, record)
+    if not record:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    return np.concatenate([c for c, _ in record]), np.concatenate([s for _, s in record])
 
 
 def bin_stats(values: np.ndarray, start, length, stride, lane_first, priors: np.ndarray | None = None) -> BinStats:

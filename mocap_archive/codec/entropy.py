@@ -544,7 +544,7 @@ class CtxStreamCoder:
     @staticmethod
     def lane_table(buf: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray]:
         """Offsets and byte counts (int64) of a payload's ``count`` lanes, checked against its size."""
-        ends = np.flatnonzero(buf < 0x80)[:count]
+        ends = np.flatnonzero(buf[: _MAX_VARINT * count] < 0x80)[:count]
         if ends.size < count:
             raise CorruptClipError("truncated ctx lane table")
         head = int(ends[-1]) + 1 if count else 0
