@@ -304,7 +304,7 @@ def clip_decode(clips: list[ClipStreams], repeats: int) -> dict:
     lengths = [s.size for s in pick.streams]
     n = lengths[0]
     out = {"path": pick.path, "frames": pick.frames, "streams": len(pick.streams), "values": int(sum(lengths))}
-    coders = {k: get_coder(k) for k in CODERS}
+    coders = {k: get_coder(k, **({"threads": 1} if k == "ctx" else {})) for k in CODERS}
     coders["ctx, 2 threads"] = get_coder("ctx", threads=2)
     data = {k: c.encode(pick.streams) for k, c in coders.items()}
     rows = np.zeros((len(lengths), n + 1), np.int64)
@@ -329,16 +329,18 @@ def by_id(clips: list[ClipStreams], repeats: int) -> dict:
     coded = {k: Encoder(CodecSettings(coder=k)).encode(clip) for k in ("zstd", "ctx")}
     dec = Decoder()
     coder = dec.parse(coded["ctx"].data, clip.skeleton).coder  # the decoders' shared ctx coder
+    default = coder.threads
 
     def ctx_two_threads() -> None:
         coder.threads = 2
         try:
             dec.decode(coded["ctx"].data, clip.skeleton)
         finally:
-            coder.threads = 1
+            coder.threads = default
 
     calls = {"zstd": lambda: dec.decode(coded["zstd"].data, clip.skeleton),
-             "ctx": lambda: dec.decode(coded["ctx"].data, clip.skeleton), "ctx, 2 threads": ctx_two_threads}
+             f"ctx ({default} thread{'s' if default > 1 else ''})": lambda: dec.decode(coded["ctx"].data, clip.skeleton),
+             "ctx, 2 threads": ctx_two_threads}
     out = _alternating(calls, repeats)
     assert np.array_equal(dec.decode(coded["ctx"].data, clip.skeleton).rotations,
                           dec.decode(coded["zstd"].data, clip.skeleton).rotations)
@@ -360,8 +362,9 @@ def report(sets: dict[str, dict], speed: dict, clip: dict, ids: dict) -> tuple[s
     wins = all(sets[k]["ctx_vs_zstd"] < 1 for k in ("acl-auto", "dev"))
     payload = t["ctx: decode_into"]["cpu_p50_ms"] / t["zstd: decode_into"]["cpu_p50_ms"]
     payload_wall = t["ctx: decode_into"]["p50_ms"] / t["zstd: decode_into"]["p50_ms"]
-    by_id_ratio = it["ctx"]["p50_ms"] / it["zstd"]["p50_ms"]
-    by_id_cpu = it["ctx"]["cpu_p50_ms"] / it["zstd"]["cpu_p50_ms"]
+    ctx = next(v for k, v in it.items() if k.startswith("ctx ("))  # the coder's default thread count
+    by_id_ratio = ctx["p50_ms"] / it["zstd"]["p50_ms"]
+    by_id_cpu = ctx["cpu_p50_ms"] / it["zstd"]["cpu_p50_ms"]
     fast = max(payload, by_id_ratio, by_id_cpu) <= 1.2
     default = wins and fast
     verdict = (
@@ -371,7 +374,7 @@ def report(sets: dict[str, dict], speed: dict, clip: dict, ids: dict) -> tuple[s
         f"({'wins on both' if wins else 'not a win on both'}). The {clip['frames']}-frame CMU clip's payload "
         f"({clip['values']} values) decodes into the decoder's rows in {t['ctx: decode_into']['cpu_p50_ms']:.2f} ms "
         f"CPU time on one core (zstd {t['zstd: decode_into']['cpu_p50_ms']:.2f} ms: {payload:.2f}x; wall {payload_wall:.2f}x), "
-        f"and the clip decodes by id in {it['ctx']['p50_ms']:.2f} ms p50 (zstd {it['zstd']['p50_ms']:.2f} ms: "
+        f"and the clip decodes by id in {ctx['p50_ms']:.2f} ms p50 (zstd {it['zstd']['p50_ms']:.2f} ms: "
         f"{by_id_ratio:.2f}x; CPU time {by_id_cpu:.2f}x): "
         + ("both within the 1.2x asked." if fast else "not within the 1.2x of zstd asked, so the default stays zstd.")
     )
@@ -404,13 +407,15 @@ def report(sets: dict[str, dict], speed: dict, clip: dict, ids: dict) -> tuple[s
         f"a value; {100 * clip['ctx_per_value']['in_zero_streams']:.1f} % of its values sit in all-zero streams.", "",
         f"## Decode by id: {ids['path']} ({ids['frames']} frames, default settings)", "",
         "`Decoder.decode` of the clip coded with each coder (whole clip: container, header, entropy stage, integration "
-        "and geometry kernels), taking turns; ctx on two threads: its lanes split over two Warp launches.", "",
+        "and geometry kernels), taking turns; ctx with the coder's default threads (half the CPUs, at most 8) and on "
+        "two threads (its lanes split over two Warp launches).", "",
         md_table(["coder", "clip bytes", "p50 ms", "p99 ms", "min ms", "CPU p50 ms", "CPU min ms"],
-                 [[k, ids["bytes"][k.split(",")[0]], d["p50_ms"], d["p99_ms"], d["min_ms"], d["cpu_p50_ms"], d["cpu_min_ms"]]
+                 [[k, ids["bytes"][k.split(" ")[0].rstrip(",")], d["p50_ms"], d["p99_ms"], d["min_ms"], d["cpu_p50_ms"], d["cpu_min_ms"]]
                   for k, d in it.items()]),
         "", "## Design iterations", "",
         "The coder today (prototype in C, ideal code length, priors fitted on one half of each set's clips and "
-        "coding the other half; ACL 'auto' / dev residuals; zstd-19 2.205 / 2.761, per-stream H0 2.019 / 2.393). Kept: "
+        "coding the other half; ACL 'auto' / dev residuals as this run reads them: zstd-19 2.184 / 2.756, per-stream H0 "
+        "2.005 / 2.391). Kept: "
         "the rows marked +.", "",
         md_table(["change", "ACL bits/value", "dev bits/value"],
                  [[d, "-" if a is None else a, "-" if b is None else b] for d, a, b in RANS_ITERATIONS]),

@@ -9,7 +9,8 @@ The caller knows every stream's length, so coded bytes never store lengths. Thre
   learn the statistics.
 * :class:`CtxStreamCoder` (id 3): the context-modelled adaptive rANS coder of
   :mod:`mocap_archive.kernels.ctxcoder` (Warp kernels, one thread per lane of streams); about
-  12 % smaller than zstd-19 on the dev clips (``benchmarks/results/coder.md``).
+  12 % smaller than zstd-19 on the dev clips, its decode about 1.5x zstd's on one CPU core
+  (``benchmarks/results/coder.md``).
 
 :func:`entropy_bits` and :func:`per_stream_entropy_bits` give the order-0 bounds that
 benchmarks compare coded sizes against.
@@ -18,6 +19,7 @@ benchmarks compare coded sizes against.
 from __future__ import annotations
 
 import math
+import os
 import threading
 from collections.abc import Sequence
 from typing import Any, Protocol, runtime_checkable
@@ -484,17 +486,21 @@ class CtxStreamCoder:
     stream lengths alone; a device pipeline that groups its lanes the same way writes the same
     bytes. Lanes of 16,384 values cost 0.1 % over one lane a clip on the dev clips (one lane a
     stream: +3 % on the ACL clips, +7 % on the dev corpus, in states and lane lengths) and
-    still leave thousands of lanes to a GPU batch. ``threads`` > 1 decodes a clip's lanes on
-    that many CPU threads.
+    still leave thousands of lanes to a GPU batch. A clip's lanes decode on ``threads`` CPU
+    threads (default: half the CPUs this process may use, at most 8; one on a 2-core machine,
+    where a second thread measured no faster, ``benchmarks/results/coder.md``).
     """
 
     name = "ctx"
     #: values per lane: a format constant (the decoder regroups the streams with it)
     LANE_VALUES = 16384
-    _LAYOUTS_KEPT = 64
+    _LAYOUTS_KEPT = 256
 
-    def __init__(self, device: str = "cpu", threads: int = 1) -> None:
+    def __init__(self, device: str = "cpu", threads: int | None = None) -> None:
         self.device = device
+        if threads is None:
+            cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+            threads = max(1, min(8, cpus // 2))
         self.threads = threads
         self._layouts: dict[tuple, Any] = {}  # (lengths or (count, length), row stride) -> LaneLayout
 
