@@ -44,7 +44,7 @@ the lane's value count.
 
 The decoder's hot loop is a native snippet (Warp's array indexing and vector code cost about
 3x in it); on the CPU one thread decodes two lanes interleaved (their dependency chains
-overlap), on a GPU one lane. ``encode_numpy`` / ``decode_numpy`` are the references: all lanes
+overlap; a lane that runs out hands its slot to the next), on a GPU one lane. ``encode_numpy`` / ``decode_numpy`` are the references: all lanes
 step in lockstep over their values with masks, and give the kernels' bytes and values exactly.
 """
 
@@ -558,16 +558,27 @@ long long* vals = values.data;
 const int* sst = stream_start.data;
 const int* sln = stream_length.data;
 const int* ssd = stream_stride.data;
+// lanes [lane_begin, lane_end), ``slots`` (1 or 2) at a time: a slot whose lane runs out of
+// coded streams takes the next lane, so two lanes are interleaved for as long as any are left
 Lane L[2];
 unsigned short models[2][$ROWS];
 L[0].model = models[0];
 L[1].model = models[1];
-const int nl = lane_b >= 0 ? 2 : 1;
-const int lanes[2] = {lane_a, lane_b};
-for (int j = 0; j < nl; ++j)
-    L[j].begin(data.data, lane_offset.data[lanes[j]], lane_bytes.data[lanes[j]], lane_first.data[lanes[j]], lane_first.data[lanes[j] + 1]);
-if (nl == 2) {  // both lanes a value at a time while both have values
-    while (L[0].next(in, vals, sst, sln, ssd) && L[1].next(in, vals, sst, sln, ssd)) {
+int id[2] = {-1, -1};
+int todo = lane_begin;
+while (true) {
+    for (int j = 0; j < slots; ++j) {
+        while (id[j] < 0 || !L[j].next(in, vals, sst, sln, ssd)) {
+            if (id[j] >= 0)  // a lane without values has no bytes
+                status.data[id[j]] = (L[j].coded ? L[j].status() : L[j].len != 0) ? $CORRUPT : $OK;
+            id[j] = -1;
+            if (todo >= lane_end) break;
+            id[j] = todo++;
+            L[j].begin(data.data, lane_offset.data[id[j]], lane_bytes.data[id[j]], lane_first.data[id[j]], lane_first.data[id[j] + 1]);
+        }
+    }
+    if (id[0] < 0 && (slots == 1 || id[1] < 0)) break;
+    if (slots == 2 && id[0] >= 0 && id[1] >= 0) {  // both slots a value at a time
         const int n = L[0].left < L[1].left ? L[0].left : L[1].left;
         Lane a = L[0], b = L[1];
         for (int i = 0; i < n; ++i) { a.step(); b.step(); }
@@ -582,10 +593,8 @@ if (nl == 2) {  // both lanes a value at a time while both have values
         }
         L[0] = a;
         L[1] = b;
-    }
-}
-for (int j = 0; j < nl; ++j) {
-    while (L[j].next(in, vals, sst, sln, ssd)) {
+    } else {  // one lane left: its stream alone
+        const int j = id[0] >= 0 ? 0 : 1;
         Lane a = L[j];
         for (int i = a.left; i > 0; --i) a.step();
         a.left = 0;
@@ -593,8 +602,6 @@ for (int j = 0; j < nl; ++j) {
         for (int i = a.length; i > 0; --i) p.step();
         L[j] = a;
     }
-    // a lane without values has no bytes
-    status.data[lanes[j]] = (L[j].coded ? L[j].status() : L[j].len != 0) ? $CORRUPT : $OK;
 }
 #undef CTX_TAKE
 #undef CTX_CLZ32
@@ -612,7 +619,7 @@ def _decode_lanes(
     data: wp.array(dtype=wp.uint8), lane_offset: wp.array(dtype=wp.int64), lane_bytes: wp.array(dtype=wp.int64),
     stream_start: wp.array(dtype=wp.int32), stream_length: wp.array(dtype=wp.int32), stream_stride: wp.array(dtype=wp.int32),
     lane_first: wp.array(dtype=wp.int32), init: wp.array(dtype=wp.uint16), values: wp.array(dtype=wp.int64),
-    status: wp.array(dtype=wp.int32), lane_a: int, lane_b: int,
+    status: wp.array(dtype=wp.int32), lane_begin: int, lane_end: int, slots: int,
 ): ...
 
 
@@ -634,13 +641,14 @@ def decode_kernel(
     status: wp.array(dtype=wp.int32),
 ):
     """Inverse of :func:`encode_kernel` for lanes ``first_lane .. end_lane - 1``, ``per_thread``
-    (1 or 2, interleaved) a thread."""
+    consecutive ones a thread (one: a GPU's thread a lane; more: two at a time, interleaved)."""
     a = first_lane + wp.tid() * per_thread
-    b = a + 1
-    if per_thread == 1 or b >= end_lane:
-        b = -1
+    b = wp.min(a + per_thread, end_lane)
+    slots = 2
+    if per_thread == 1:
+        slots = 1
     _decode_lanes(data, lane_offset, lane_bytes, stream_start, stream_length, stream_stride, lane_first, init, values,
-                  status, a, b)
+                  status, a, b, slots)
 
 
 # ---- launch wrappers ---------------------------------------------------------------------
@@ -714,14 +722,14 @@ def decode(
         values = wp.zeros(s.extent, dtype=wp.int64, device=dev)
     check_array("values", values, wp.int64, dev, s.extent)
     status = wp.empty(lanes.num_lanes, dtype=wp.int32, device=dev)
-    per = 2 if dev.is_cpu else 1
     inputs = [data, lane_offset, lane_bytes, s.start, s.length, s.stride, lanes.lane_first, _init(dev, _INIT_ROWS, wp.uint16)]
 
     def run(span: tuple[int, int]) -> None:
         a, b = span
-        wp.launch(decode_kernel, dim=(b - a + per - 1) // per, inputs=[*inputs, a, b, per], outputs=[values, status], device=dev)
+        per = b - a if dev.is_cpu else 1  # the CPU: one thread for the span
+        wp.launch(decode_kernel, dim=(b - a) // per, inputs=[*inputs, a, b, per], outputs=[values, status], device=dev)
 
-    spans = _spans(lanes.values, threads if dev.is_cpu else 1, per)
+    spans = _spans(lanes.values, threads if dev.is_cpu else 1)
     if len(spans) > 1:
         global _pool
         if _pool is None:
@@ -732,14 +740,14 @@ def decode(
     return values, status
 
 
-def _spans(lane_values: np.ndarray, threads: int, per: int) -> list[tuple[int, int]]:
-    """Lane ranges of about equal value counts, one a thread (pairs kept together)."""
+def _spans(lane_values: np.ndarray, threads: int) -> list[tuple[int, int]]:
+    """Lane ranges of about equal value counts (at least two lanes each), one a thread."""
     lanes = len(lane_values)
-    parts = max(1, min(threads, lanes // per))
+    parts = max(1, min(threads, lanes // 2))
     if parts == 1:
         return [(0, lanes)] if lanes else []
     ends = np.searchsorted(np.cumsum(lane_values), np.arange(1, parts) * lane_values.sum() / parts)
-    cuts = sorted({0, lanes, *(min(lanes, per * int(-(-e // per))) for e in ends)})
+    cuts = sorted({0, lanes, *(int(e) + 1 for e in ends)})
     return [(a, b) for a, b in zip(cuts[:-1], cuts[1:]) if b > a]
 
 
