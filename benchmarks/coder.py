@@ -115,6 +115,7 @@ SPEED_ITERATIONS = [
     ("+ the predictor as a second pass over each decoded stream (fewer live registers)", 1.87),
     ("+ all-zero streams skipped (44 % of this clip's values)", 1.39),
     ("+ raw bits by one 64-bit load from the lane's end instead of a byte refill loop", 1.33),
+    ("+ a thread's lanes two slots at a time, a slot whose lane runs out taking the next (A/B in one run: 1.18 vs 1.25)", 1.26),
 ]
 
 
