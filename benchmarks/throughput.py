@@ -35,7 +35,7 @@ from mocap_archive.archive.report import LANES  # noqa: E402
 from mocap_archive.archive.shards import ShardWriter  # noqa: E402
 from mocap_archive.bvh import parse_bvh_text, write_bvh  # noqa: E402
 from mocap_archive.codec import CodecSettings, Decoder, Encoder  # noqa: E402
-from mocap_archive.codec.entropy import get_coder  # noqa: E402
+from mocap_archive.codec.entropy import DEFAULT_CODER, coder_names, get_coder  # noqa: E402
 from mocap_archive.devdata import dev_bvh_files  # noqa: E402
 from mocap_archive.kernels.batch import ClipBatch  # noqa: E402
 from mocap_archive.kernels.fk import fk, fk_numpy  # noqa: E402
@@ -374,6 +374,8 @@ def main() -> None:
     parser.add_argument("--stage-budget", type=float, default=90.0, help="seconds one timed run may take")
     parser.add_argument("--deadline", type=float, default=270.0, help="seconds for the whole run")
     parser.add_argument("--decodes", type=int, default=200)
+    parser.add_argument("--coder", choices=coder_names(), default=DEFAULT_CODER,
+                        help="entropy coder; a non-default one writes throughput-DEVICE-CODER.*")
     args = parser.parse_args()
     counts = sorted(int(x) for x in args.counts.split(","))
     clock = Clock(args.deadline, args.stage_budget)
@@ -387,7 +389,7 @@ def main() -> None:
             backends.append("cuda")
         else:
             cuda_note = "CUDA requested but not available: numpy and warp-cpu only"
-    settings = CodecSettings()
+    settings = CodecSettings(coder=args.coder)
     inputs, source = base_inputs()
     clips = [parse_bvh_text(d, n) for n, d in inputs]
     print(f"inputs: {source}, {len(clips)} base clips; backends {backends}", flush=True)
@@ -421,7 +423,7 @@ def main() -> None:
     devices = {b: ("numpy reference on " + device_name("cpu") if b == "numpy" else f"warp-{b}: {device_name(b)}")
                for b in backends}
     res["devices"] = devices
-    name = f"throughput-{args.device}"
+    name = f"throughput-{args.device}" + ("" if args.coder == DEFAULT_CODER else f"-{args.coder}")
     write_results(name, {"device": "; ".join(devices.values()), **res}, render(res, cuda_note),
                   f"Throughput ({', '.join(backends)})", args.out)
     print((args.out / f"{name}.md").read_text())

@@ -1,4 +1,4 @@
-"""The batched Warp FK kernel (CPU) against the numpy reference and against independent facts."""
+"""The batched Warp FK kernel (CPU, and CUDA when present) against the numpy reference and against independent facts."""
 
 from __future__ import annotations
 
@@ -41,10 +41,10 @@ def random_clips(seed: int, count: int = 12, const_offsets: bool = False):
 
 
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
-def test_warp_fk_matches_numpy(warp_cpu, dtype):
+def test_warp_fk_matches_numpy(device, dtype):
     parents, lrot, lpos = random_clips(seed=7)
     batch = ClipBatch.from_arrays(parents, lrot, lpos)
-    gpos, grot = fk_batch(batch, device=warp_cpu, dtype=dtype)
+    gpos, grot = fk_batch(batch, device=device, dtype=dtype)
     assert gpos.dtype == dtype and gpos.shape == (batch.num_samples, 3)
     assert grot.dtype == dtype and grot.shape == (batch.num_samples, 4)
     ref = [fk_numpy(p, r, t) for p, r, t in zip(parents, lrot, lpos)]
@@ -55,40 +55,40 @@ def test_warp_fk_matches_numpy(warp_cpu, dtype):
         np.testing.assert_allclose(rot, ref_rot, rtol=tol, atol=tol)
 
 
-def test_roots_keep_their_local_transform(warp_cpu):
+def test_roots_keep_their_local_transform(device):
     parents, lrot, lpos = random_clips(seed=3)
     batch = ClipBatch.from_arrays(parents, lrot, lpos)
-    gpos, grot = (batch.split(a) for a in fk_batch(batch, device=warp_cpu, dtype=np.float64))
+    gpos, grot = (batch.split(a) for a in fk_batch(batch, device=device, dtype=np.float64))
     assert sum(int(np.sum(p < 0)) for p in parents) > len(parents)  # some clips have several roots
     for p, r, t, pos, rot in zip(parents, lrot, lpos, gpos, grot):
         np.testing.assert_array_equal(pos[:, p < 0], t[:, p < 0])
         np.testing.assert_array_equal(rot[:, p < 0], r[:, p < 0])
 
 
-def test_bone_lengths_are_offset_lengths(warp_cpu):
+def test_bone_lengths_are_offset_lengths(device):
     parents, lrot, lpos = random_clips(seed=11, const_offsets=True)
     batch = ClipBatch.from_arrays(parents, lrot, lpos)
-    for p, t, pos in zip(parents, lpos, batch.split(fk_batch(batch, device=warp_cpu, dtype=np.float64)[0])):
+    for p, t, pos in zip(parents, lpos, batch.split(fk_batch(batch, device=device, dtype=np.float64)[0])):
         child = np.flatnonzero(p >= 0)
         bones = np.linalg.norm(pos[:, child] - pos[:, p[child]], axis=-1)
         np.testing.assert_allclose(bones, np.linalg.norm(t[:, child], axis=-1), rtol=1e-12)
 
 
-def test_quarter_turn_about_z_moves_child_to_y(warp_cpu):
+def test_quarter_turn_about_z_moves_child_to_y(device):
     lrot = quat_identity((1, 2))
     lrot[0, 0] = axis_angle_quat(2, np.pi / 2)
     lpos = np.array([[[5.0, 0.0, 0.0], [1.0, 0.0, 0.0]]])
     batch = ClipBatch.from_arrays([np.array([-1, 0])], [lrot], [lpos])
-    gpos, grot = fk_batch(batch, device=warp_cpu, dtype=np.float64)
+    gpos, grot = fk_batch(batch, device=device, dtype=np.float64)
     np.testing.assert_allclose(gpos, [[5.0, 0.0, 0.0], [5.0, 1.0, 0.0]], atol=1e-15)
     np.testing.assert_allclose(grot[1], lrot[0, 0], atol=1e-15)
 
 
-def test_identity_rotations_accumulate_offsets(warp_cpu):
+def test_identity_rotations_accumulate_offsets(device):
     parents, lrot, lpos = random_clips(seed=5, const_offsets=True)
     lrot = [quat_identity(r.shape[:2]) for r in lrot]
     batch = ClipBatch.from_arrays(parents, lrot, lpos)
-    gpos, grot = fk_batch(batch, device=warp_cpu, dtype=np.float64)
+    gpos, grot = fk_batch(batch, device=device, dtype=np.float64)
     np.testing.assert_array_equal(grot, quat_identity((batch.num_samples,)))
     for p, t, pos in zip(parents, lpos, batch.split(gpos)):
         expected = np.zeros_like(t)
@@ -126,29 +126,29 @@ def test_batch_rejects_bad_input():
         ClipBatch.from_arrays([], [], []).to_device("cpu", np.float16)
 
 
-def test_fk_checks_output_buffers(warp_cpu):
+def test_fk_checks_output_buffers(device):
     import warp as wp
 
     parents, lrot, lpos = random_clips(seed=1, count=3)
-    device_batch = ClipBatch.from_arrays(parents, lrot, lpos).to_device(warp_cpu, np.float32)
+    device_batch = ClipBatch.from_arrays(parents, lrot, lpos).to_device(device, np.float32)
     n = device_batch.num_samples
     with pytest.raises(ValueError, match=r"expected shape .* got shape"):
-        fk(device_batch, gpos=wp.empty(n + 1, dtype=wp.vec3f, device=warp_cpu))
+        fk(device_batch, gpos=wp.empty(n + 1, dtype=wp.vec3f, device=device))
     with pytest.raises(ValueError, match="dtype quatf"):
-        fk(device_batch, grot=wp.empty(n, dtype=wp.quatd, device=warp_cpu))
-    gpos = wp.empty(n, dtype=wp.vec3f, device=warp_cpu)
+        fk(device_batch, grot=wp.empty(n, dtype=wp.quatd, device=device))
+    gpos = wp.empty(n, dtype=wp.vec3f, device=device)
     assert fk(device_batch, gpos=gpos)[0] is gpos
 
 
-def test_empty_batch(warp_cpu):
-    gpos, grot = fk_batch(ClipBatch.from_arrays([], [], []), device=warp_cpu)
+def test_empty_batch(device):
+    gpos, grot = fk_batch(ClipBatch.from_arrays([], [], []), device=device)
     assert gpos.shape == (0, 3) and grot.shape == (0, 4)
 
 
-def test_synthetic_clips_match_clip_world(warp_cpu):
+def test_synthetic_clips_match_clip_world(device):
     clips = synthetic_library(6, seed=4, seconds=(0.2, 0.5))
     batch = ClipBatch.from_clips(clips)
-    gpos, grot = fk_batch(batch, device=warp_cpu, dtype=np.float64)
+    gpos, grot = fk_batch(batch, device=device, dtype=np.float64)
     for clip, pos, rot in zip(clips, batch.split(gpos), batch.split(grot)):
         ref_pos, ref_rot = clip.world()
         np.testing.assert_allclose(pos, ref_pos, rtol=1e-12, atol=1e-10)
@@ -157,12 +157,12 @@ def test_synthetic_clips_match_clip_world(warp_cpu):
 
 @pytest.mark.realdata
 @pytest.mark.skipif(importlib.util.find_spec("mocap_archive.bvh") is None, reason="mocap_archive.bvh not written yet")
-def test_real_clips_match_numpy(warp_cpu, dev_files):
+def test_real_clips_match_numpy(device, dev_files):
     from mocap_archive.bvh import read_bvh
 
     clips = [read_bvh(path).frames(0, 50) for path in dev_files[:: max(1, len(dev_files) // 8)]]
     batch = ClipBatch.from_clips(clips)
-    gpos = batch.split(fk_batch(batch, device=warp_cpu, dtype=np.float32)[0])
+    gpos = batch.split(fk_batch(batch, device=device, dtype=np.float32)[0])
     for clip, pos in zip(clips, gpos):
         ref = clip.world_positions()
         np.testing.assert_allclose(pos, ref, rtol=1e-5, atol=1e-5 * np.abs(ref).max())

@@ -92,16 +92,21 @@ def test_ik_step_reaches_a_near_target():
 
 
 @pytest.mark.parametrize("modes", [[3] * 5, [4] * 5, [3, 4, 0, 4, 3]])
-def test_warp_kernels_match_numpy_exactly(walk, warp_cpu, modes):
+def test_warp_kernels_match_numpy(walk, device, modes):
+    """Bit for bit on the CPU; on CUDA (other float rounding) the residuals may differ by a step
+    in rare frames, but the kernel's own integration still rebuilds the integers exactly."""
     _, q, table, ee, s_ee, _ = _setup(walk)
     r_np = ik.ik_residuals_numpy(q, table, ee, s_ee, modes)
-    r_wp = ik.ik_residuals(q, table, ee, s_ee, modes, device=warp_cpu)
-    assert np.array_equal(r_np, r_wp)
+    r_wp = ik.ik_residuals(q, table, ee, s_ee, modes, device=device)
+    if device == "cpu":
+        assert np.array_equal(r_np, r_wp)
+    else:
+        assert np.abs(r_np - r_wp).max() <= 1 and np.mean(r_np != r_wp) < 0.01
     cols = np.concatenate([table.columns(c) for c in range(table.num_chains) if modes[c]])
     blank = q.copy()
     blank[1:, cols] = 0
     assert np.array_equal(ik.ik_integrate_numpy(blank, r_np, table, ee, s_ee, modes), q)
-    assert np.array_equal(ik.ik_integrate(blank, r_np, table, ee, s_ee, modes, device=warp_cpu), q)
+    assert np.array_equal(ik.ik_integrate(blank, r_wp, table, ee, s_ee, modes, device=device), q)
 
 
 @pytest.mark.parametrize("predictor", ["ik", "ik-velocity", "auto"])

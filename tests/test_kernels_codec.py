@@ -226,12 +226,12 @@ def frame_major_layout(blocks: list[np.ndarray], device) -> tuple[np.ndarray, St
 
 
 @pytest.mark.parametrize("forced", [None, 0, 1, 2])
-def test_predictor_kernels_match_numpy(warp_cpu, forced):
+def test_predictor_kernels_match_numpy(device, forced):
     import warp as wp
 
     blocks = random_streams(seed=5)
-    flat, layout = frame_major_layout(blocks, warp_cpu)
-    r, ids, cost = choose_predictors(wp.array(flat, dtype=wp.int64, device=warp_cpu), layout, forced)
+    flat, layout = frame_major_layout(blocks, device)
+    r, ids, cost = choose_predictors(wp.array(flat, dtype=wp.int64, device=device), layout, forced)
     r, ids, cost = r.numpy(), ids.numpy(), cost.numpy()
     k = off = 0
     for q in blocks:
@@ -250,13 +250,13 @@ def test_predictor_kernels_match_numpy(warp_cpu, forced):
         off += f * s
 
 
-def test_predictor_costs_match_numpy(warp_cpu):
+def test_predictor_costs_match_numpy(device):
     import warp as wp
     from mocap_archive.kernels.predict import residual_cost
 
     blocks = random_streams(seed=9)
-    flat, layout = frame_major_layout(blocks, warp_cpu)
-    _, _, cost = choose_predictors(wp.array(flat, dtype=wp.int64, device=warp_cpu), layout)
+    flat, layout = frame_major_layout(blocks, device)
+    _, _, cost = choose_predictors(wp.array(flat, dtype=wp.int64, device=device), layout)
     ref = np.concatenate(
         [np.stack([residual_cost(residuals_numpy(q, p)) for p in range(3)], axis=1) for q in blocks]
     )
@@ -277,15 +277,15 @@ def test_residual_cost_is_log2_in_fixed_point():
     assert np.all(got[~small] <= exact[~small] + 1e-12) and np.all(got[~small] >= exact[~small] - 0.0014)
 
 
-def test_stride_one_layout(warp_cpu):
+def test_stride_one_layout(device):
     import warp as wp
 
     rng = np.random.default_rng(2)
     lengths = [5, 0, 17, 1, 30]
     flat = np.cumsum(rng.integers(-4, 5, size=sum(lengths))).astype(np.int64)
     starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
-    layout = StreamLayout(starts, lengths, np.ones(len(lengths)), device=warp_cpu)
-    r, ids, _ = choose_predictors(wp.array(flat, dtype=wp.int64, device=warp_cpu), layout)
+    layout = StreamLayout(starts, lengths, np.ones(len(lengths)), device=device)
+    r, ids, _ = choose_predictors(wp.array(flat, dtype=wp.int64, device=device), layout)
     for s, n, pid in zip(starts, lengths, ids.numpy()):
         q = flat[s : s + n, None]
         ref_ids, ref_r = choose_predictors_numpy(q)
