@@ -12,6 +12,7 @@ present) CUDA; the layout of DecodedBatch; damaged clips in a batch.
 
 from __future__ import annotations
 
+import importlib.util
 import math
 from dataclasses import replace
 
@@ -40,7 +41,8 @@ def _clips():
 
 CASES = [CodecSettings(representation="local"), CodecSettings(representation="two-angle"),
          CodecSettings(representation="two-angle", predictor="ik"), CodecSettings(predictor="damped"),
-         CodecSettings(coder="rans"),  # rANS clips reach the kernels as int64 rows, zstd ones as symbols
+         *([CodecSettings(coder="rans")] if importlib.util.find_spec("constriction") else []),  # rANS clips
+         # reach the kernels as int64 rows, zstd ones as symbols (rans needs the optional constriction)
          CodecSettings(coder="ctx"),  # ctx ones decoded on the device into the rows
          CodecSettings(coder="ctx", representation="two-angle", predictor="ik")]  # ... or on the host (IK)
 
@@ -72,7 +74,8 @@ def test_rotvec_to_quat_matches_trig_form(device):
     r = axis * angle[:, None]
     out = wp.empty(len(r), dtype=wp.quatd, device=device)
     wp.launch(run, dim=len(r), inputs=[wp.array(r, dtype=wp.vec3d, device=device)], outputs=[out], device=device)
-    np.testing.assert_allclose(out.numpy(), reference(r), rtol=0, atol=2e-15)
+    # CUDA contracts multiply-adds (about one more rounding of the half-angle terms)
+    np.testing.assert_allclose(out.numpy(), reference(r), rtol=0, atol=2e-15 if device == "cpu" else 1e-14)
 
 
 def _integration_batch(device: str, rng: np.random.Generator):

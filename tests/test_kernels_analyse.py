@@ -79,6 +79,24 @@ def test_stream_values_match_numpy(device, clips):
         np.testing.assert_array_equal(got.base_steps, ref.base_steps)
 
 
+def test_steps_do_not_hang_on_rounding_noise(clips):
+    """Translations along the OFFSET leave off-axis lengths of rounding noise (about 1e-15 of
+    the link, different on each device): the steps must not depend on that noise."""
+    from mocap_archive.codec.steps import NEGLIGIBLE_LEVER, allocate_steps
+
+    a = analyse(clips)
+    p = plan(a, CodecSettings(), "two-angle")
+    jb = a.batch.joint_start
+    links = [a.scan.link_length[jb[c] : jb[c + 1]] for c in range(a.num_clips)]
+    terms = [cl.terms for cl in p.layouts]
+    noise = [ln * NEGLIGIBLE_LEVER * 0.5 * (np.arange(len(ln)) % 3) for ln in links]  # 0, noise, more noise
+    clean = allocate_steps(terms, links, 0.01, None, [np.zeros(len(ln)) for ln in links])
+    noisy = allocate_steps(terms, links, 0.01, None, noise)
+    np.testing.assert_array_equal(noisy, clean)
+    real = allocate_steps(terms, links, 0.01, None, [ln * 1e-3 for ln in links])  # a real lever counts
+    assert np.any(real != clean)
+
+
 def test_unwrap_kernel_is_np_unwrap(device):
     """Adversarial angle sequences, including jumps of exactly +-pi and 2 pi."""
     import warp as wp

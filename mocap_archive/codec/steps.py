@@ -32,7 +32,10 @@ import numpy as np
 
 from mocap_archive.codec.layout import Layout, RotMode, TransMode
 
-__all__ = ["BoundTerms", "bound_terms", "allocate_steps"]
+__all__ = ["BoundTerms", "bound_terms", "allocate_steps", "NEGLIGIBLE_LEVER"]
+
+#: an off-axis length at most this share of its link is rounding noise, not a lever
+NEGLIGIBLE_LEVER = 1e-12
 
 _ROTVEC = np.sqrt(3.0) / 2.0
 _DIRECTION = np.sqrt(2.0) / 2.0
@@ -155,7 +158,10 @@ def allocate_steps(
     if off_axis_length is not None:
         edge = np.concatenate([t.axis_edge for t in terms]).astype(bool)
         off = np.concatenate([np.append(np.asarray(x, np.float64), 1.0) for x in off_axis_length])
-        lever = np.where(edge, off[link], lever)
+        # a translation along the OFFSET leaves only rounding noise off the axis (1e-15 of the
+        # link, another on each device): it is no lever, so the group's step does not hang on noise
+        off_lever = np.where(off[link] > NEGLIGIBLE_LEVER * lever, off[link], 0.0)
+        lever = np.where(edge, off_lever, lever)
     coeff = np.bincount(pair, weights=weight * lever, minlength=int(n_pairs.sum()))
     point = np.concatenate([t.pair_point for t in terms]) + np.repeat(point_base, n_pairs)
     group = np.concatenate([t.pair_group for t in terms]) + np.repeat(group_base, n_pairs)
