@@ -29,7 +29,7 @@ from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
 
 from mocap_archive import __version__
-from mocap_archive.codec.entropy import coder_names
+from mocap_archive.codec.entropy import CODER_IDS, check_encoder, coder_names
 from mocap_archive.codec.settings import METRICS, PREDICTORS, REPRESENTATIONS, CodecSettings
 from mocap_archive.errors import ArchiveExistsError, ClipNotFoundError, MocapArchiveError, SettingsError
 
@@ -260,6 +260,16 @@ class _Length:
         return self.text
 
 
+def _coder(name: str) -> str:
+    """An entropy coder that encodes; a decode-only legacy one ("ctx1") is refused with why."""
+    if name in CODER_IDS:
+        try:
+            check_encoder(name)
+        except SettingsError as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
+    return name  # unknown names: argparse lists the choices
+
+
 def _length(text: str) -> _Length:
     """``0.01`` (the files' unit) or ``3cm``, ``0.5 mm``, ``1in``: a positive length."""
     raw = text.strip()
@@ -314,7 +324,7 @@ def _codec_args(p: argparse.ArgumentParser, *, defaults: bool = True) -> None:
     p.add_argument("--predictor", choices=PREDICTORS, default=default(d.predictor), metavar="NAME",
                    help=f"temporal predictor, one of {', '.join(PREDICTORS)} (default {d.predictor}: the "
                         "cheapest of last/linear/damped per stream; ik and ik-velocity need two-angle)")
-    p.add_argument("--coder", choices=coder_names(), default=default(d.coder),
+    p.add_argument("--coder", type=_coder, choices=coder_names(), default=default(d.coder),
                    help=f"entropy coder of the residual streams (default {d.coder}; rans needs "
                         "pip install 'mocap-archive[rans]')")
 

@@ -4,7 +4,8 @@ zstd-coded clips (the default coder) are decompressed on the host, several at a 
 batches (zstd releases the GIL), and their frames go to the device as they are: one byte a
 value. ``kernels.symbols`` decodes their escapes there, and integration reads each value's byte
 directly, on the CPU as on a GPU. ctx-coded clips decode on the device: every lane of the
-batch's ctx clips in one launch of ``kernels.ctxcoder``, straight into their rows of ``res``
+batch's ctx clips in one launch of ``kernels.ctxcoder`` (one more of ``kernels.ctxcoder_v1``
+for clips of the first ctx format), straight into their rows of ``res``
 (the host writes only each stream's first value). Clips of other coders, IK-predicted clips
 (integrated on the host) and ctx clips decoded to fewer frames are written as int64 rows on the
 host (one upload on a GPU).
@@ -25,7 +26,7 @@ import numpy as np
 import warp as wp
 
 from mocap_archive.codec.clips import CodedClip
-from mocap_archive.codec.entropy import CtxStreamCoder, ZstdStreamCoder
+from mocap_archive.codec.entropy import LaneStreamCoder, ZstdStreamCoder
 from mocap_archive.errors import MocapArchiveError
 from mocap_archive.kernels.launch import Launcher
 from mocap_archive.kernels.symbols import SymbolArrays, decode_escapes, host_layout
@@ -100,9 +101,9 @@ def as_symbols(c: CodedClip, length: int) -> bool:
 
 
 def ctx_rows(c: CodedClip, length: int) -> bool:
-    """Whether the ctx kernels decode the clip's residuals straight into its rows of ``res``
-    (whole ctx-coded clips whose streams integrate on the device)."""
-    return length > 1 and length == c.frames and c.ik is None and isinstance(c.coder, CtxStreamCoder)
+    """Whether the ctx kernels (either format) decode the clip's residuals straight into its rows
+    of ``res`` (whole ctx-coded clips whose streams integrate on the device)."""
+    return length > 1 and length == c.frames and c.ik is None and isinstance(c.coder, LaneStreamCoder)
 
 
 def res_lengths(coded: Sequence[CodedClip], lengths: np.ndarray, symbols: bool = True) -> np.ndarray:
@@ -142,12 +143,13 @@ def prepare_residuals(
                 failed[i] = str(exc)
     if res is None:
         res = wp.array(rows_of, dtype=wp.int64, device=device)
-    if ctx_clips:
-        ctx = [coded[i] for i in ctx_clips]
+    for fmt in dict.fromkeys(coded[i].coder.name for i in ctx_clips):  # one launch per ctx format
+        picked = [i for i in ctx_clips if coded[i].coder.name == fmt]
+        ctx = [coded[i] for i in picked]
         errors = ctx[0].coder.decode_many(
             [c.payload for c in ctx], [c.num_streams for c in ctx], [c.frames - 1 for c in ctx],
-            [int(res_start[i]) + 1 for i in ctx_clips], [int(lengths[i]) for i in ctx_clips], res)
-        failed.update({i: e for i, e in zip(ctx_clips, errors) if e})
+            [int(res_start[i]) + 1 for i in picked], [int(lengths[i]) for i in picked], res)
+        failed.update({i: e for i, e in zip(picked, errors) if e})
     frames = host_map(lambda i: coded[i].coder.group_frames(
         coded[i].payload, np.full(coded[i].num_streams, coded[i].frames - 1, np.int64)), symbol_clips)
     good = [(i, groups) for i, groups in zip(symbol_clips, frames) if not isinstance(groups, MocapArchiveError)]

@@ -1,16 +1,20 @@
 """Entropy coding of a clip's integer residual streams (one int64 stream per channel).
 
-The caller knows every stream's length, so coded bytes never store lengths. Three coders:
+The caller knows every stream's length, so coded bytes never store lengths. Three coders encode:
 
 * :class:`ZstdStreamCoder` (default, id 1): zigzag bytes + LEB128 escapes, a zstd frame per
   magnitude group of streams.
 * :class:`RansStreamCoder` (id 2): a per-stream discretised Laplace model (1 byte) coded with
   rANS via the optional ``constriction`` package; wins on short clips where zstd cannot
   learn the statistics.
-* :class:`CtxStreamCoder` (id 3): the context-modelled adaptive rANS coder of
+* :class:`CtxStreamCoder` (id 4): the context-modelled adaptive rANS coder of
   :mod:`mocap_archive.kernels.ctxcoder` (Warp kernels, one thread per lane of streams); about
   12 % smaller than zstd-19 on the dev clips, its decode about 1.5x zstd's on one CPU core
   (``benchmarks/results/coder.md``).
+
+and one decodes only: :class:`Ctx1StreamCoder` (id 3, "ctx1"), the binary range coder that
+``ctx`` was up to commit bc0a4c8 (:mod:`mocap_archive.kernels.ctxcoder_v1`), so archives of that
+time still decode. Both ctx formats share :class:`LaneStreamCoder`'s lanes and batch decode.
 
 :func:`entropy_bits` and :func:`per_stream_entropy_bits` give the order-0 bounds that
 benchmarks compare coded sizes against.
@@ -35,11 +39,14 @@ __all__ = [
     "StreamCoder",
     "ZstdStreamCoder",
     "RansStreamCoder",
+    "LaneStreamCoder",
     "CtxStreamCoder",
+    "Ctx1StreamCoder",
     "CODER_IDS",
     "DEFAULT_CODER",
     "get_coder",
     "coder_names",
+    "check_encoder",
     "coder_from_id",
     "encode",
     "decode",
@@ -47,8 +54,9 @@ __all__ = [
     "per_stream_entropy_bits",
 ]
 
-#: One-byte coder ids stored in the container header. Format constants: never renumber.
-CODER_IDS: dict[str, int] = {"zstd": 1, "rans": 2, "ctx": 3}
+#: One-byte coder ids stored in the container header. Format constants: never renumber (a coder
+#: whose bytes change gets a new id; the old id keeps decoding, as "ctx1" does).
+CODER_IDS: dict[str, int] = {"zstd": 1, "rans": 2, "ctx1": 3, "ctx": 4}
 DEFAULT_CODER = "zstd"
 
 _ESC = ESC  # zstd coder: byte value that announces an escaped (large) value
@@ -422,9 +430,8 @@ def _ctx_kernels() -> tuple[Any, Any]:
     return ctxcoder, StreamLayout
 
 
-class CtxStreamCoder(StreamCoder):
-    """Context-modelled adaptive rANS (:mod:`mocap_archive.kernels.ctxcoder`), run by Warp on
-    ``device``. Layout::
+class LaneStreamCoder(StreamCoder):
+    """The decoding half both ctx formats share (ids 3 and 4). Layout::
 
         lane bytes   LEB128 byte count of every lane, lane 0 first
         lanes        each lane's bytes, back to back
@@ -432,25 +439,22 @@ class CtxStreamCoder(StreamCoder):
     Lanes are runs of consecutive streams of at least ``LANE_VALUES`` values
     (:func:`~mocap_archive.kernels.ctxcoder.group_lanes`), so the decoder finds them from the
     stream lengths alone; a device pipeline that groups its lanes the same way writes the same
-    bytes. Lanes of 16,384 values cost 0.1 % over one lane a clip on the dev clips (one lane a
-    stream: +3 % on the ACL clips, +7 % on the dev corpus, in states and lane lengths) and
-    still leave thousands of lanes to a GPU batch. A clip's lanes decode on ``threads`` CPU
-    threads (default: half the CPUs this process may use, at most 8; one on a 2-core machine,
-    where a second thread measured no faster, ``benchmarks/results/coder.md``).
+    bytes. A subclass names its lanes' decoder (:meth:`_decode_lanes`: one Warp launch for
+    every lane of a batch).
     """
 
-    name = "ctx"
     #: values per lane: a format constant (the decoder regroups the streams with it)
     LANE_VALUES = 16384
     _LAYOUTS_KEPT = 256
 
-    def __init__(self, device: str = "cpu", threads: int | None = None) -> None:
+    def __init__(self, device: str = "cpu") -> None:
         self.device = device
-        if threads is None:
-            cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-            threads = max(1, min(8, cpus // 2))
-        self.threads = threads
         self._layouts: dict[tuple, Any] = {}  # (lengths or (count, length), row stride) -> LaneLayout
+
+    def _decode_lanes(self, data: Any, offset: Any, nbytes: Any, lanes: Any, target: Any) -> Any:
+        """Every lane of ``lanes`` (bytes ``data[offset[l] : offset[l] + nbytes[l]]``, Warp
+        arrays on ``target``'s device) into ``target``; returns the per-lane status array."""
+        raise NotImplementedError
 
     def lanes(self, lengths: Sequence[int] | np.ndarray, strides: tuple[int, int] | None = None, start: int = 0,
               device: str | None = None) -> Any:
@@ -473,39 +477,15 @@ class CtxStreamCoder(StreamCoder):
             self._layouts[key] = lanes
         return lanes
 
-    def encode(self, streams: Sequence[np.ndarray]) -> bytes:
-        import warp as wp
-
-        _, stream_layout = _ctx_kernels()
-        arrs = _as_streams(streams)
-        n = np.array([a.size for a in arrs], np.int64)
-        values = np.concatenate(arrs) if arrs else np.zeros(0, np.int64)
-        layout = stream_layout(np.cumsum(n) - n, n, np.ones(n.size), self.device)
-        return self.encode_strided(wp.array(values, dtype=wp.int64, device=self.device), layout, np.array([0, n.size]))[0]
-
-    def encode_strided(self, values: Any, streams: Any, clip_stream: np.ndarray) -> list[bytes]:
-        """Payloads of many clips whose streams lie in a Warp array, coded on its device in one
-        launch: clip c's streams are ``clip_stream[c] .. clip_stream[c + 1] - 1`` of the
-        :class:`~mocap_archive.kernels.predict.StreamLayout` ``streams`` (the encoder passes its
-        frame-major residuals in place). Each payload equals :meth:`encode` of the clip's streams."""
-        ctxcoder, _ = _ctx_kernels()
-        coded = ctxcoder.encode_clips(values, streams, clip_stream, self.LANE_VALUES)
-        out = []
-        for c in range(len(clip_stream) - 1):
-            nb, data = coded.clip(c)
-            out.append(varint.encode(nb.astype(np.uint64)) + data.tobytes())
-        return out
-
-    @staticmethod
-    def lane_table(buf: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray]:
+    def lane_table(self, buf: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray]:
         """Offsets and byte counts (int64) of a payload's ``count`` lanes, checked against its size."""
         ends = np.flatnonzero(buf[: varint.MAX_BYTES * count] < 0x80)[:count]
         if ends.size < count:
-            raise CorruptClipError("truncated ctx lane table")
+            raise CorruptClipError(f"truncated {self.name} lane table")
         head = int(ends[-1]) + 1 if count else 0
-        nb = _decode_all(buf[:head], count, "ctx lane table").astype(np.int64)
+        nb = _decode_all(buf[:head], count, f"{self.name} lane table").astype(np.int64)
         if head + int(nb.sum()) != buf.size:
-            raise CorruptClipError(f"ctx payload holds {buf.size} bytes, its lane table says {head + int(nb.sum())}")
+            raise CorruptClipError(f"{self.name} payload holds {buf.size} bytes, its lane table says {head + int(nb.sum())}")
         return head + np.cumsum(nb) - nb, nb
 
     def _decode_to(self, data: bytes, lanes: Any, target: Any) -> None:
@@ -559,15 +539,16 @@ class CtxStreamCoder(StreamCoder):
         buf = np.frombuffer(payloads[0] if len(payloads) == 1 else b"".join(payloads), np.uint8)
         dev = target.device
         table = wp.array(np.concatenate(offsets + sizes), dtype=wp.int64, device=dev)
-        _, status = ctxcoder.decode(wp.array(buf if buf.size else np.zeros(1, np.uint8), dtype=wp.uint8, device=dev),
-                                    table[:count], table[count:], lanes, target, threads=self.threads)
+        status = self._decode_lanes(wp.array(buf if buf.size else np.zeros(1, np.uint8), dtype=wp.uint8, device=dev),
+                                    table[:count], table[count:], lanes, target)
         bad = np.flatnonzero(status.numpy() != ctxcoder.OK)
         first_lane = np.cumsum(lane_counts) - np.asarray(lane_counts, np.int64)
         owner = np.searchsorted(first_lane, bad, side="right") - 1
         for k in np.unique(owner).tolist():
             if errors[k] is None:
                 damaged = bad[owner == k] - first_lane[k]
-                errors[k] = f"ctx lane {int(damaged[0])} does not decode ({damaged.size} of {lane_counts[k]} lanes damaged)"
+                errors[k] = (f"{self.name} lane {int(damaged[0])} does not decode "
+                             f"({damaged.size} of {lane_counts[k]} lanes damaged)")
         return errors
 
     def decode(self, data: bytes, lengths: Sequence[int]) -> list[np.ndarray]:
@@ -597,18 +578,101 @@ class CtxStreamCoder(StreamCoder):
         self._decode_to(data, lanes, wp.array(ptr=out.ctypes.data, dtype=wp.int64, shape=(extent,), device="cpu"))
 
 
+class CtxStreamCoder(LaneStreamCoder):
+    """Context-modelled adaptive rANS (:mod:`mocap_archive.kernels.ctxcoder`), run by Warp on
+    ``device``, in :class:`LaneStreamCoder`'s lanes. Lanes of 16,384 values cost 0.1 % over one
+    lane a clip on the dev clips (one lane a stream: +3 % on the ACL clips, +7 % on the dev
+    corpus, in states and lane lengths) and still leave thousands of lanes to a GPU batch. A
+    clip's lanes decode on ``threads`` CPU threads (default: half the CPUs this process may
+    use, at most 8; one on a 2-core machine, where a second thread measured no faster,
+    ``benchmarks/results/coder.md``).
+    """
+
+    name = "ctx"
+
+    def __init__(self, device: str = "cpu", threads: int | None = None) -> None:
+        super().__init__(device)
+        if threads is None:
+            cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+            threads = max(1, min(8, cpus // 2))
+        self.threads = threads
+
+    def _decode_lanes(self, data: Any, offset: Any, nbytes: Any, lanes: Any, target: Any) -> Any:
+        ctxcoder, _ = _ctx_kernels()
+        return ctxcoder.decode(data, offset, nbytes, lanes, target, threads=self.threads)[1]
+
+    def encode(self, streams: Sequence[np.ndarray]) -> bytes:
+        import warp as wp
+
+        _, stream_layout = _ctx_kernels()
+        arrs = _as_streams(streams)
+        n = np.array([a.size for a in arrs], np.int64)
+        values = np.concatenate(arrs) if arrs else np.zeros(0, np.int64)
+        layout = stream_layout(np.cumsum(n) - n, n, np.ones(n.size), self.device)
+        return self.encode_strided(wp.array(values, dtype=wp.int64, device=self.device), layout, np.array([0, n.size]))[0]
+
+    def encode_strided(self, values: Any, streams: Any, clip_stream: np.ndarray) -> list[bytes]:
+        """Payloads of many clips whose streams lie in a Warp array, coded on its device in one
+        launch: clip c's streams are ``clip_stream[c] .. clip_stream[c + 1] - 1`` of the
+        :class:`~mocap_archive.kernels.predict.StreamLayout` ``streams`` (the encoder passes its
+        frame-major residuals in place). Each payload equals :meth:`encode` of the clip's streams."""
+        ctxcoder, _ = _ctx_kernels()
+        coded = ctxcoder.encode_clips(values, streams, clip_stream, self.LANE_VALUES)
+        out = []
+        for c in range(len(clip_stream) - 1):
+            nb, data = coded.clip(c)
+            out.append(varint.encode(nb.astype(np.uint64)) + data.tobytes())
+        return out
+
+
+class Ctx1StreamCoder(LaneStreamCoder):
+    """The ctx coder's first format (id 3; :mod:`mocap_archive.kernels.ctxcoder_v1`: adaptive
+    binary range coding), which ``--coder ctx`` wrote up to commit bc0a4c8. Decode only: its
+    archives keep decoding, nothing new is written in it (:meth:`encode` refuses)."""
+
+    name = "ctx1"
+    #: the coder that writes what this one no longer does
+    replaced_by = "ctx"
+
+    def _decode_lanes(self, data: Any, offset: Any, nbytes: Any, lanes: Any, target: Any) -> Any:
+        from ..kernels import ctxcoder_v1
+
+        return ctxcoder_v1.decode(data, offset, nbytes, lanes, target)[1]
+
+    def encode(self, streams: Sequence[np.ndarray]) -> bytes:
+        raise SettingsError(_read_only(self.name))
+
+
 # ---------------------------------------------------------------------------- registry, shorthands
 
-_CODERS: dict[str, type] = {"zstd": ZstdStreamCoder, "rans": RansStreamCoder, "ctx": CtxStreamCoder}
+_CODERS: dict[str, type] = {
+    "zstd": ZstdStreamCoder, "rans": RansStreamCoder, "ctx1": Ctx1StreamCoder, "ctx": CtxStreamCoder,
+}
 
 
 def coder_names() -> tuple[str, ...]:
-    """The registered coder names, for ``CodecSettings.coder`` and the CLI's ``--coder``."""
-    return tuple(_CODERS)
+    """The coders that encode, for ``CodecSettings.coder`` and the CLI's ``--coder`` (decode-only
+    legacy formats such as "ctx1" are left out; :data:`CODER_IDS` lists every format)."""
+    return tuple(name for name, cls in _CODERS.items() if not getattr(cls, "replaced_by", None))
+
+
+def check_encoder(name: str) -> None:
+    """Raise :class:`SettingsError` unless ``name`` is a coder that encodes (see :func:`coder_names`)."""
+    if name not in _CODERS:
+        raise SettingsError(f"unknown entropy coder {name!r}; known: {', '.join(coder_names())}")
+    if name not in coder_names():
+        raise SettingsError(_read_only(name))
+
+
+def _read_only(name: str) -> str:
+    new = _CODERS[name].replaced_by
+    return (f"entropy coder {name!r} is a read-only legacy format (coder id {CODER_IDS[name]}, what {new!r} wrote "
+            f"before): archives holding it still decode, but nothing encodes it any more; use {new!r}")
 
 
 def get_coder(name: str = DEFAULT_CODER, **opts: Any) -> StreamCoder:
-    """A coder by registry name ("zstd", "rans", "ctx"); ``opts`` go to its constructor."""
+    """A coder by registry name ("zstd", "rans", "ctx", or the decode-only "ctx1"); ``opts`` go
+    to its constructor."""
     try:
         cls = _CODERS[name]
     except KeyError:

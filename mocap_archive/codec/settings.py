@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
+from mocap_archive.codec.entropy import check_encoder
 from mocap_archive.errors import SettingsError
 
 __all__ = ["CodecSettings", "REPRESENTATIONS", "PREDICTORS", "METRICS"]
@@ -31,7 +32,8 @@ class CodecSettings:
             paper's spherical direction of each joint's axis link plus its twist), or "auto"
             (both, keeping the smaller).
         predictor: temporal predictor of the integer streams, see ``PREDICTORS``.
-        coder: entropy coder name ("zstd", "rans" or "ctx", see ``codec.entropy``).
+        coder: entropy coder name ("zstd", "rans" or "ctx", see ``codec.entropy.coder_names``;
+            the decode-only legacy "ctx1" is refused).
         zstd_level: zstd level for the "zstd" coder.
         gain_search: loosen all steps by one verified gain per clip (the bound still holds).
         ik_ee_step: end-effector grid step of the IK predictors, as a multiple of eps.
@@ -57,6 +59,7 @@ class CodecSettings:
         ):
             if getattr(self, name) not in allowed:
                 raise SettingsError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
+        check_encoder(self.coder)
         if self.predictor.startswith("ik") and self.representation == "local":
             raise SettingsError("the IK predictors work on the two-angle representation")
         if not self.shell_distance > 0:
