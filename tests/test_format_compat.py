@@ -1,0 +1,159 @@
+"""Bytes written by a shipped version keep decoding (``tests/data/formats/``, see its README).
+
+The clips and the archive there were coded by commit bc0a4c8 (``tests/data/make_legacy.py``):
+ctx payloads of the first ctx format (coder id 3, now "ctx1") and zstd ones (id 1). Every test
+regenerates the seeded synthetic clips they were coded from and checks the decode against them
+with the bound they were coded at; none holds a decoded number.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mocap_archive.archive import Archive, append
+from mocap_archive.bvh import write_bvh
+from mocap_archive.cli.main import main as cli_main
+from mocap_archive.codec import CodecSettings, Decoder, Encoder
+from mocap_archive.codec.clips import parse_clip
+from mocap_archive.codec.entropy import (
+    CODER_IDS,
+    Ctx1StreamCoder,
+    CtxStreamCoder,
+    coder_from_id,
+    coder_names,
+    get_coder,
+)
+from mocap_archive.codec.format import unpack_container
+from mocap_archive.errors import CorruptClipError, SettingsError
+from mocap_archive.synthetic import humanoid_skeleton, synthetic_humanoid
+from test_codec import _max_error  # the error the settings bound, as the codec's tests measure it
+
+FORMATS = Path(__file__).parent / "data" / "formats"
+LEGACY = json.loads((FORMATS / "legacy.json").read_text())
+CLIPS = sorted(LEGACY["clips"])
+
+
+def _source(name: str):
+    """The synthetic clip a legacy clip file was coded from, and its settings."""
+    spec = LEGACY["clips"][name]
+    clip = synthetic_humanoid(**spec["synthetic"], skeleton=humanoid_skeleton(**spec["skeleton"]))
+    return clip, CodecSettings.from_dict(spec["settings"])
+
+
+def _data(name: str) -> bytes:
+    return (FORMATS / "clips" / f"{name}.mca").read_bytes()
+
+
+def test_the_files_are_of_the_formats_the_note_names() -> None:
+    """Each file's container names the coder id legacy.json says it was written with, and the
+    ctx ones are the first ctx format: today's ctx decoder (id 4) refuses their payloads."""
+    assert LEGACY["written_by"].startswith("bc0a4c8") and LEGACY["coder_ids"]["ctx"] == 3
+    ids = {unpack_container(_data(n)).coder_id for n in CLIPS}
+    assert ids == {1, 3}
+    for name in CLIPS:
+        c = unpack_container(_data(name))
+        assert c.coder_id == LEGACY["clips"][name]["coder_id"]
+        if c.coder_id == 3:
+            clip, _ = _source(name)
+            coded = parse_clip(_data(name), clip.skeleton)
+            assert isinstance(coded.coder, Ctx1StreamCoder)
+            with pytest.raises(CorruptClipError):
+                CtxStreamCoder().decode(coded.payload, [coded.frames - 1] * coded.num_streams)
+
+
+@pytest.mark.parametrize("kernels", [True, False], ids=["kernels", "numpy"])
+@pytest.mark.parametrize("name", CLIPS)
+def test_a_legacy_clip_decodes_within_its_bound(name: str, kernels: bool) -> None:
+    clip, settings = _source(name)
+    decoded = Decoder(use_kernels=kernels).decode(_data(name), clip.skeleton)
+    assert decoded.rotations.shape[:2] == (clip.num_frames, clip.skeleton.num_joints)
+    assert _max_error(clip, decoded, settings) <= settings.error_bound
+
+
+def test_legacy_and_new_clips_decode_in_one_batch() -> None:
+    """``decode_many`` over ctx1, zstd and today's ctx (id 4) clips together: each ctx format's
+    lanes go to their own decoder, every clip meets its bound."""
+    sources = [_source(n) for n in CLIPS]
+    fresh = synthetic_humanoid(seed=5, frames=70, fps=30.0)
+    new = Encoder(CodecSettings(coder="ctx")).encode(fresh).data
+    items = [(_data(n), clip.skeleton) for n, (clip, _) in zip(CLIPS, sources)] + [(new, fresh.skeleton)]
+    batch = Decoder().decode_many(items)
+    assert not batch.failed
+    for c, (clip, settings) in enumerate(sources + [(fresh, CodecSettings(coder="ctx"))]):
+        assert _max_error(clip, batch.clip(c), settings) <= settings.error_bound
+
+
+def test_a_legacy_ctx_archive_opens_verifies_decodes_and_appends(tmp_path: Path) -> None:
+    root = shutil.copytree(FORMATS / "archive", tmp_path / "legacy")
+    spec = LEGACY["archive"]
+    settings = CodecSettings.from_dict(spec["settings"])
+    archive = Archive.open(root)
+    assert sorted(archive.clip_ids) == sorted(spec["clips"])
+    report = archive.verify()
+    assert report.ok, (report.problems, report.damaged)
+    for cid in spec["clips"]:
+        assert unpack_container(archive.coded_bytes(cid)).coder_id == spec["coder_id"] == 3
+    originals = {cid: synthetic_humanoid(**args) for cid, args in spec["clips"].items()}
+    originals["extra"] = synthetic_humanoid(seed=7, frames=50, fps=30.0, style="run")
+    write_bvh(originals["extra"], tmp_path / "extra.bvh")
+    append(root, [tmp_path / "extra.bvh"])  # with the archive's settings: today's ctx, id 4
+    archive = Archive.open(root)
+    assert unpack_container(archive.coded_bytes("extra")).coder_id == 4 and archive.verify().ok
+    ids = sorted(originals)
+    batch = archive.decode_many(ids)  # both ctx formats in one batch
+    for c, cid in enumerate(ids):
+        assert _max_error(originals[cid], archive.decode(cid), settings) <= settings.error_bound
+        assert _max_error(originals[cid], batch.clip(c), settings) <= settings.error_bound
+
+
+def test_the_id3_kernel_matches_its_numpy_reference(device: str) -> None:
+    """``kernels.ctxcoder_v1``'s decode kernel against ``decode_numpy`` on the legacy payloads,
+    whole and with a damaged byte in every lane (the same values and the same lanes failing)."""
+    import warp as wp
+
+    from mocap_archive.kernels import ctxcoder_v1
+
+    coder = Ctx1StreamCoder(device)
+    lane_counts = []
+    for name in CLIPS:
+        if LEGACY["clips"][name]["coder_id"] != 3:
+            continue
+        clip, _ = _source(name)
+        coded = parse_clip(_data(name), clip.skeleton)
+        n = coded.frames - 1
+        lanes = coder.lanes([n] * coded.num_streams)
+        buf = np.frombuffer(coded.payload, np.uint8)
+        off, nb = coder.lane_table(buf, lanes.num_lanes)
+        damaged = buf.copy()
+        damaged[off + nb // 2] ^= 0x5A
+        s = lanes.streams
+        for data in (buf, damaged):
+            values, status = ctxcoder_v1.decode(wp.array(data, dtype=wp.uint8, device=device),
+                                                wp.array(off, dtype=wp.int64, device=device),
+                                                wp.array(nb, dtype=wp.int64, device=device), lanes)
+            ref, ref_status = ctxcoder_v1.decode_numpy(data, off, nb, s.start.numpy(), s.length.numpy(),
+                                                       s.stride.numpy(), lanes.first_host, s.extent)
+            np.testing.assert_array_equal(status.numpy(), ref_status)
+            np.testing.assert_array_equal(values.numpy(), ref)
+            assert np.all(ref_status == ctxcoder_v1.OK) if data is buf else np.any(ref_status == ctxcoder_v1.CORRUPT)
+        lane_counts.append(lanes.num_lanes)
+    assert max(lane_counts) > 1  # lanes of several streams each, laid out as today's ctx lays them
+
+
+def test_ctx_now_writes_id_4_and_ctx1_only_decodes(capsys: pytest.CaptureFixture[str]) -> None:
+    clip = synthetic_humanoid(seed=6, frames=40, fps=30.0)
+    data = Encoder(CodecSettings(coder="ctx")).encode(clip).data
+    assert unpack_container(data).coder_id == CODER_IDS["ctx"] == 4
+    assert isinstance(coder_from_id(4), CtxStreamCoder) and isinstance(coder_from_id(3), Ctx1StreamCoder)
+    assert "ctx1" not in coder_names() and "ctx" in coder_names()
+    for refuse in (lambda: get_coder("ctx1").encode([np.arange(5)]), lambda: CodecSettings(coder="ctx1")):
+        with pytest.raises(SettingsError, match="read-only legacy format.*use 'ctx'"):
+            refuse()
+    with pytest.raises(SystemExit) as exit_:
+        cli_main(["pack", "--coder", "ctx1", "nothing", "nowhere"])
+    assert exit_.value.code == 2 and "read-only legacy format" in capsys.readouterr().err
