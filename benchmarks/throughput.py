@@ -325,7 +325,7 @@ def stage_decode(archive_dir: Path, decodes: int, backends: list[str], counts: l
     probe = Decoder()
     coded = [probe.parse(*it) for it in items]
     t_parse = min(_timed(lambda: [probe.parse(*it) for it in items]) for _ in range(3))
-    t_zstd = min(_timed(lambda: [c.coder.group_frames(c.payload, np.full(c.num_streams, c.frames - 1)) for c in coded])
+    t_zstd = min(_timed(lambda: [c.coder.decode(c.payload, [c.frames - 1] * c.num_streams) for c in coded])
                  for _ in range(3))
     host = {"parse_us_per_clip": 1e6 * t_parse / len(items), "zstd_us_per_clip": 1e6 * t_zstd / len(items)}
     streams = max(c.num_streams for c in coded)

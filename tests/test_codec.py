@@ -162,7 +162,10 @@ def test_format_constants_are_pinned():
 @pytest.mark.parametrize(
     "bad",
     [dict(error_bound=0), dict(error_bound=-1), dict(error_bound=float("nan")), dict(metric="x"),
-     dict(representation="euler"), dict(predictor="ik", representation="local")],
+     dict(representation="euler"), dict(predictor="ik", representation="local"),
+     # wrong types, as a crafted manifest may hold them
+     dict(gain_search=".."), dict(gain_search=1), dict(zstd_level=True), dict(zstd_level=3.0),
+     dict(error_bound="0.01"), dict(coder=1), dict(shell_distance=None)],
 )
 def test_bad_settings_are_refused(bad):
     with pytest.raises(SettingsError):

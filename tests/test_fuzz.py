@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from mocap_archive.bvh import parse_bvh_text
@@ -152,6 +152,7 @@ def test_fuzz_index_bytes(corpus, data) -> None:
 
 @SMALL
 @given(st.integers(0, 2**32 - 1))
+@example(seed=304672)  # once set "gain_search": ".." and reached a stage as a TypeError
 def test_fuzz_crafted_manifest(corpus, seed: int) -> None:
     blob = fuzz.mutate_manifest(corpus.manifest_text, random.Random(seed), str(corpus.outside))
     assert_no_crash(lambda i, d: corpus.manifest_target(d), 0, blob)

@@ -95,13 +95,23 @@ def use_processes(workers: int, total_bytes: int) -> bool:
 
 def _init_reader() -> None:
     """A reader process parses on the CPU: hide the GPUs (no CUDA context per process), and
-    load the parse kernel once."""
+    load the parse kernel once. With the GPUs hidden, Warp's native init prints "CUDA error
+    100: no CUDA-capable device" on a GPU machine (once per reader, seen on the GPU machine):
+    its stderr is muted while Warp starts."""
     os.environ["CUDA_VISIBLE_DEVICES"] = ""
     import warp as wp
 
     from mocap_archive.kernels import parse
 
     wp.config.quiet = True
+    saved, devnull = os.dup(2), os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 2)
+        wp.init()
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+        os.close(devnull)
     wp.load_module(parse, device="cpu")
 
 

@@ -15,6 +15,7 @@ REPRESENTATIONS = ("local", "two-angle", "auto")
 #: "auto" picks per stream among last / linear / damped; the IK predictors are opt-in.
 PREDICTORS = ("auto", "last", "linear", "damped", "ik", "ik-velocity")
 METRICS = ("position", "shell")
+_TYPE_WORDS = {"bool": "true or false", "int": "an integer", "float": "a number", "str": "a string"}
 
 
 @dataclass(frozen=True)
@@ -50,6 +51,7 @@ class CodecSettings:
     ik_ee_step: float = 1.0
 
     def __post_init__(self) -> None:
+        self._check_types()
         if not (self.error_bound > 0 and self.error_bound < float("inf")):
             raise SettingsError(f"error_bound must be a positive number, got {self.error_bound!r}")
         for name, allowed in (
@@ -68,6 +70,22 @@ class CodecSettings:
             raise SettingsError("zstd_level must be in 1..22")
         if not self.ik_ee_step > 0:
             raise SettingsError("ik_ee_step must be positive")
+
+    def _check_types(self) -> None:
+        """Settings also come from archive manifests: a wrong type is a SettingsError here,
+        not a TypeError deep in a stage."""
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.type == "bool":
+                ok = isinstance(v, bool)
+            elif f.type == "int":
+                ok = isinstance(v, int) and not isinstance(v, bool)
+            elif f.type == "float":
+                ok = isinstance(v, (int, float)) and not isinstance(v, bool)
+            else:
+                ok = isinstance(v, str)
+            if not ok:
+                raise SettingsError(f"{f.name} must be {_TYPE_WORDS[f.type]}, got {v!r}")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
