@@ -20,6 +20,7 @@ from _common import ACL_SHELL_CM, acl_table, cpu_name, md_table, measured_errors
 
 from mocap_archive.bvh import read_bvh  # noqa: E402
 from mocap_archive.codec import CodecSettings, Encoder  # noqa: E402
+from mocap_archive.codec.entropy import DEFAULT_CODER, coder_names  # noqa: E402
 from mocap_archive.devdata import DEV_DATA_MISSING, dev_bvh_root  # noqa: E402
 from mocap_archive.metrics import acl_raw_bytes  # noqa: E402
 
@@ -27,7 +28,7 @@ TARGET_CM = 0.01
 REPS = ("local", "two-angle")
 
 
-def run_clip(row: dict) -> dict:
+def run_clip(row: dict, coder: str = DEFAULT_CODER) -> dict:
     clip = read_bvh(dev_bvh_root() / row["path"])
     scale = row["scale_to_cm"]
     ours_raw = acl_raw_bytes(clip.skeleton.num_joints, clip.num_frames)
@@ -38,7 +39,7 @@ def run_clip(row: dict) -> dict:
         res = {}
         for rep in REPS:
             s = CodecSettings(error_bound=bound_cm / scale, metric="shell", shell_distance=ACL_SHELL_CM / scale,
-                              representation=rep, predictor="auto")
+                              representation=rep, predictor="auto", coder=coder)
             t0 = time.perf_counter()
             enc = Encoder(s).encode(clip)
             seconds = time.perf_counter() - t0
@@ -67,6 +68,8 @@ def totals(clips: list[dict], bound: str) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--limit", type=int, default=0, help="only the first N clips of the table")
+    parser.add_argument("--coder", choices=coder_names(), default=DEFAULT_CODER,
+                        help="entropy coder; a non-default one writes acl-CODER.{json,md}")
     args = parser.parse_args()
     table = acl_table()
     if not table or dev_bvh_root() is None:
@@ -76,7 +79,7 @@ def main() -> None:
     t0 = time.perf_counter()
     clips = []
     for row in table:
-        clips.append(run_clip(row))
+        clips.append(run_clip(row, args.coder))
         b = clips[-1]["bounds"]["0.01cm"]["auto"]
         print(f"{row['path']}: 0.01 cm auto {b['bytes']} B ({b['vs_acl']:.2f}x ACL), max {b['max_shell_cm']:.4f} cm", flush=True)
     tot = {b: totals(clips, b) for b in ("acl", "0.01cm")}
@@ -103,7 +106,7 @@ def main() -> None:
                      rb["local"]["bytes"], rb["two-angle"]["bytes"], rb["auto"]["ratio"], rb["auto"]["vs_acl"], rb["auto"]["max_shell_cm"]])
     md = [
         f"{len(clips)} clips of acl-on-dev-clips.csv; ACL v2.1 default figures from that table; ours: metric shell "
-        f"at 3 cm, predictor auto, coder zstd-19, gain search on. Run time {time.perf_counter() - t0:.0f} s.",
+        f"at 3 cm, predictor auto, coder {args.coder}{'-19' if args.coder == 'zstd' else ''}, gain search on. Run time {time.perf_counter() - t0:.0f} s.",
         "", verdict, "",
         f"(a) at ACL's own max error per clip: auto total {a['bytes']} B = {a['vs_acl']:.3f}x ACL "
         f"(ratio {a['ratio']:.1f}:1 vs {tot['acl']['acl_ratio']:.1f}:1), measured max within its bound on "
@@ -120,7 +123,8 @@ def main() -> None:
         "", ("Raw sizes: our bones x frames x 40 equals the table's raw_bytes on every clip."
              if not mismatch else f"Raw size differs from the table on: {', '.join(mismatch)} (the table's is used)."),
     ]
-    write_results("acl", {"device": cpu_name(), "verdict": verdict, "totals": tot, "clips": clips},
+    name = "acl" if args.coder == DEFAULT_CODER else f"acl-{args.coder}"
+    write_results(name, {"device": cpu_name(), "coder": args.coder, "verdict": verdict, "totals": tot, "clips": clips},
                   "\n".join(md), "Against ACL on its 18 dev clips")
     print("\n".join(md[:6]))
 
