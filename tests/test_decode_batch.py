@@ -339,3 +339,23 @@ def test_reused_decoder_buffers_and_launches(coded_items):
     del got
     gc.collect()
     assert alive() is None
+
+
+@pytest.mark.parametrize("coder", ["zstd", "ctx"])
+def test_a_frame_count_the_payload_does_not_hold_is_an_error(device, coder):
+    """A container whose frame count was changed and its checksum made to match (as the fuzzer's
+    resealed target does) is refused as damaged, alone and beside good clips, on every device;
+    the damaged clip is integrated by no kernel (it once read past its rows)."""
+    from mocap_archive.codec.format import pack_container, unpack_container
+
+    clips = synthetic_library(3, seed=21)
+    datas = [encode(c, CodecSettings(coder=coder)).data for c in clips]
+    bad = pack_container(replace(unpack_container(datas[1]), frames=65282))
+    with pytest.raises(CorruptClipError):
+        Decoder().decode(bad, clips[1].skeleton)
+    items = [(datas[0], clips[0].skeleton), (bad, clips[1].skeleton), (datas[2], clips[2].skeleton)]
+    batch = Decoder().decode_many(items, device=device, errors="skip")
+    assert list(batch.failed) == [1]
+    for c in (0, 2):
+        want = Decoder().decode(datas[c], clips[c].skeleton)
+        np.testing.assert_array_equal(batch.clip(c).rotations, want.rotations)

@@ -327,10 +327,13 @@ def integrate_coded(
     res_start = _starts(res_lengths(coded, lengths, zstd_symbols), "residuals")
     stream_start = _starts(streams, "streams")
     joint_start = _starts(joints, "joints")
+    residuals = prepare_residuals(coded, lengths, res_start, stream_start, buf, _host_rows, symbols=zstd_symbols)
     info = np.zeros((len(coded), len(K.CLIP_FIELDS)), np.int32)
     info[:, K.RES_BASE] = res_start[:-1]
     info[:, K.Q_BASE] = q_start[:-1]
     info[:, K.STREAM_LEN] = lengths
+    # a clip that stage 2 found damaged has no rows or symbols to read: integrate none of it
+    info[list(residuals.failed), K.STREAM_LEN] = 0
     info[:, K.STREAM_START] = stream_start[:-1]
     info[:, K.STREAMS] = streams
     info[:, K.JOINT_START] = joint_start[:-1]
@@ -350,7 +353,6 @@ def integrate_coded(
         rest_axis=put("rest_axis", _cat([t.rest_axis for t in tables], (3,)), wp.vec3d),
         num_clips=len(coded), num_streams=int(stream_start[-1]), num_frames=0,
     )
-    residuals = prepare_residuals(coded, lengths, res_start, stream_start, buf, _host_rows, symbols=zstd_symbols)
     vals = buf.alloc("vals", wp.float64, int(q_start[-1]))
     K.integrate_clips(arrays, residuals.res, residuals.rank, residuals.first, residuals.symbols, vals, launch=buf.launch)
     has_direction = np.array([bool(np.any(c.layout.rot_mode == RotMode.DIRECTION)) for c in coded], bool)
