@@ -96,8 +96,8 @@ def use_processes(workers: int, total_bytes: int) -> bool:
 def _init_reader() -> None:
     """A reader process parses on the CPU: hide the GPUs (no CUDA context per process), and
     load the parse kernel once. With the GPUs hidden, Warp's native init prints "CUDA error
-    100: no CUDA-capable device" on a GPU machine (once per reader, seen on the GPU machine):
-    its stderr is muted while Warp starts."""
+    100: no CUDA-capable device" on a machine that has one (once per reader): its stderr is
+    muted while Warp starts."""
     os.environ["CUDA_VISIBLE_DEVICES"] = ""
     import warp as wp
 
