@@ -71,7 +71,7 @@ def reconstruct(
 def _fixed_rotations(layout: Layout, fixed: np.ndarray) -> np.ndarray:
     """(J, 4) local rotations of FIXED joints from their exact channel values (identity for
     the others)."""
-    return batch_joint_tables([layout], [fixed], [np.zeros((layout.skeleton.num_joints, 3))]).fixed_rot
+    return batch_joint_tables([layout], [fixed], None).fixed_rot
 
 
 def _rotvec_columns(layout: Layout, joints: np.ndarray) -> np.ndarray:
@@ -81,7 +81,7 @@ def _rotvec_columns(layout: Layout, joints: np.ndarray) -> np.ndarray:
 
 def _base_translations(layout: Layout, fixed: np.ndarray) -> np.ndarray:
     """(J, 3) offsets with the FIXED position channels in place."""
-    return batch_joint_tables([layout], [fixed], [np.zeros((layout.skeleton.num_joints, 3))]).base_trans
+    return batch_joint_tables([layout], [fixed], None).base_trans
 
 
 def _translations(layout: Layout, values: np.ndarray, fixed: np.ndarray) -> np.ndarray:
@@ -97,9 +97,12 @@ def joint_tables(layout: Layout, fixed: np.ndarray, poles: np.ndarray) -> JointT
     return batch_joint_tables([layout], [fixed], [poles])
 
 
-def batch_joint_tables(layouts: Sequence[Layout], fixed: Sequence[np.ndarray], poles: Sequence[np.ndarray]) -> JointTables:
+def batch_joint_tables(
+    layouts: Sequence[Layout], fixed: Sequence[np.ndarray], poles: Sequence[np.ndarray] | None
+) -> JointTables:
     """:func:`joint_tables` of many clips, concatenated clip after clip: one Euler conversion
-    per rotation order and one pole-frame computation for the whole batch."""
+    per rotation order and one pole-frame computation for the whole batch (none with
+    ``poles=None``: identity frames, for callers that need only the FIXED rotations)."""
     counts = np.array([lay.skeleton.num_joints for lay in layouts], np.int64)
     joint_base = np.concatenate([[0], np.cumsum(counts)])[:-1]
     fixed_base = np.concatenate([[0], np.cumsum([len(f) for f in fixed])])[:-1]
@@ -108,7 +111,7 @@ def batch_joint_tables(layouts: Sequence[Layout], fixed: Sequence[np.ndarray], p
     rot_mode = np.concatenate([lay.rot_mode for lay in layouts] or [np.zeros(0, np.uint8)]).astype(np.int32)
     direction = np.flatnonzero(rot_mode == RotMode.DIRECTION)
     pole_frame = np.broadcast_to(np.eye(3), (total, 3, 3)).copy()
-    if len(direction):
+    if len(direction) and poles is not None:
         all_poles = np.concatenate([np.asarray(p, np.float64) for p in poles])
         pole_frame[direction] = np.stack(pole_frame_axes(all_poles[direction]), axis=1)
     fixed_rot = quat_identity((total,))
