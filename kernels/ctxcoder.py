@@ -717,13 +717,7 @@ def decode(
     """
     dev = data.device
     s = lanes.streams
-    check_array("data", data, wp.uint8, lanes.device, 0)
-    for name, arr in (("lane_offset", lane_offset), ("lane_bytes", lane_bytes)):
-        check_array(name, arr, wp.int64, dev, lanes.num_lanes)
-    if values is None:
-        values = wp.zeros(s.extent, dtype=wp.int64, device=dev)
-    check_array("values", values, wp.int64, dev, s.extent)
-    status = wp.empty(lanes.num_lanes, dtype=wp.int32, device=dev)
+    values, status = decode_outputs(data, lane_offset, lane_bytes, lanes, values)
     inputs = [data, lane_offset, lane_bytes, s.start, s.length, s.stride, lanes.lane_first, _init(dev, _INIT_ROWS, wp.uint16)]
 
     def run(span: tuple[int, int]) -> None:
@@ -740,6 +734,21 @@ def decode(
     elif spans:
         run(spans[0])
     return values, status
+
+
+def decode_outputs(
+    data: wp.array, lane_offset: wp.array, lane_bytes: wp.array, lanes: LaneLayout, values: wp.array | None
+) -> tuple[wp.array, wp.array]:
+    """A lane decoder's inputs checked against ``lanes``, and its outputs: ``values`` (new,
+    zeroed, when None) and an uninitialised per-lane ``status`` (both ctx formats' decoders)."""
+    dev = data.device
+    check_array("data", data, wp.uint8, lanes.device, 0)
+    for name, arr in (("lane_offset", lane_offset), ("lane_bytes", lane_bytes)):
+        check_array(name, arr, wp.int64, dev, lanes.num_lanes)
+    if values is None:
+        values = wp.zeros(lanes.streams.extent, dtype=wp.int64, device=dev)
+    check_array("values", values, wp.int64, dev, lanes.streams.extent)
+    return values, wp.empty(lanes.num_lanes, dtype=wp.int32, device=dev)
 
 
 def _spans(lane_values: np.ndarray, threads: int) -> list[tuple[int, int]]:

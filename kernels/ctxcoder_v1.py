@@ -44,13 +44,13 @@ from mocap_archive.kernels.ctxcoder import (  # shared with today's coder, uncha
     CORRUPT,
     OK,
     LaneLayout,
+    decode_outputs,
     _lms_predict,
     _lms_update,
     _np_bitlen,
     _Sequences,
     _sgn,
 )
-from mocap_archive.kernels.predict import check_array
 
 __all__ = ["OK", "CORRUPT", "NUM_CONTEXTS", "decode_kernel", "decode", "decode_numpy"]
 
@@ -344,13 +344,7 @@ def decode(
     caller keeps inside ``data`` (the kernel reads nothing outside them)."""
     dev = data.device
     s = lanes.streams
-    check_array("data", data, wp.uint8, lanes.device, 0)
-    for name, arr in (("lane_offset", lane_offset), ("lane_bytes", lane_bytes)):
-        check_array(name, arr, wp.int64, dev, lanes.num_lanes)
-    if values is None:
-        values = wp.zeros(s.extent, dtype=wp.int64, device=dev)
-    check_array("values", values, wp.int64, dev, s.extent)
-    status = wp.empty(lanes.num_lanes, dtype=wp.int32, device=dev)
+    values, status = decode_outputs(data, lane_offset, lane_bytes, lanes, values)
     model = wp.empty(lanes.num_lanes * NUM_CONTEXTS, dtype=wp.int64, device=dev)
     wp.launch(
         decode_kernel,
