@@ -148,8 +148,10 @@ class Corpus:
         settings = CodecSettings(representation="local")
         self.clips = [read_bvh(bvh_text(f, s)) for f, s in ((6, 10), (2, 11), (9, 12))]
         two = CodecSettings(representation="two-angle")
-        self.coded = [encode(c, settings).data for c in self.clips] + [encode(self.clips[0], two).data]
-        self.coded_clip = self.clips + [self.clips[0]]
+        ctx = CodecSettings(coder="ctx")  # the native lane decoder reads these
+        self.coded = ([encode(c, settings).data for c in self.clips] + [encode(self.clips[0], two).data]
+                      + [encode(self.clips[1], ctx).data, encode(self.clips[2], ctx.with_(representation="two-angle")).data])
+        self.coded_clip = self.clips + [self.clips[0], self.clips[1], self.clips[2]]
         self.truth = [decode(d, c.skeleton).rotations for d, c in zip(self.coded, self.coded_clip)]
         src = work / "src"
         src.mkdir(parents=True)

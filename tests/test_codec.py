@@ -165,11 +165,20 @@ def test_format_constants_are_pinned():
      dict(representation="euler"), dict(predictor="ik", representation="local"),
      # wrong types, as a crafted manifest may hold them
      dict(gain_search=".."), dict(gain_search=1), dict(zstd_level=True), dict(zstd_level=3.0),
-     dict(error_bound="0.01"), dict(coder=1), dict(shell_distance=None)],
+     dict(error_bound="0.01"), dict(coder=1), dict(shell_distance=None),
+     dict(error_bound=10**400), dict(shell_distance=float("inf")), dict(ik_ee_step=float("nan"))],
 )
 def test_bad_settings_are_refused(bad):
     with pytest.raises(SettingsError):
         CodecSettings(**bad)
+
+
+def test_numbers_are_kept_as_floats():
+    """A manifest may hold an integer bound (even one past int64): it is kept as the float that
+    the index's Parquet columns store."""
+    s = CodecSettings(error_bound=2**63, shell_distance=3, ik_ee_step=1)
+    assert [type(v) for v in (s.error_bound, s.shell_distance, s.ik_ee_step)] == [float] * 3
+    assert CodecSettings.from_dict(s.to_dict()) == s
 
 
 @pytest.mark.realdata

@@ -341,8 +341,9 @@ def test_reused_decoder_buffers_and_launches(coded_items):
     assert alive() is None
 
 
+@pytest.mark.parametrize("frames", [65282, 2**32 - 1])  # past the payload; past int32 indexing
 @pytest.mark.parametrize("coder", ["zstd", "ctx"])
-def test_a_frame_count_the_payload_does_not_hold_is_an_error(device, coder):
+def test_a_frame_count_the_payload_does_not_hold_is_an_error(device, coder, frames):
     """A container whose frame count was changed and its checksum made to match (as the fuzzer's
     resealed target does) is refused as damaged, alone and beside good clips, on every device;
     the damaged clip is integrated by no kernel (it once read past its rows)."""
@@ -350,7 +351,7 @@ def test_a_frame_count_the_payload_does_not_hold_is_an_error(device, coder):
 
     clips = synthetic_library(3, seed=21)
     datas = [encode(c, CodecSettings(coder=coder)).data for c in clips]
-    bad = pack_container(replace(unpack_container(datas[1]), frames=65282))
+    bad = pack_container(replace(unpack_container(datas[1]), frames=frames))
     with pytest.raises(CorruptClipError):
         Decoder().decode(bad, clips[1].skeleton)
     items = [(datas[0], clips[0].skeleton), (bad, clips[1].skeleton), (datas[2], clips[2].skeleton)]

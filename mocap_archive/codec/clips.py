@@ -142,6 +142,8 @@ def parse_clip(
     except ValueError:
         raise CorruptClipError(f"bad frame time {frame_time_text!r}") from None
     layout = _layout(skeleton, r.array(skeleton.num_joints, "u1"), {} if layouts is None else layouts)
+    if c.frames * max(layout.num_streams, skeleton.num_joints) > MAX_CLIP_VALUES:
+        raise CorruptClipError(f"{c.frames} frames of {layout.num_streams} streams: more values than a clip can hold")
     fixed = r.array(len(layout.fixed_columns()), "<f8")
     steps = decode_step(r.array(len(layout.groups), "<u2"))
     pred_ids = r.array(layout.num_streams, "u1")
@@ -151,8 +153,11 @@ def parse_clip(
     direction = np.flatnonzero(layout.rot_mode == RotMode.DIRECTION)
     poles = np.zeros((skeleton.num_joints, 3))
     if len(direction):
-        p = r.array(len(direction) * 3, "<f4").astype(np.float64).reshape(-1, 3)
-        poles[direction] = p / np.linalg.norm(p, axis=1, keepdims=True)
+        p = r.array(len(direction) * 3, "<f4").reshape(-1, 3)
+        norm = np.linalg.norm(p.astype(np.float64), axis=1, keepdims=True)
+        if not (np.all(np.isfinite(p)) and np.all(norm > 0)):
+            raise CorruptClipError("bad two-angle pole (not a finite, non-zero vector)")
+        poles[direction] = p.astype(np.float64) / norm
     ik = None
     chains, modes = _ik_chains(layout, pred_ids) if pred_ids.max(initial=0) >= PREDICTOR_IDS["ik"] else ([], ())
     if len(modes):
@@ -166,6 +171,10 @@ def parse_clip(
         first, poles, coder, c.payload, ik,
     )
 
+
+#: values (frames x streams, or x joints) a clip holds at most: the decoder indexes them in int32
+#: (a clip that size is some 20 GB of MOTION text), so a larger count is a damaged header
+MAX_CLIP_VALUES = 2**31 - 1
 
 #: one decoding coder a coder id: they keep their (zstd) contexts per thread, so sharing is safe,
 #: and a fresh one a clip would build fresh contexts a clip

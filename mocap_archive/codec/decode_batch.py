@@ -23,7 +23,7 @@ from mocap_archive.codec.clips import CodedClip, DecodedClip, decode_numpy
 from mocap_archive.codec.device_entropy import prepare_residuals, res_lengths
 from mocap_archive.codec.layout import RotMode
 from mocap_archive.codec.reconstruct import joint_tables
-from mocap_archive.errors import CorruptClipError, MocapArchiveError
+from mocap_archive.errors import CorruptClipError, MocapArchiveError, SettingsError
 from mocap_archive.kernels import reconstruct as K
 from mocap_archive.kernels.fk import fk_numpy
 from mocap_archive.kernels.launch import LaunchCache, Launcher
@@ -231,7 +231,7 @@ def _starts(counts: np.ndarray, what: str) -> np.ndarray:
     s = np.zeros(len(counts) + 1, np.int64)
     np.cumsum(counts, out=s[1:])
     if s[-1] > _INT32_MAX:
-        raise ValueError(f"batch too large: {s[-1]} {what} exceed int32 indexing; decode fewer clips at once")
+        raise SettingsError(f"batch too large: {s[-1]} {what} exceed int32 indexing; decode fewer clips at once")
     return s
 
 

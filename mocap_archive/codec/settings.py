@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
@@ -15,7 +16,7 @@ REPRESENTATIONS = ("local", "two-angle", "auto")
 #: "auto" picks per stream among last / linear / damped; the IK predictors are opt-in.
 PREDICTORS = ("auto", "last", "linear", "damped", "ik", "ik-velocity")
 METRICS = ("position", "shell")
-_TYPE_WORDS = {"bool": "true or false", "int": "an integer", "float": "a number", "str": "a string"}
+_TYPE_WORDS = {"bool": "true or false", "int": "an integer", "float": "a finite number", "str": "a string"}
 
 
 @dataclass(frozen=True)
@@ -82,10 +83,17 @@ class CodecSettings:
                 ok = isinstance(v, int) and not isinstance(v, bool)
             elif f.type == "float":
                 ok = isinstance(v, (int, float)) and not isinstance(v, bool)
+                if ok:  # stored as a float, as manifests and Parquet columns hold it
+                    try:
+                        v = float(v)
+                    except OverflowError:
+                        ok = False
+                    ok = ok and math.isfinite(v)
+                    object.__setattr__(self, f.name, v)
             else:
                 ok = isinstance(v, str)
             if not ok:
-                raise SettingsError(f"{f.name} must be {_TYPE_WORDS[f.type]}, got {v!r}")
+                raise SettingsError(f"{f.name} must be {_TYPE_WORDS[f.type]}, got {getattr(self, f.name)!r}")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
