@@ -154,10 +154,13 @@ def parse_clip(
     poles = np.zeros((skeleton.num_joints, 3))
     if len(direction):
         p = r.array(len(direction) * 3, "<f4").reshape(-1, 3)
-        norm = np.linalg.norm(p.astype(np.float64), axis=1, keepdims=True)
-        if not (np.all(np.isfinite(p)) and np.all(norm > 0)):
-            raise CorruptClipError("bad two-angle pole (not a finite, non-zero vector)")
-        poles[direction] = p.astype(np.float64) / norm
+        if not np.all(np.isfinite(p)):  # checked before the cast: a signalling NaN warns there
+            raise CorruptClipError("bad two-angle pole (not a finite vector)")
+        p = p.astype(np.float64)
+        norm = np.linalg.norm(p, axis=1, keepdims=True)
+        if not np.all(norm > 0):
+            raise CorruptClipError("bad two-angle pole (a zero vector)")
+        poles[direction] = p / norm
     ik = None
     chains, modes = _ik_chains(layout, pred_ids) if pred_ids.max(initial=0) >= PREDICTOR_IDS["ik"] else ([], ())
     if len(modes):
