@@ -11,15 +11,11 @@ from __future__ import annotations
 
 import weakref
 from collections.abc import Callable, Sequence
-from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import warp as wp
 
-__all__ = ["Launcher", "LaunchCache", "run_tasks", "MIN_SPLIT_TASKS"]
-
-#: fewest tasks a part of a split launch takes: fewer, and a thread's hand-off costs more than it saves
-MIN_SPLIT_TASKS = 4
+__all__ = ["Launcher", "LaunchCache"]
 
 #: ``wp.launch``'s keyword form: (kernel, dim=, inputs=, outputs=, device=)
 Launcher = Callable[..., Any]
@@ -58,29 +54,3 @@ class LaunchCache:
                 cmd.set_dim(dim)
         cmd.launch()
         self._recorded[key] = (cmd, [_token(a) for a in args], dim)
-
-
-_pool: ThreadPoolExecutor | None = None
-
-
-def run_tasks(
-    launch: Launcher | Sequence[Launcher], tasks: int, one: Callable[[Launcher, int, int], None],
-    min_split: int = MIN_SPLIT_TASKS,
-) -> None:
-    """``tasks`` tasks of a kernel as ``one(launcher, first_task, count)`` calls. With several
-    launchers (a CPU workspace's, one a part) and at least ``min_split`` tasks, the tasks are cut
-    into that many parts launched at once: a CPU launch runs on one thread and releases the GIL,
-    so a second core decodes the other half of a clip (outputs are disjoint per task)."""
-    launchers = [launch] if callable(launch) else list(launch)
-    parts = min(len(launchers), tasks // max(1, min_split)) if len(launchers) > 1 else 1
-    if parts <= 1:
-        one(launchers[0], 0, tasks)
-        return
-    global _pool
-    if _pool is None:
-        _pool = ThreadPoolExecutor(thread_name_prefix="mocap-launch")
-    cuts = [tasks * k // parts for k in range(parts + 1)]
-    rest = [_pool.submit(one, launchers[k], cuts[k], cuts[k + 1] - cuts[k]) for k in range(1, parts)]
-    one(launchers[0], cuts[0], cuts[1] - cuts[0])
-    for f in rest:
-        f.result()

@@ -56,13 +56,12 @@ from __future__ import annotations
 
 import math
 import string
-from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import warp as wp
 
-from mocap_archive.kernels.launch import Launcher, run_tasks
+from mocap_archive.kernels.launch import Launcher
 from mocap_archive.kernels.quantize import (
     DIRECTION,
     FIXED,
@@ -292,7 +291,6 @@ def integrate_clips_kernel(
     step: wp.array(dtype=wp.float64),
     num_streams: int,
     width: int,
-    first_task: int,
     res: wp.array(dtype=wp.int64),
     rank: wp.array(dtype=wp.int32),
     first: wp.array(dtype=wp.int64),
@@ -303,9 +301,8 @@ def integrate_clips_kernel(
     # outputs
     vals: wp.array(dtype=wp.float64),
 ):
-    """Task ``t = first_task + tid`` integrates global streams ``[t * width, (t + 1) * width)``
-    (split by clip)."""
-    s = (first_task + wp.tid()) * width
+    """Task ``t`` integrates global streams ``[t * width, (t + 1) * width)`` (split by clip)."""
+    s = wp.tid() * width
     end = wp.min(s + width, num_streams)
     while s < end:
         c = stream_clip[s]
@@ -370,7 +367,6 @@ def reconstruct_kernel(
     num_clips: int,
     num_frames: int,
     block: int,
-    first_task: int,
     vals: wp.array(dtype=wp.float64),
     joint_code: wp.array(dtype=JointCode),
     fixed_rot: wp.array(dtype=wp.quatd),
@@ -383,9 +379,8 @@ def reconstruct_kernel(
     grot: wp.array(dtype=wp.quatd),
     gpos: wp.array(dtype=wp.vec3d),
 ):
-    """Task ``t = first_task + tid`` rebuilds global output frames ``[t * block, (t + 1) * block)``
-    (split by clip)."""
-    g = (first_task + wp.tid()) * block
+    """Task ``t`` rebuilds global output frames ``[t * block, (t + 1) * block)`` (split by clip)."""
+    g = wp.tid() * block
     end = wp.min(g + block, num_frames)
     while g < end:
         c = _clip_of(clip_frame_start, num_clips, g)
@@ -420,33 +415,32 @@ def _check(name: str, arr: wp.array, dtype, device: wp.Device) -> None:
 
 def integrate_clips(
     arrays: DecodeArrays, res: wp.array, rank: wp.array, first: wp.array, symbols: SymbolArrays, vals: wp.array,
-    width: int | None = None, launch: Launcher | Sequence[Launcher] = wp.launch,
+    width: int | None = None, launch: Launcher = wp.launch,
 ) -> None:
     """Integrate every stream of the batch into ``vals`` (stage 1). Stream ``s`` reads its
     residuals from ``res`` when ``rank[s] < 0``, else from zstd symbols ``rank[s]`` of
     ``symbols`` (``kernels.symbols``), its first value then ``first[s]``. ``width``: streams a
     task (default: :data:`CPU_WIDTH` on the CPU, 1 on a GPU); ``launch``: ``wp.launch`` or a
-    ``kernels.launch.LaunchCache``'s, or several to split a CPU launch (``kernels.launch.run_tasks``)."""
+    ``kernels.launch.LaunchCache``'s."""
     dev = arrays.device
     for name, arr, dtype in (("res", res, wp.int64), ("rank", rank, wp.int32), ("first", first, wp.int64),
                              ("vals", vals, wp.float64)):
         _check(name, arr, dtype, dev)
     width = width or (CPU_WIDTH if dev.is_cpu else 1)
     if arrays.num_streams:
-        run_tasks(launch, -(-arrays.num_streams // width), lambda run, first_task, count: run(
+        launch(
             integrate_clips_kernel,
-            dim=count,
-            inputs=[arrays.clip, arrays.stream_clip, arrays.predictor, arrays.step, arrays.num_streams, width,
-                    first_task, res, rank, first, symbols.content, symbols.sym_start, symbols.esc_start,
-                    symbols.esc_value],
+            dim=-(-arrays.num_streams // width),
+            inputs=[arrays.clip, arrays.stream_clip, arrays.predictor, arrays.step, arrays.num_streams, width, res,
+                    rank, first, symbols.content, symbols.sym_start, symbols.esc_start, symbols.esc_value],
             outputs=[vals],
             device=dev,
-        ))
+        )
 
 
 def reconstruct(
     arrays: DecodeArrays, vals: wp.array, lrot: wp.array, ltrans: wp.array, grot: wp.array, gpos: wp.array,
-    block: int | None = None, launch: Launcher | Sequence[Launcher] = wp.launch,
+    block: int | None = None, launch: Launcher = wp.launch,
 ) -> None:
     """Local transforms (and world ones for clips with ``WORLD``) of every output frame, stage 2.
 
@@ -461,12 +455,11 @@ def reconstruct(
         _check(name, arr, dtype, dev)
     block = block or (CPU_BLOCK if dev.is_cpu else 1)
     if arrays.num_frames:
-        run_tasks(launch, -(-arrays.num_frames // block), lambda run, first_task, count: run(
+        launch(
             reconstruct_kernel,
-            dim=count,
-            inputs=[arrays.clip_frame_start, arrays.clip, arrays.num_clips, arrays.num_frames, block, first_task,
-                    vals, arrays.joint_code, arrays.fixed_rot, arrays.base_trans, arrays.pole_frame,
-                    arrays.rest_axis],
+            dim=-(-arrays.num_frames // block),
+            inputs=[arrays.clip_frame_start, arrays.clip, arrays.num_clips, arrays.num_frames, block, vals,
+                    arrays.joint_code, arrays.fixed_rot, arrays.base_trans, arrays.pole_frame, arrays.rest_axis],
             outputs=[lrot, ltrans, grot, gpos],
             device=dev,
-        ))
+        )

@@ -360,32 +360,3 @@ def test_a_frame_count_the_payload_does_not_hold_is_an_error(device, coder, fram
     for c in (0, 2):
         want = Decoder().decode(datas[c], clips[c].skeleton)
         np.testing.assert_array_equal(batch.clip(c).rotations, want.rotations)
-
-
-def test_a_cpu_launch_split_over_threads_gives_the_same_arrays():
-    """A long clip's integration and geometry, cut into parts launched at once on several
-    threads (``kernels.launch.run_tasks``), equal one launch bit for bit."""
-    from mocap_archive.kernels.launch import LaunchCache
-
-    clip = synthetic_humanoid(seed=8, frames=1200)  # 19 geometry tasks, 9 integration tasks
-    data = encode(clip).data
-    dec = Decoder()
-    ws = dec._workspace("cpu")
-    ws.split_launches = [LaunchCache().launch]
-    one = dec.decode(data, clip.skeleton)
-    ws.split_launches = [LaunchCache().launch for _ in range(3)]
-    split = dec.decode(data, clip.skeleton)
-    np.testing.assert_array_equal(split.rotations, one.rotations)
-    np.testing.assert_array_equal(split.translations, one.translations)
-
-
-def test_run_tasks_covers_every_task_once():
-    from mocap_archive.kernels.launch import run_tasks
-
-    for tasks, launchers, min_split in [(0, 1, 4), (7, 1, 4), (7, 2, 4), (8, 2, 4), (31, 3, 4), (100, 4, 1)]:
-        seen: list[tuple[int, int, int]] = []
-        run_tasks([f"launcher {k}" for k in range(launchers)], tasks,
-                  lambda who, first, count: seen.append((who, first, count)), min_split)
-        covered = sorted(t for _, first, count in seen for t in range(first, first + count))
-        assert covered == list(range(tasks))
-        assert len(seen) == max(1, min(launchers, tasks // min_split))

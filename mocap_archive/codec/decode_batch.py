@@ -12,7 +12,6 @@ from it, many times (the training windows do that).
 
 from __future__ import annotations
 
-import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
@@ -136,10 +135,6 @@ class Workspace:
         self._arrays: dict[str, tuple[wp.array, np.ndarray]] = {}
         self._pinned: tuple[wp.array, np.ndarray] | None = None
         self.launches = LaunchCache()
-        #: one recorded launcher a part of a split CPU launch (``kernels.launch.run_tasks``): the
-        #: cores this process may use, at most 4 (measured: 2 on 2 cores)
-        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-        self.split_launches = [self.launches.launch] + [LaunchCache().launch for _ in range(min(4, cores) - 1)]
 
     @staticmethod
     def for_device(device: str) -> Workspace:
@@ -174,8 +169,6 @@ class Buffers:
         self.ws = workspace
         self.reuse = workspace is not None and device.is_cpu
         self.launch: Launcher = workspace.launches.launch if self.reuse else wp.launch
-        #: the launchers of the kernels that split a CPU launch over cores
-        self.split: Launcher | list[Launcher] = workspace.split_launches if self.reuse else wp.launch
         self._staged: wp.array | None = None
 
     def put(self, name: str, data: np.ndarray, dtype) -> wp.array:
@@ -309,7 +302,7 @@ class StreamBatch:
             grot, gpos = buf.alloc("grot", wp.quatd, n), buf.alloc("gpos", wp.vec3d, n)
         else:
             grot, gpos = buf.alloc("grot", wp.quatd, 0), buf.alloc("gpos", wp.vec3d, 0)
-        K.reconstruct(arrays, self.vals, lrot, ltrans, grot, gpos, launch=buf.split)
+        K.reconstruct(arrays, self.vals, lrot, ltrans, grot, gpos, launch=buf.launch)
         return Frames(lrot, ltrans, gpos if world else None, grot if world else None, host, frame_start, sample_start)
 
 
@@ -361,7 +354,7 @@ def integrate_coded(
         num_clips=len(coded), num_streams=int(stream_start[-1]), num_frames=0,
     )
     vals = buf.alloc("vals", wp.float64, int(q_start[-1]))
-    K.integrate_clips(arrays, residuals.res, residuals.rank, residuals.first, residuals.symbols, vals, launch=buf.split)
+    K.integrate_clips(arrays, residuals.res, residuals.rank, residuals.first, residuals.symbols, vals, launch=buf.launch)
     has_direction = np.array([bool(np.any(c.layout.rot_mode == RotMode.DIRECTION)) for c in coded], bool)
     parents = _cat([c.layout.skeleton.parents for c in coded], ()).astype(np.int32)
     return StreamBatch(list(coded), lengths, info, has_direction, parents, arrays, vals, buf, residuals.failed)
