@@ -8,7 +8,7 @@ import pytest
 from mocap_archive.bvh import read_bvh, write_bvh
 from mocap_archive.codec import CodecSettings, decode, encode
 from mocap_archive.codec.format import FORMAT_VERSION, MAGIC, PREDICTOR_IDS, REPRESENTATION_IDS
-from mocap_archive.errors import CorruptClipError, SettingsError
+from mocap_archive.errors import CorruptClipError, MocapArchiveError, SettingsError
 from mocap_archive.metrics import position_errors, shell_vertices
 from mocap_archive.rotations import quat_angle
 from mocap_archive.synthetic import humanoid_skeleton, synthetic_humanoid, synthetic_library
@@ -198,3 +198,23 @@ def test_bound_holds_on_every_dev_clip(dev_files):
         assert _max_error(clip, decoded, settings) <= eps, str(path)
         checked += 1
     assert checked >= 200
+
+
+def test_clips_past_the_value_limit_are_refused_on_both_sides(monkeypatch, walk):
+    """The encoder refuses a clip of more than MAX_CLIP_VALUES values (one clear error, the
+    batch goes on) and the decoder a header claiming more, before it allocates anything."""
+    import mocap_archive.codec.clips as clips_module
+    import mocap_archive.codec.encoder as encoder_module
+    from mocap_archive.codec import Encoder
+
+    sk = walk.skeleton
+    limit = walk.num_frames * max(sk.num_channels, sk.num_joints) - 1
+    data = encode(walk).data
+    monkeypatch.setattr(encoder_module, "MAX_CLIP_VALUES", limit)
+    short = walk.frames(0, walk.num_frames - 1)  # one frame less: within the limit
+    got = Encoder(CodecSettings()).encode_batch([walk, short])
+    assert isinstance(got[0], MocapArchiveError) and "split the take" in str(got[0])
+    assert not isinstance(got[1], Exception)
+    monkeypatch.setattr(clips_module, "MAX_CLIP_VALUES", walk.num_frames * max(sk.num_joints, 1) - 1)
+    with pytest.raises(CorruptClipError, match="more values than a clip may hold"):
+        decode(data, sk)

@@ -13,6 +13,7 @@ from mocap_archive.clip import Clip
 from mocap_archive.codec.chains import Chain, chain_table, motion_chains
 from mocap_archive.codec.entropy import StreamCoder, coder_from_id
 from mocap_archive.codec.format import (
+    MAX_CLIP_VALUES,
     PREDICTOR_IDS,
     REPRESENTATION_IDS,
     ByteReader,
@@ -143,7 +144,8 @@ def parse_clip(
         raise CorruptClipError(f"bad frame time {frame_time_text!r}") from None
     layout = _layout(skeleton, r.array(skeleton.num_joints, "u1"), {} if layouts is None else layouts)
     if c.frames * max(layout.num_streams, skeleton.num_joints) > MAX_CLIP_VALUES:
-        raise CorruptClipError(f"{c.frames} frames of {layout.num_streams} streams: more values than a clip can hold")
+        raise CorruptClipError(f"{c.frames} frames of {layout.num_streams} streams: more values than a clip may hold "
+                               f"({MAX_CLIP_VALUES:,})")
     fixed = r.array(len(layout.fixed_columns()), "<f8")
     steps = decode_step(r.array(len(layout.groups), "<u2"))
     pred_ids = r.array(layout.num_streams, "u1")
@@ -175,9 +177,6 @@ def parse_clip(
     )
 
 
-#: values (frames x streams, or x joints) a clip holds at most: the decoder indexes them in int32
-#: (a clip that size is some 20 GB of MOTION text), so a larger count is a damaged header
-MAX_CLIP_VALUES = 2**31 - 1
 
 #: one decoding coder a coder id: they keep their (zstd) contexts per thread, so sharing is safe,
 #: and a fresh one a clip would build fresh contexts a clip

@@ -21,6 +21,7 @@ import warp as wp
 
 from mocap_archive.clip import Clip
 from mocap_archive.codec.entropy import get_coder
+from mocap_archive.codec.format import MAX_CLIP_VALUES
 from mocap_archive.codec.settings import CodecSettings
 from mocap_archive.codec.stages import EncodedClip, EncodeError, analyse, code, load_kernels, plan, predict, search_gains
 from mocap_archive.errors import MocapArchiveError
@@ -77,8 +78,12 @@ class Encoder:
         results: list[EncodedClip | MocapArchiveError | None] = [None] * len(clips)
         todo = []
         for i, clip in enumerate(clips):
+            sk = clip.skeleton
             if clip.num_frames < 1:
                 results[i] = EncodeError("no frames to encode")
+            elif clip.num_frames * max(sk.num_channels, sk.num_joints) > MAX_CLIP_VALUES:
+                results[i] = EncodeError(f"{clip.num_frames} frames of {sk.num_channels} channels: more values than "
+                                         f"a clip may hold ({MAX_CLIP_VALUES:,}); split the take")
             else:
                 todo.append(i)
         cores = threads if threads is not None else len(os.sched_getaffinity(0))

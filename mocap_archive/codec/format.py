@@ -27,6 +27,7 @@ from mocap_archive.errors import CorruptClipError, FormatVersionError
 from mocap_archive.ids import PREDICTOR_IDS, REPRESENTATION_IDS
 
 __all__ = [
+    "MAX_CLIP_VALUES",
     "MAGIC",
     "FORMAT_VERSION",
     "REPRESENTATION_IDS",
@@ -39,6 +40,12 @@ __all__ = [
     "encode_step",
     "decode_step",
 ]
+
+#: values a clip may hold, frames x max(channels or streams, joints): 2^26, about 50 minutes of a
+#: 60-joint skeleton at 120 Hz. A damaged (or crafted) header claiming more is refused before
+#: the decoder allocates anything (a ctx payload of all-zero streams is a few bytes whatever the
+#: frame count), and the encoder refuses longer clips, so every archive it writes decodes.
+MAX_CLIP_VALUES = 1 << 26
 
 MAGIC = b"MCAC"
 FORMAT_VERSION = 1
