@@ -273,7 +273,10 @@ class Corpus:
         name = new_file_name("index", "clips", m["generation"], ".parquet", part=1)
         sums = m["extra"]["checksums"]
         del sums[m["index"]]
-        sums[name] = write_table(table, root / name)
+        try:
+            sums[name] = write_table(table, root / name)
+        except (pa.ArrowInvalid, pa.ArrowNotImplementedError):
+            return  # rows no Parquet file can hold (a struct without fields): no input to read
         m["index"] = name
         if crafted["fix_counts"]:
             with contextlib.suppress(Exception):  # a table too broken to count: counts stay
