@@ -208,7 +208,18 @@ def command_line() -> str:
         script_s = script.relative_to(REPO).as_posix()
     except ValueError:
         script_s = script.as_posix()
-    return " ".join(["python", script_s, *sys.argv[1:]])
+    return " ".join(["python", script_s, *(_shown(a) for a in sys.argv[1:])])
+
+
+def _shown(arg: str) -> str:
+    """A command-line argument as result files record it: an absolute path relative to the
+    repo, or by its name alone when it lies outside (a machine's own paths are not kept)."""
+    if not arg.startswith("/"):
+        return arg
+    try:
+        return Path(arg).resolve().relative_to(REPO).as_posix()
+    except ValueError:
+        return Path(arg).name
 
 
 def md_table(headers: list[str], rows: list[list[Any]]) -> str:

@@ -18,8 +18,9 @@ import json
 import platform
 import sys
 import time
+from pathlib import Path
 
-from _common import RESULTS  # also makes mocap_archive.kernels importable from a bare checkout
+from _common import RESULTS, command_line  # also makes mocap_archive.kernels importable from a bare checkout
 
 from mocap_archive.archive import Archive, pack
 from mocap_archive.bvh import read_bvh
@@ -65,9 +66,9 @@ def _check(args: argparse.Namespace) -> int:
         rows.append({"clip_id": row["clip_id"], "max_error": err, "bound": row["error_bound"]})
     ok = verify.ok and worst_ratio <= 1.0
     result = {
-        "command": " ".join(sys.argv),
+        "command": command_line(),
         "decoded_on": f"CPU ({platform.processor() or platform.machine()}), numpy decoder",
-        "archive": str(args.archive),
+        "archive": Path(args.archive).name,
         "clips": len(rows),
         "verify_ok": verify.ok,
         "worst_error_over_bound": worst_ratio,

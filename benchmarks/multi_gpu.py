@@ -24,7 +24,7 @@ packed, and the result says so.
 
     python benchmarks/multi_gpu.py                       # the GPUs found, default clip count
     python benchmarks/multi_gpu.py --clips 200           # a one-GPU run
-    python benchmarks/multi_gpu.py --device cpu --clips 12 --out /tmp/mg   # CPU workers
+    python benchmarks/multi_gpu.py --device cpu --clips 12 --out DIR     # CPU workers
 
 Writes ``results/multi-gpu.{json,md}`` (``multi-gpu-cpu.*`` for CPU workers).
 """

@@ -3,9 +3,9 @@
 Run it against the old code, never today's (it refuses to run from this checkout), e.g. for the
 ctx binary range coder (coder id 3) shipped at commit bc0a4c8::
 
-    git worktree add /tmp/shipped bc0a4c8
-    PYTHONPATH=/tmp/shipped python tests/data/make_legacy.py /tmp/shipped tests/data/formats
-    git worktree remove /tmp/shipped
+    git worktree add ../shipped bc0a4c8
+    PYTHONPATH=../shipped python tests/data/make_legacy.py ../shipped tests/data/formats
+    git worktree remove ../shipped
 
 It writes, from the seeded synthetic clips of :data:`CLIPS` (``mocap_archive.synthetic``):
 
