@@ -222,6 +222,12 @@ def _shown(arg: str) -> str:
         return Path(arg).name
 
 
+def clip_extent(clip: Clip) -> float:
+    """The largest side of the box the clip's joints sweep (at least 1e-3): what bounds relative
+    to a clip's size (``bounds.py``, ``levers.py``) scale with, whatever its length unit."""
+    return max(float(np.ptp(clip.world_positions().reshape(-1, 3), axis=0).max()), 1e-3)
+
+
 def md_table(headers: list[str], rows: list[list[Any]]) -> str:
     def cell(v: Any) -> str:
         if isinstance(v, float):

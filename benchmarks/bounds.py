@@ -15,7 +15,7 @@ import sys
 import time
 
 import numpy as np
-from _common import cpu_name, md_table, write_results
+from _common import clip_extent, cpu_name, md_table, write_results
 
 from mocap_archive.bvh import read_bvh
 from mocap_archive.codec import CodecSettings, Encoder, decode
@@ -49,7 +49,7 @@ def main() -> int:
             clips.append(read_bvh(f))
         except MocapArchiveError:
             refused += 1
-    extents = [max(float(np.ptp(c.world_positions().reshape(-1, 3), axis=0).max()), 1e-3) for c in clips]
+    extents = [clip_extent(c) for c in clips]
     rows, started = [], time.perf_counter()
     worst_overall = 0.0
     for rel in (float(r) for r in args.rel.split(",")):

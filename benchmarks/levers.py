@@ -26,8 +26,7 @@ import argparse
 import sys
 import time
 
-import numpy as np
-from _common import ACL_SHELL_CM, acl_table, cpu_name, md_table, write_results
+from _common import ACL_SHELL_CM, acl_table, clip_extent, cpu_name, md_table, write_results
 
 from mocap_archive.bvh import read_bvh
 from mocap_archive.clip import Clip
@@ -59,7 +58,7 @@ def _sets() -> dict[str, list[tuple[Clip, dict]]]:
             clip = read_bvh(f)
         except MocapArchiveError:
             continue
-        extent = max(float(np.ptp(clip.world_positions().reshape(-1, 3), axis=0).max()), 1e-3)
+        extent = clip_extent(clip)
         dev.append((clip, dict(error_bound=1e-4 * extent, metric="shell", shell_distance=0.03 * extent)))
     return {"acl": acl, "dev": dev}
 
