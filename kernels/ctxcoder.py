@@ -725,7 +725,7 @@ def decode(
         per = b - a if dev.is_cpu else 1  # the CPU: one thread for the span
         wp.launch(decode_kernel, dim=(b - a) // per, inputs=[*inputs, a, b, per], outputs=[values, status], device=dev)
 
-    spans = _spans(lanes.values, threads if dev.is_cpu else 1)
+    spans = _spans(lane_bytes.numpy(), threads if dev.is_cpu else 1)
     if len(spans) > 1:
         global _pool
         if _pool is None:
@@ -751,13 +751,14 @@ def decode_outputs(
     return values, wp.empty(lanes.num_lanes, dtype=wp.int32, device=dev)
 
 
-def _spans(lane_values: np.ndarray, threads: int) -> list[tuple[int, int]]:
-    """Lane ranges of about equal value counts (at least two lanes each), one a thread."""
-    lanes = len(lane_values)
+def _spans(lane_bytes: np.ndarray, threads: int) -> list[tuple[int, int]]:
+    """Lane ranges of about equal byte counts (at least two lanes each), one a thread: a lane's
+    work follows its bytes (its all-zero streams cost a flag bit and a fill)."""
+    lanes = len(lane_bytes)
     parts = max(1, min(threads, lanes // 2))
     if parts == 1:
         return [(0, lanes)] if lanes else []
-    ends = np.searchsorted(np.cumsum(lane_values), np.arange(1, parts) * lane_values.sum() / parts)
+    ends = np.searchsorted(np.cumsum(lane_bytes), np.arange(1, parts) * lane_bytes.sum() / parts)
     cuts = sorted({0, lanes, *(int(e) + 1 for e in ends)})
     return [(a, b) for a, b in zip(cuts[:-1], cuts[1:]) if b > a]
 

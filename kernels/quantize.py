@@ -258,10 +258,11 @@ class QuantizeBatch:
 def device_bytes(frames: int, joints: int, channels: int, streams: int) -> int:
     """Device memory one clip takes through the encoder's stages: its channel values, true and
     decoded transforms (analysis and trial), its streams' values, integers (trial and best) and
-    residuals, a device coder's reserved and compacted bytes (4 a value), and the per-frame
-    errors; per stream its steps (a trial's step and reciprocal among them), per clip a trial's
-    flag and limit."""
-    return frames * (joints * 168 + channels * 8 + streams * 36 + 40) + joints * 256 + streams * 40 + 16
+    residuals, those of the other representation's candidate (``auto`` keeps both until it
+    chooses what to code: 24 bytes a value), a device coder's reserved and compacted bytes (4 a
+    value), and the per-frame errors; per stream its steps (a trial's step and reciprocal among
+    them), per clip a trial's flag and limit."""
+    return frames * (joints * 168 + channels * 8 + streams * 60 + 40) + joints * 256 + streams * 40 + 16
 
 
 @wp.struct

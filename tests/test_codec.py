@@ -7,6 +7,7 @@ import pytest
 
 from mocap_archive.bvh import read_bvh, write_bvh
 from mocap_archive.codec import CodecSettings, decode, encode
+from mocap_archive.codec.entropy import get_coder
 from mocap_archive.codec.format import FORMAT_VERSION, MAGIC, PREDICTOR_IDS, REPRESENTATION_IDS
 from mocap_archive.errors import CorruptClipError, MocapArchiveError, SettingsError
 from mocap_archive.metrics import position_errors, shell_vertices
@@ -64,6 +65,35 @@ def test_auto_representation_keeps_the_smaller(walk):
     local = encode(walk, CodecSettings(representation="local")).size
     two = encode(walk, CodecSettings(representation="two-angle")).size
     assert encode(walk, CodecSettings(representation="auto")).size == min(local, two)
+
+
+def test_auto_codes_a_representation_only_where_it_may_win():
+    """``auto`` estimates both forms with a cheap coder and codes a form for real only where
+    its estimate is within the margin of the clip's smallest: each clip is coded at least
+    once, a far-behind form never, and the encoder makes exactly the codings chosen."""
+    from mocap_archive.codec import Encoder
+    from mocap_archive.codec.stages import analyse, choose_representations, code, plan, predict, search_gains
+    from mocap_archive.codec.stages.code import REPRESENTATION_MARGIN
+
+    clips = [synthetic_humanoid(seed=k, frames=60 + 40 * k, fps=30.0 * (1 + k % 2)) for k in range(4)]
+    settings = CodecSettings(representation="auto")
+    enc = Encoder(settings)
+    a = analyse(clips, None)
+    cands = [predict(search_gains(plan(a, settings, rep), settings), settings) for rep in ("local", "two-angle")]
+    wanted = choose_representations(cands, enc.coder, settings.error_bound)
+    est = np.array([[r.size for r in code(p, enc.coder.estimator, settings.error_bound)] for p in cands])
+    real = np.array([[r.size for r in code(p, enc.coder, settings.error_bound)] for p in cands])
+    assert wanted.any(axis=0).all()
+    assert not (wanted & (est > est.min(axis=0) * (1 + REPRESENTATION_MARGIN))).any()
+    got = enc.encode_batch(clips)
+    for c, res in enumerate(got):
+        assert res.size == real[wanted[:, c], c].min()
+    assert np.array_equal(choose_representations(cands, get_coder("ctx"), settings.error_bound), np.ones_like(wanted))
+    calls = []
+    real_code = enc.coder.encode_columns
+    enc.coder.encode_columns = lambda block: calls.append(1) or real_code(block)
+    enc.encode_batch(clips)
+    assert len(calls) == wanted.sum()
 
 
 def test_shell_bound_keeps_twist(walk):

@@ -227,3 +227,22 @@ def test_ctx_decode_many_isolates_damaged_payloads() -> None:
             at = starts[k] + i * (s.size + 3)
             np.testing.assert_array_equal(got[at : at + s.size], s)
     assert coder.decode_many([b"\x05"], [1], [10], [0], [10], target)[0] == "ctx payload holds 1 bytes, its lane table says 6"
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.integers(0, 40), st.lists(_value, min_size=0, max_size=6), st.integers(0, 2**32))
+def test_a_block_codes_as_its_columns(length: int, spikes: list[int], seed: int) -> None:
+    """encode_columns (the encoder's call: one frame-major residual block) writes the bytes
+    of the streams one by one: zstd's one-pass form against its per-stream form, the other
+    coders' column views against encode."""
+    rng = np.random.default_rng(seed)
+    block = np.round(rng.laplace(0, rng.uniform(0.1, 30), (length, 7))).astype(np.int64)
+    for k, v in enumerate(spikes):  # escapes and extremes at random places
+        if length:
+            block[rng.integers(length), k % 7] = v
+    columns = [block[:, i].copy() for i in range(block.shape[1])]
+    zstd = ZstdStreamCoder()
+    assert zstd.encode_columns(block) == zstd._encode_streams(columns)
+    for name in CODERS:
+        c = get_coder(name)
+        assert c.encode_columns(block) == c.encode(columns)

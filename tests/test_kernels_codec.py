@@ -400,7 +400,7 @@ def test_device_coded_payloads_equal_the_per_clip_coder(device, clips, predictor
     coded = code(predicted, enc.coder, settings.error_bound)
     for c, (clip, res) in enumerate(zip(clips, coded)):
         _, streams = predicted.clip_streams(c, predicted.host_residuals()[c])
-        assert unpack_container(res.data).payload == enc.coder.encode(streams)
+        assert unpack_container(res.data).payload == enc.coder.encode_columns(streams)
         assert decoded_error(enc, clip, res.data) <= settings.error_bound
 
 

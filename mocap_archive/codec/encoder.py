@@ -23,7 +23,9 @@ from mocap_archive.clip import Clip
 from mocap_archive.codec.entropy import get_coder
 from mocap_archive.codec.format import MAX_CLIP_VALUES
 from mocap_archive.codec.settings import CodecSettings
-from mocap_archive.codec.stages import EncodedClip, EncodeError, analyse, code, load_kernels, plan, predict, search_gains
+from mocap_archive.codec.stages import (
+    EncodedClip, EncodeError, analyse, choose_representations, code, load_kernels, plan, predict, search_gains,
+)
 from mocap_archive.errors import MocapArchiveError
 from mocap_archive.kernels.quantize import device_bytes
 
@@ -111,14 +113,17 @@ class Encoder:
         s = self.settings
         clock = _StageClock(device, timings)
         a = clock("analyse", analyse, clips, device)
-        best: list[EncodedClip | EncodeError] | None = None
+        candidates = []
         for rep in ("local", "two-angle") if s.representation == "auto" else (s.representation,):
             p = clock("plan", plan, a, s, rep)
             quantized = clock("search", search_gains, p, s)
-            predicted = clock("predict", predict, quantized, s)
-            coded = clock("code", code, predicted, self.coder, s.error_bound)
-            best = coded if best is None else [_smaller(x, y) for x, y in zip(best, coded)]
-        return best or []
+            candidates.append(clock("predict", predict, quantized, s))
+        wanted = clock("code", choose_representations, candidates, self.coder, s.error_bound)
+        best: list[EncodedClip | EncodeError | None] = [None] * len(clips)
+        for predicted, want in zip(candidates, wanted):
+            coded = clock("code", code, predicted, self.coder, s.error_bound, want)
+            best = [_smaller(x, y) for x, y in zip(best, coded)]
+        return best  # type: ignore[return-value]: every clip was coded at least once
 
 
 class _StageClock:
@@ -138,11 +143,12 @@ class _StageClock:
         return out
 
 
-def _smaller(a: EncodedClip | EncodeError, b: EncodedClip | EncodeError) -> EncodedClip | EncodeError:
-    """The smaller coded clip of two representations (a success over a failure)."""
-    if isinstance(a, EncodeError):
+def _smaller(a: EncodedClip | EncodeError | None, b: EncodedClip | EncodeError | None) -> EncodedClip | EncodeError | None:
+    """The smaller coded clip of two representations (a success over a failure, anything over
+    a representation not coded)."""
+    if a is None or isinstance(a, EncodeError) and b is not None:
         return b
-    if isinstance(b, EncodeError):
+    if b is None or isinstance(b, EncodeError):
         return a
     return b if b.size < a.size else a
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import os
 from concurrent.futures import ThreadPoolExecutor
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -25,9 +26,14 @@ from mocap_archive.errors import MocapArchiveError
 from mocap_archive.ids import PREDICTOR_IDS, REPRESENTATION_IDS
 from mocap_archive.metrics import acl_raw_bytes
 
-__all__ = ["EncodedClip", "EncodeError", "code"]
+__all__ = ["EncodedClip", "EncodeError", "REPRESENTATION_MARGIN", "code", "choose_representations"]
 
 _PREDICTOR_NAMES = {v: k for k, v in PREDICTOR_IDS.items()}
+
+#: a representation is coded where its estimate is within this share of the clip's smallest
+#: (zstd-3 ranked as zstd-19 on all 532 codings of the 266 dev clips at both metrics, 0.01 cm;
+#: at 0.02 one clip was coded in the larger form, at 0.005 five)
+REPRESENTATION_MARGIN = 0.03
 
 
 class EncodeError(MocapArchiveError):
@@ -59,9 +65,12 @@ class EncodedClip:
         return acl_raw_bytes(self.joints, self.frames)
 
 
-def code(predicted: Predicted, coder: StreamCoder, error_bound: float) -> list[EncodedClip | EncodeError]:
+def code(
+    predicted: Predicted, coder: StreamCoder, error_bound: float, clips: np.ndarray | None = None
+) -> list[EncodedClip | EncodeError | None]:
     """Stage 5: one :class:`EncodedClip` per clip of the batch, or the :class:`EncodeError`
-    of a clip whose gain search failed."""
+    of a clip whose gain search failed; ``clips`` (bool ``(C,)``) codes only those clips, the
+    others giving None."""
     quantized = predicted.quantized
     plan = quantized.plan
     b = plan.batch
@@ -73,7 +82,9 @@ def code(predicted: Predicted, coder: StreamCoder, error_bound: float) -> list[E
         blocks = predicted.host_residuals()
     representation = REPRESENTATION_IDS[plan.representation]
 
-    def one(c: int) -> EncodedClip | EncodeError:
+    def one(c: int) -> EncodedClip | EncodeError | None:
+        if clips is not None and not clips[c]:
+            return None
         if quantized.failed[c]:
             return EncodeError(f"cannot meet error bound {error_bound:g}: its values are too large for steps that fine")
         clip = plan.analysis.clips[c]
@@ -82,12 +93,12 @@ def code(predicted: Predicted, coder: StreamCoder, error_bound: float) -> list[E
         if on_device:
             first = firsts[c]
             ids = predicted.predictors[b.stream_start[c] : b.stream_start[c + 1]] if ik is None else ik.predictors
-            payload = payloads[c] if ik is None else coder.encode([ik.residuals[:, i] for i in range(ik.residuals.shape[1])])
+            payload = payloads[c] if ik is None else coder.encode_columns(ik.residuals)
         else:
             block = blocks[c]
             first = block[0] if len(block) else np.zeros(layout.num_streams, np.int64)
             ids, streams = predicted.clip_streams(c, block)
-            payload = coder.encode(streams)
+            payload = coder.encode_columns(streams)
         w = ByteWriter()
         w.text(clip.frame_time_text)
         w.array(layout.rot_mode | (layout.trans_mode << 4), "u1")
@@ -117,6 +128,33 @@ def code(predicted: Predicted, coder: StreamCoder, error_bound: float) -> list[E
         return [one(c) for c in range(b.num_clips)]
     with ThreadPoolExecutor(workers) as pool:
         return list(pool.map(one, range(b.num_clips)))
+
+
+def choose_representations(
+    candidates: Sequence[Predicted], coder: StreamCoder, error_bound: float
+) -> np.ndarray:
+    """bool ``(R, C)``: which of the R candidate representations of the same clips stage 5
+    codes for each clip (``representation="auto"`` keeps the smallest of those coded).
+
+    Coding a representation that loses costs a full coding: zstd-19 took about 60 % of a CUDA
+    encode, twice over. A coder with an ``estimator`` (a cheap coder whose sizes rank like its
+    own: zstd at level 3, about a seventh of level 19's time) first codes every candidate with
+    it, exact headers included; a candidate is then coded for real only where its estimate is
+    within :data:`REPRESENTATION_MARGIN` of the clip's smallest, and where all estimates are
+    equal (the same streams: no joint took the two-angle form) only the first. Other coders
+    (ctx codes on the device, fast) and a single candidate code everything. Failed clips code
+    both: their errors come from stage 5 as before.
+    """
+    count = candidates[0].quantized.plan.batch.num_clips if candidates else 0
+    estimator = getattr(coder, "estimator", None)
+    if len(candidates) < 2 or estimator is None:
+        return np.ones((len(candidates), count), bool)
+    sizes = np.array([[r.size if isinstance(r, EncodedClip) else np.inf for r in code(p, estimator, error_bound)]
+                      for p in candidates])
+    wanted = sizes <= sizes.min(axis=0) * (1.0 + REPRESENTATION_MARGIN)
+    tie = np.isfinite(sizes[0]) & np.all(sizes == sizes[0], axis=0)  # e.g. no joint takes the two-angle form
+    wanted[1:, tie] = False
+    return wanted
 
 
 def _stream_layout(predicted: Predicted) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

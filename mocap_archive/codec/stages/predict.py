@@ -59,14 +59,14 @@ class Predicted:
         flat = self.residuals if self.quantized.plan.device is None else self.residuals.numpy()
         return self.quantized.plan.batch.split_values(flat)
 
-    def clip_streams(self, c: int, block: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
-        """Clip ``c``'s predictor ids and the residual streams its payload codes (each
-        ``F - 1`` long; IK clips add their end-effector streams), from its ``block``."""
+    def clip_streams(self, c: int, block: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Clip ``c``'s predictor ids and the residual streams its payload codes, as the
+        columns of an ``(F - 1, S)`` array (IK clips add their end-effector streams), from its
+        ``block``."""
         ik = self.ik.get(c)
         b = self.quantized.plan.batch
         ids = self.predictors[b.stream_start[c] : b.stream_start[c + 1]] if ik is None else ik.predictors
-        res = block[1:] if ik is None else ik.residuals
-        return ids, [res[:, i] for i in range(res.shape[1])]
+        return ids, block[1:] if ik is None else ik.residuals
 
 
 def predict(quantized: Quantized, settings: CodecSettings) -> Predicted:
