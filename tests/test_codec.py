@@ -70,9 +70,10 @@ def test_auto_representation_keeps_the_smaller(walk):
 def test_auto_codes_a_representation_only_where_it_may_win():
     """``auto`` estimates both forms with a cheap coder and codes a form for real only where
     its estimate is within the margin of the clip's smallest: each clip is coded at least
-    once, a far-behind form never, and the encoder makes exactly the codings chosen."""
+    once, a far-behind form never, the smallest coding is kept, and a coder without an
+    estimator (ctx) codes both."""
     from mocap_archive.codec import Encoder
-    from mocap_archive.codec.stages import analyse, choose_representations, code, plan, predict, search_gains
+    from mocap_archive.codec.stages import analyse, code, plan, predict, search_gains
     from mocap_archive.codec.stages.code import REPRESENTATION_MARGIN
 
     clips = [synthetic_humanoid(seed=k, frames=60 + 40 * k, fps=30.0 * (1 + k % 2)) for k in range(4)]
@@ -80,20 +81,20 @@ def test_auto_codes_a_representation_only_where_it_may_win():
     enc = Encoder(settings)
     a = analyse(clips, None)
     cands = [predict(search_gains(plan(a, settings, rep), settings), settings) for rep in ("local", "two-angle")]
-    wanted = choose_representations(cands, enc.coder, settings.error_bound)
     est = np.array([[r.size for r in code(p, enc.coder.estimator, settings.error_bound)] for p in cands])
     real = np.array([[r.size for r in code(p, enc.coder, settings.error_bound)] for p in cands])
-    assert wanted.any(axis=0).all()
-    assert not (wanted & (est > est.min(axis=0) * (1 + REPRESENTATION_MARGIN))).any()
-    got = enc.encode_batch(clips)
-    for c, res in enumerate(got):
-        assert res.size == real[wanted[:, c], c].min()
-    assert np.array_equal(choose_representations(cands, get_coder("ctx"), settings.error_bound), np.ones_like(wanted))
-    calls = []
-    real_code = enc.coder.encode_columns
-    enc.coder.encode_columns = lambda block: calls.append(1) or real_code(block)
-    enc.encode_batch(clips)
-    assert len(calls) == wanted.sum()
+    wanted = est <= est.min(axis=0) * (1 + REPRESENTATION_MARGIN)
+    assert 0 < wanted.sum() < wanted.size  # these clips exercise both cases
+    for coder, codings in ((enc.coder, wanted.sum()), (get_coder("ctx"), wanted.size)):
+        calls = []
+        real_code = coder.encode_columns
+        coder.encode_columns = lambda block, f=real_code: calls.append(1) or f(block)
+        got = code(cands, coder, settings.error_bound)
+        del coder.encode_columns
+        assert len(calls) == codings
+        if coder is enc.coder:
+            assert [r.size for r in got] == [real[wanted[:, c], c].min() for c in range(len(clips))]
+    assert [r.data for r in enc.encode_batch(clips)] == [r.data for r in code(cands, enc.coder, settings.error_bound)]
 
 
 def test_shell_bound_keeps_twist(walk):

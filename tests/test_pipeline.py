@@ -128,9 +128,15 @@ def test_a_clip_that_fails_to_encode_takes_its_copies_along(sources: list[Path],
     assert _rows(tmp_path / "a0") == _rows(tmp_path / "a1")
 
 
-def test_stages_overlap_with_two_batches_of_motion_at_most(sources: list[Path], tmp_path: Path, monkeypatch) -> None:
+@pytest.mark.parametrize("depth", [1, 2], ids=["one-encode", "two-encodes"])
+def test_stages_overlap_with_two_batches_of_motion_at_most(
+    sources: list[Path], tmp_path: Path, monkeypatch, sequential, depth: int
+) -> None:
     """Encoding and writing slowed down: batch k+1 is read while k encodes, k is written while
-    k+1 encodes, and no more than two closed batches wait for or are in encoding."""
+    k+depth encodes, and no more than depth + 1 closed batches wait for or are in encoding; with a
+    GPU's two encodes at once (depth 2) consecutive encodes overlap, the lane's busy time
+    counts overlapping encodes once, and the archive is the sequential pack's."""
+    monkeypatch.setattr(pipeline, "encode_depth", lambda device: depth)
     events: list[tuple[str, int]] = []
     lock = threading.Lock()
 
@@ -169,12 +175,23 @@ def test_stages_overlap_with_two_batches_of_motion_at_most(sources: list[Path], 
 
     at = {e: i for i, e in enumerate(events)}
     assert sorted(k for what, k in events if what == "close") == list(range(n))
-    # k written while k+1 encodes
-    assert all(at[("write-start", k)] < at[("encode-end", k + 1)] and at[("encode-start", k + 1)] < at[("write-end", k)]
-               for k in range(n - 1))
+    # k written while k+depth encodes
+    assert all(at[("write-start", k)] < at[("encode-end", k + depth)] for k in range(n - depth))
+    assert all(at[("encode-start", k + 1)] < at[("write-end", k)] for k in range(n - 1))
     # files read while the first batch encodes
     assert any(at[("encode-start", 0)] < at[("read-start", i)] < at[("encode-end", 0)] for i in range(2, 7))
     alive = 0
     for what, _ in events:
         alive += {"close": 1, "encode-end": -1}.get(what, 0)
-        assert alive <= 2
+        assert alive <= depth + 1
+    running = peak = 0
+    for what, _ in events:
+        running += {"encode-start": 1, "encode-end": -1}.get(what, 0)
+        peak = max(peak, running)
+    assert peak == depth  # two encodes at once on a GPU, never more
+    busy = report.timings.lanes["encode"]
+    assert 0.3 * n / depth <= busy <= (0.3 + 5.0) * n / depth  # each encode sleeps 0.3 s
+    ref, ref_root = sequential
+    if depth == 2:  # the same clips in the same order as the sequential pack, less the copies
+        full = pack(sources, tmp_path / "b", read_workers=2, read_processes=False, batch_clips=1)
+        _assert_same(ref, full, ref_root, tmp_path / "b")

@@ -8,14 +8,17 @@ Four lanes run at once, joined by bounded hand-offs:
   flight;
 * the **driver** (the calling thread) takes them in source order, decides each one
   (:meth:`.Transaction.admit`) and groups the admitted ones into batches;
-* one **encode thread** runs ``Encoder.encode_batch`` on a batch (on the device);
+* the **encode lane** runs ``Encoder.encode_batch`` on a batch (on the device): one thread,
+  or two on a GPU (:func:`encode_depth`: one batch's kernels run while the other's coding
+  keeps the host's cores busy);
 * one **write thread** appends coded bytes to the shard files and completes their rows.
 
 Double-buffered: while batch k encodes, batch k+1 is being parsed and batch k-1 written; the
-driver hands batch k+1 over only once batch k is encoded, so at most two batches of parsed
-motion exist. Host memory of a pack is therefore about
+driver hands batch k+1 over only once batch k is encoded (on a GPU, batch k+2 once batch k is),
+so at most two batches of parsed motion exist (three on a GPU). Host memory of a pack is
+therefore about
 
-    2 x batch motion (8 bytes x channels x frames: at most 48 bytes x (batch_samples + the
+    2 x batch motion (3 on a GPU) (8 bytes x channels x frames: at most 48 bytes x (batch_samples + the
         largest clip's frames x joints), ~18.5 bytes a sample on CMU rigs)
     + the read-ahead (at most 2 x workers files and READ_AHEAD_BYTES of text, each with its
       motion, about 0.6x its text)
@@ -77,7 +80,8 @@ if TYPE_CHECKING:
     from mocap_archive.codec import Encoder
 
 __all__ = [
-    "READ_AHEAD_BYTES", "PROCESS_POOL_MIN_BYTES", "PROCESS_POOL_MIN_WORKERS", "use_processes", "ReadPool", "run_pipeline"
+    "READ_AHEAD_BYTES", "PROCESS_POOL_MIN_BYTES", "PROCESS_POOL_MIN_WORKERS", "use_processes", "encode_depth", "ReadPool",
+    "run_pipeline"
 ]
 
 #: BVH text being read and parsed ahead of the driver at most (one file always goes)
@@ -174,16 +178,26 @@ def _write_when_coded(coding: Future[CodedBatch], shards: ShardWriter) -> BatchR
     return write_stage(coding.result(), shards)
 
 
+def encode_depth(device: str | None) -> int:
+    """Batches a pack encodes at once: two on a GPU, whose stages take a fraction of the host's
+    coding (zstd-19 on a thread pool), so one batch's kernels run while the other is coded;
+    one on a CPU device or numpy, which already keep every core busy."""
+    return 2 if device is not None and str(device).startswith("cuda") else 1
+
+
 class _Lanes:
-    """The driver's side of the overlapped stages: admission on the calling thread, one encode
-    thread, one write thread, joined by the hand-off that keeps two batches of motion at most."""
+    """The driver's side of the overlapped stages: admission on the calling thread, the encode
+    lane (:func:`encode_depth` threads), one write thread, joined by the hand-off that keeps
+    ``encode_depth + 1`` batches of motion at most."""
 
     def __init__(self, txn: Transaction, encoder: Encoder, device: str | None, shards: ShardWriter) -> None:
         self.txn, self.encoder, self.device, self.shards = txn, encoder, device, shards
-        self.encode_pool = ThreadPoolExecutor(1, thread_name_prefix="mocap-encode")
+        self.depth = encode_depth(device)
+        self.encode_pool = ThreadPoolExecutor(self.depth, thread_name_prefix="mocap-encode")
         self.write_pool = ThreadPoolExecutor(1, thread_name_prefix="mocap-write")
         self.writes: deque[Future[BatchResult]] = deque()
-        self.coding: Future[CodedBatch] | None = None  # the batch being encoded, if any
+        self.coding: deque[Future[CodedBatch]] = deque()  # the batches being encoded
+        self.spans: list[tuple[float, float]] = []  # each encode's start and end (the lane's busy time)
 
     def run(self, reads: Iterator[ReadFile], batcher: Batcher, started: float) -> None:
         """Admit every file read, encode and write its batches; returns once all are written
@@ -204,22 +218,41 @@ class _Lanes:
         finally:
             self.encode_pool.shutdown(wait=True, cancel_futures=True)
             self.write_pool.shutdown(wait=True, cancel_futures=True)
+            self.txn.timings.busy("encode", _covered(self.spans))
 
     def _collect(self, block: bool) -> None:
         while self.writes and (block or self.writes[0].done()):
             result = self.writes.popleft().result()
-            self.txn.timings.busy("encode", result.encode_seconds)
             self.txn.timings.busy("write", result.write_seconds)
             self.txn.add(result)
 
+    def _encode(self, batch: Batch) -> CodedBatch:
+        t0 = perf_counter()
+        try:
+            return encode_stage(self.encoder, batch, self.device)
+        finally:
+            self.spans.append((t0, perf_counter()))
+
     def _submit(self, batch: Batch) -> None:
-        if self.coding is not None:  # hand batch k+1 over once batch k is encoded
-            while not self.coding.done():
-                wait([self.coding, self.writes[0]], return_when=FIRST_COMPLETED)
+        while len(self.coding) >= self.depth:  # hand batch k+depth over once batch k is encoded
+            oldest = self.coding[0]
+            while not oldest.done():
+                wait([oldest, self.writes[0]], return_when=FIRST_COMPLETED)
                 self._collect(block=False)
-            self.coding.result()  # an encode that failed raises here
-        self.coding = self.encode_pool.submit(encode_stage, self.encoder, batch, self.device)
-        self.writes.append(self.write_pool.submit(_write_when_coded, self.coding, self.shards))
+            self.coding.popleft().result()  # an encode that failed raises here
+        coding = self.encode_pool.submit(self._encode, batch)
+        self.coding.append(coding)
+        self.writes.append(self.write_pool.submit(_write_when_coded, coding, self.shards))
+
+
+def _covered(spans: list[tuple[float, float]]) -> float:
+    """Seconds inside at least one of ``spans`` (encodes that overlap count once)."""
+    total, end = 0.0, float("-inf")
+    for a, b in sorted(spans):
+        if b > end:
+            total += b - max(a, end)
+            end = b
+    return total
 
 
 def run_pipeline(
@@ -247,7 +280,7 @@ def run_pipeline(
         if device is not None:
             from mocap_archive.codec.stages import load_kernels
 
-            load_kernels(device)  # ... while this loads, before the encode thread and reader threads launch any
+            load_kernels(device, encoder.settings.coder)  # ... while this loads, before the encode lane and readers launch any
         with ShardWriter(txn.root, txn.generation, shard_bytes=shard_bytes) as shards:
             _Lanes(txn, encoder, device, shards).run(reads, batcher, started)
             t0 = perf_counter()

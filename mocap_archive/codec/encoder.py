@@ -23,9 +23,7 @@ from mocap_archive.clip import Clip
 from mocap_archive.codec.entropy import get_coder
 from mocap_archive.codec.format import MAX_CLIP_VALUES
 from mocap_archive.codec.settings import CodecSettings
-from mocap_archive.codec.stages import (
-    EncodedClip, EncodeError, analyse, choose_representations, code, load_kernels, plan, predict, search_gains,
-)
+from mocap_archive.codec.stages import EncodedClip, EncodeError, analyse, code, load_kernels, plan, predict, search_gains
 from mocap_archive.errors import MocapArchiveError
 from mocap_archive.kernels.quantize import device_bytes
 
@@ -102,7 +100,7 @@ class Encoder:
             for group in groups:
                 run(group)
         else:
-            load_kernels(dev)  # compile or load once, before the threads launch
+            load_kernels(dev, self.settings.coder)  # compile or load once, before the threads launch
             with ThreadPoolExecutor(min(workers, len(groups))) as pool:
                 list(pool.map(run, groups))
         return results  # type: ignore[return-value]
@@ -118,12 +116,7 @@ class Encoder:
             p = clock("plan", plan, a, s, rep)
             quantized = clock("search", search_gains, p, s)
             candidates.append(clock("predict", predict, quantized, s))
-        wanted = clock("code", choose_representations, candidates, self.coder, s.error_bound)
-        best: list[EncodedClip | EncodeError | None] = [None] * len(clips)
-        for predicted, want in zip(candidates, wanted):
-            coded = clock("code", code, predicted, self.coder, s.error_bound, want)
-            best = [_smaller(x, y) for x, y in zip(best, coded)]
-        return best  # type: ignore[return-value]: every clip was coded at least once
+        return clock("code", code, candidates, self.coder, s.error_bound)
 
 
 class _StageClock:
@@ -141,16 +134,6 @@ class _StageClock:
             wp.synchronize_device(self.device)
         self.timings[name] = self.timings.get(name, 0.0) + time.perf_counter() - t
         return out
-
-
-def _smaller(a: EncodedClip | EncodeError | None, b: EncodedClip | EncodeError | None) -> EncodedClip | EncodeError | None:
-    """The smaller coded clip of two representations (a success over a failure, anything over
-    a representation not coded)."""
-    if a is None or isinstance(a, EncodeError) and b is not None:
-        return b
-    if b is None or isinstance(b, EncodeError):
-        return a
-    return b if b.size < a.size else a
 
 
 def _budget(device: wp.Device | None, max_bytes: int | None) -> int:

@@ -157,7 +157,7 @@ class ZstdStreamCoder:
     @property
     def estimator(self) -> ZstdStreamCoder | None:
         """A cheaper zstd coder whose sizes rank representations as this one's do (the
-        encoder's ``choose_representations``); None at or below its level."""
+        encoder's code stage); None at or below its level."""
         if self.level <= self.ESTIMATOR_LEVEL:
             return None
         if self._estimator is None:

@@ -26,7 +26,7 @@ from mocap_archive.errors import MocapArchiveError
 from mocap_archive.ids import PREDICTOR_IDS, REPRESENTATION_IDS
 from mocap_archive.metrics import acl_raw_bytes
 
-__all__ = ["EncodedClip", "EncodeError", "REPRESENTATION_MARGIN", "code", "choose_representations"]
+__all__ = ["EncodedClip", "EncodeError", "REPRESENTATION_MARGIN", "code"]
 
 _PREDICTOR_NAMES = {v: k for k, v in PREDICTOR_IDS.items()}
 
@@ -65,37 +65,38 @@ class EncodedClip:
         return acl_raw_bytes(self.joints, self.frames)
 
 
-def code(
-    predicted: Predicted, coder: StreamCoder, error_bound: float, clips: np.ndarray | None = None
-) -> list[EncodedClip | EncodeError | None]:
-    """Stage 5: one :class:`EncodedClip` per clip of the batch, or the :class:`EncodeError`
-    of a clip whose gain search failed; ``clips`` (bool ``(C,)``) codes only those clips, the
-    others giving None."""
-    quantized = predicted.quantized
-    plan = quantized.plan
-    b = plan.batch
-    on_device = plan.device is not None and hasattr(coder, "encode_strided")
-    if on_device:
-        payloads = _device_payloads(predicted, coder)
-        firsts = _first_rows(predicted)
-    else:
-        blocks = predicted.host_residuals()
-    representation = REPRESENTATION_IDS[plan.representation]
+class _Candidate:
+    """One representation of a batch, ready to code clip by clip on any thread: its residual
+    blocks on the host, or (a device coder) its payloads and first integers."""
 
-    def one(c: int) -> EncodedClip | EncodeError | None:
-        if clips is not None and not clips[c]:
-            return None
+    def __init__(self, predicted: Predicted, coder: StreamCoder) -> None:
+        self.predicted = predicted
+        plan = predicted.quantized.plan
+        self.on_device = plan.device is not None and hasattr(coder, "encode_strided")
+        if self.on_device:
+            self.payloads = _device_payloads(predicted, coder)
+            self.firsts = _first_rows(predicted)
+        else:
+            self.blocks = predicted.host_residuals()
+        self.representation = REPRESENTATION_IDS[plan.representation]
+
+    def clip(self, c: int, coder: StreamCoder, error_bound: float) -> EncodedClip | EncodeError:
+        """Clip ``c`` coded with ``coder`` (the stage's coder, or its estimator on the host)."""
+        predicted = self.predicted
+        quantized = predicted.quantized
+        plan = quantized.plan
+        b = plan.batch
         if quantized.failed[c]:
             return EncodeError(f"cannot meet error bound {error_bound:g}: its values are too large for steps that fine")
         clip = plan.analysis.clips[c]
         layout = plan.layouts[c].layout
         ik = predicted.ik.get(c)
-        if on_device:
-            first = firsts[c]
+        if self.on_device:
+            first = self.firsts[c]
             ids = predicted.predictors[b.stream_start[c] : b.stream_start[c + 1]] if ik is None else ik.predictors
-            payload = payloads[c] if ik is None else coder.encode_columns(ik.residuals)
+            payload = self.payloads[c] if ik is None else coder.encode_columns(ik.residuals)
         else:
-            block = blocks[c]
+            block = self.blocks[c]
             first = block[0] if len(block) else np.zeros(layout.num_streams, np.int64)
             ids, streams = predicted.clip_streams(c, block)
             payload = coder.encode_columns(streams)
@@ -108,7 +109,7 @@ def code(
         w.ints(first)
         w.array(plan.poles[c][layout.rot_mode == RotMode.DIRECTION], "<f4")
         header = w.getvalue() + (ik.header if ik is not None else b"")
-        data = pack_container(Container(CODER_IDS[coder.name], representation, clip.num_frames, header, payload))
+        data = pack_container(Container(CODER_IDS[coder.name], self.representation, clip.num_frames, header, payload))
         counts = {_PREDICTOR_NAMES[int(i)]: int(n) for i, n in zip(*np.unique(ids, return_counts=True))}
         return EncodedClip(
             data=data,
@@ -123,38 +124,52 @@ def code(
             predictors=counts,
         )
 
-    workers = min(32, os.cpu_count() or 1, b.num_clips)
-    if workers <= 1:
-        return [one(c) for c in range(b.num_clips)]
-    with ThreadPoolExecutor(workers) as pool:
-        return list(pool.map(one, range(b.num_clips)))
 
-
-def choose_representations(
-    candidates: Sequence[Predicted], coder: StreamCoder, error_bound: float
-) -> np.ndarray:
-    """bool ``(R, C)``: which of the R candidate representations of the same clips stage 5
-    codes for each clip (``representation="auto"`` keeps the smallest of those coded).
+def code(
+    candidates: Predicted | Sequence[Predicted], coder: StreamCoder, error_bound: float
+) -> list[EncodedClip | EncodeError]:
+    """Stage 5: per clip of the batch, its smallest :class:`EncodedClip` over the candidate
+    representations (``representation="auto"`` passes two, of the same clips), or the
+    :class:`EncodeError` of a clip whose gain search failed in all of them.
 
     Coding a representation that loses costs a full coding: zstd-19 took about 60 % of a CUDA
     encode, twice over. A coder with an ``estimator`` (a cheap coder whose sizes rank like its
-    own: zstd at level 3, about a seventh of level 19's time) first codes every candidate with
-    it, exact headers included; a candidate is then coded for real only where its estimate is
-    within :data:`REPRESENTATION_MARGIN` of the clip's smallest, and where all estimates are
-    equal (the same streams: no joint took the two-angle form) only the first. Other coders
-    (ctx codes on the device, fast) and a single candidate code everything. Failed clips code
-    both: their errors come from stage 5 as before.
+    own: zstd at level 3, about a seventh of level 19's time) first codes a clip's candidates
+    with it, exact headers included, and codes for real only those within
+    :data:`REPRESENTATION_MARGIN` of the smallest estimate (where all estimates are equal, the
+    same streams: no joint took the two-angle form, only the first). Other coders (ctx codes on
+    the device, fast) code every candidate. One task a clip on a thread pool (zstd releases the
+    GIL), so a batch waits once, for its slowest clip.
     """
-    count = candidates[0].quantized.plan.batch.num_clips if candidates else 0
-    estimator = getattr(coder, "estimator", None)
-    if len(candidates) < 2 or estimator is None:
-        return np.ones((len(candidates), count), bool)
-    sizes = np.array([[r.size if isinstance(r, EncodedClip) else np.inf for r in code(p, estimator, error_bound)]
-                      for p in candidates])
-    wanted = sizes <= sizes.min(axis=0) * (1.0 + REPRESENTATION_MARGIN)
-    tie = np.isfinite(sizes[0]) & np.all(sizes == sizes[0], axis=0)  # e.g. no joint takes the two-angle form
-    wanted[1:, tie] = False
-    return wanted
+    cands = [_Candidate(p, coder) for p in ([candidates] if isinstance(candidates, Predicted) else candidates)]
+    count = cands[0].predicted.quantized.plan.batch.num_clips if cands else 0
+    estimator = getattr(coder, "estimator", None) if len(cands) > 1 else None
+
+    def one(c: int) -> EncodedClip | EncodeError:
+        todo = cands
+        if estimator is not None:
+            sizes = np.array([_size(k.clip(c, estimator, error_bound)) for k in cands])
+            keep = sizes <= sizes.min() * (1.0 + REPRESENTATION_MARGIN)
+            if np.isfinite(sizes[0]) and np.all(sizes == sizes[0]):
+                keep[1:] = False
+            todo = [k for k, want in zip(cands, keep) if want]
+        best: EncodedClip | EncodeError | None = None
+        for k in todo:
+            r = k.clip(c, coder, error_bound)
+            if best is None or isinstance(best, EncodeError) or isinstance(r, EncodedClip) and r.size < best.size:
+                best = r
+        assert best is not None
+        return best
+
+    workers = min(32, os.cpu_count() or 1, count)
+    if workers <= 1:
+        return [one(c) for c in range(count)]
+    with ThreadPoolExecutor(workers) as pool:
+        return list(pool.map(one, range(count)))
+
+
+def _size(r: EncodedClip | EncodeError) -> float:
+    return float(r.size) if isinstance(r, EncodedClip) else np.inf
 
 
 def _stream_layout(predicted: Predicted) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
