@@ -32,7 +32,7 @@ _PREDICTOR_NAMES = {v: k for k, v in PREDICTOR_IDS.items()}
 
 #: a representation is coded where its estimate is within this share of the clip's smallest
 #: (zstd-3 ranked as zstd-19 on all 532 codings of the 266 dev clips at both metrics, 0.01 cm;
-#: at 0.02 one clip was coded in the larger form, at 0.005 five)
+#: at 0.02 one clip was coded in the larger form, at 0.005 five; 13 % of them are coded in both)
 REPRESENTATION_MARGIN = 0.03
 
 
