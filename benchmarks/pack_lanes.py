@@ -4,8 +4,8 @@ The pack stage of ``throughput.py`` alone (its replicated CMU dev files, distinc
 for several coders and batch sizes in one run, so that pipeline changes can be measured
 side by side without the rest of that benchmark: per run the seconds, MB/s of BVH, frames/s,
 the busy seconds of each lane (the busiest bounds the pack), the encoder's stage seconds
-(summed over the batches encoded at once) and the time to the first file read. Each pack runs
-twice and the second is reported (the first loads kernels and warms the reader pool's imports).
+(summed over the batches encoded at once) and the time to the first file read. An untimed pack
+of a few files per coder comes first (kernel loads, caches).
 
     python benchmarks/pack_lanes.py --device cuda --files 1000 --coders zstd,ctx
 """
@@ -27,15 +27,15 @@ from mocap_archive.codec import CodecSettings
 
 LANE_ORDER = ("read", "admit", "encode", "write", "commit")
 STAGES = ("read", "parse", "analyse", "plan", "search", "predict", "code", "encode", "write")
+WARM_FILES = 20  # an untimed pack of this many files per coder first
 
 
 def run_pack(files: list[Path], out: Path, device: str, coder: str, batch_samples: int | None) -> dict:
-    """One timed pack of ``files`` (the second of two, so kernels and caches are warm)."""
-    for attempt in range(2):
-        shutil.rmtree(out, ignore_errors=True)
-        t0 = time.perf_counter()
-        report = pack(files, out, settings=CodecSettings(coder=coder), device=device, batch_samples=batch_samples)
-        seconds = time.perf_counter() - t0
+    """One timed pack of ``files``."""
+    shutil.rmtree(out, ignore_errors=True)
+    t0 = time.perf_counter()
+    report = pack(files, out, settings=CodecSettings(coder=coder), device=device, batch_samples=batch_samples)
+    seconds = time.perf_counter() - t0
     mb = sum(p.stat().st_size for p in files) / 1e6
     tm = report.timings
     return {
@@ -62,6 +62,7 @@ def main() -> None:
     try:
         files = write_replicas(inputs, args.files, tmp / "bvh")
         for coder in args.coders.split(","):
+            run_pack(files[:WARM_FILES], tmp / "out", args.device, coder, None)  # kernels loaded, caches warm
             for size in sizes:
                 row = run_pack(files, tmp / "out", args.device, coder, size)
                 rows.append(row)
@@ -70,7 +71,7 @@ def main() -> None:
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     record = {"device": device_name(args.device), "input": source, "rows": rows, "peak_rss_mb": peak_rss_mb()}
-    body = [f"Input: {source}, {args.files} files; each pack run twice, the second timed. Lanes: busy seconds "
+    body = [f"Input: {source}, {args.files} files; an untimed {WARM_FILES}-file pack per coder first. Lanes: busy seconds "
             "(overlapping encodes count once); stages: seconds summed over the batches encoded at once.", ""]
     body.append(md_table(
         ["coder", "batch samples", "files", "BVH MB", "seconds", "MB/s", "frames/s", "first read s", "limited by",
