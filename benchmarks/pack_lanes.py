@@ -22,7 +22,7 @@ from _common import RESULTS, device_name, md_table, peak_rss_mb, write_results
 from throughput import base_inputs, write_replicas
 
 from mocap_archive.archive import pack
-from mocap_archive.archive.stages import default_batch_samples
+from mocap_archive.archive.stages import DEFAULT_BATCH_SAMPLES
 from mocap_archive.codec import CodecSettings
 
 LANE_ORDER = ("read", "admit", "encode", "write", "commit")
@@ -34,12 +34,13 @@ def run_pack(files: list[Path], out: Path, device: str, coder: str, batch_sample
     """One timed pack of ``files``."""
     shutil.rmtree(out, ignore_errors=True)
     t0 = time.perf_counter()
-    report = pack(files, out, settings=CodecSettings(coder=coder), device=device, batch_samples=batch_samples)
+    report = pack(files, out, settings=CodecSettings(coder=coder), device=device,
+                  batch_samples=batch_samples or DEFAULT_BATCH_SAMPLES)
     seconds = time.perf_counter() - t0
     mb = sum(p.stat().st_size for p in files) / 1e6
     tm = report.timings
     return {
-        "coder": coder, "batch_samples": batch_samples or default_batch_samples(device), "files": len(files),
+        "coder": coder, "batch_samples": batch_samples or DEFAULT_BATCH_SAMPLES, "files": len(files),
         "packed": len(report.packed), "failed": len(report.failed), "bvh_mb": mb, "seconds": seconds,
         "mb_per_s": mb / seconds, "frames_per_s": report.totals()["frames"] / seconds,
         "first_read_s": tm.stages.get("first_read", 0.0), "readers": f"{tm.read_workers} {tm.read_pool}",
@@ -52,7 +53,7 @@ def main() -> None:
     parser.add_argument("--device", default="cuda", help="Warp device the encoder runs on")
     parser.add_argument("--files", type=int, default=1000)
     parser.add_argument("--coders", default="zstd,ctx")
-    parser.add_argument("--batch-samples", default="", help="comma list of batch sizes (default: the device's)")
+    parser.add_argument("--batch-samples", default="", help="comma list of batch sizes (default: pack's)")
     parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args()
     inputs, source = base_inputs()

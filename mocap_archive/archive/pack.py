@@ -35,7 +35,7 @@ from mocap_archive.archive.report import (
 )
 from mocap_archive.archive.shards import DEFAULT_SHARD_BYTES
 from mocap_archive.archive.sources import SourceFile, discover
-from mocap_archive.archive.stages import DEFAULT_BATCH_CLIPS, DEFAULT_BATCH_SAMPLES, Batcher, default_batch_samples
+from mocap_archive.archive.stages import DEFAULT_BATCH_CLIPS, DEFAULT_BATCH_SAMPLES, Batcher
 from mocap_archive.archive.state import State, begin_write
 from mocap_archive.archive.transaction import Transaction
 from mocap_archive.codec import CodecSettings
@@ -67,7 +67,7 @@ def pack(
     prefix: str = "",
     source_names: bool = False,
     overwrite: bool = False,
-    batch_samples: int | None = None,
+    batch_samples: int = DEFAULT_BATCH_SAMPLES,
     batch_clips: int = DEFAULT_BATCH_CLIPS,
     read_workers: int | None = None,
     read_processes: bool | None = None,
@@ -79,8 +79,7 @@ def pack(
     folder holding files of its own. ``device`` None encodes with the numpy reference path;
     a Warp device name ("cpu", "cuda") with the batched kernels. ``clip_ids``, ``prefix`` and
     ``source_names`` name the clips (see :func:`mocap_archive.archive.sources.discover`).
-    ``batch_samples`` (frames x joints; default :func:`~mocap_archive.archive.stages.default_batch_samples`:
-    4x larger on a GPU) and ``batch_clips`` bound one encode batch;
+    ``batch_samples`` (frames x joints) and ``batch_clips`` bound one encode batch;
     ``read_workers`` (default every core) and ``read_processes`` (None: decided by
     :func:`mocap_archive.archive.pipeline.use_processes`) shape the read pool. The report
     lists files in source order, the same whatever the batch sizes and pools.
@@ -94,7 +93,7 @@ def pack(
             root, settings or CodecSettings(), start=State.empty(), committed=committed, files=files, created=created,
             on_progress=on_progress,
         )
-        return _run(txn, files, device, shard_bytes, Batcher(batch_samples or default_batch_samples(device), batch_clips), read_workers, read_processes)
+        return _run(txn, files, device, shard_bytes, Batcher(batch_samples, batch_clips), read_workers, read_processes)
 
 
 def prepare_new_archive(root: Path, overwrite: bool) -> bool:
@@ -124,7 +123,7 @@ def append(
     clip_ids: Sequence[str] | None = None,
     prefix: str = "",
     source_names: bool = False,
-    batch_samples: int | None = None,
+    batch_samples: int = DEFAULT_BATCH_SAMPLES,
     batch_clips: int = DEFAULT_BATCH_CLIPS,
     read_workers: int | None = None,
     read_processes: bool | None = None,
@@ -146,7 +145,7 @@ def append(
             root, settings or _archive_settings(committed.manifest), start=committed, committed=committed, files=files,
             on_progress=on_progress,
         )
-        return _run(txn, files, device, shard_bytes, Batcher(batch_samples or default_batch_samples(device), batch_clips), read_workers, read_processes)
+        return _run(txn, files, device, shard_bytes, Batcher(batch_samples, batch_clips), read_workers, read_processes)
 
 
 def _run(

@@ -29,8 +29,7 @@ therefore about
       libraries),
 
 with the defaults (4M samples, 16 threads) at most 2 x 200 MB + 256 MB of text with its motion,
-~160 MB + the read-ahead on CMU clips, however large the library; on a GPU (16M samples, three
-batches) at most 3 x 770 MB + the read-ahead, ~660 MB of motion on CMU clips. Measured (2-core CPU machine,
+~160 MB + the read-ahead on CMU clips, however large the library. Measured (2-core CPU machine,
 ``device="cpu"``): 60 CMU files with 1M-sample batches held at most 47.9 MB of parsed motion at
 once (the formula: 55.2 MB); 120 files (300 MB of BVH) peaked at 1.73-1.76 GB RSS, against
 1.66-1.73 GB for the sequential pack it replaced: the encoder's budget dominates.

@@ -39,8 +39,6 @@ if TYPE_CHECKING:
 
 __all__ = [
     "DEFAULT_BATCH_SAMPLES",
-    "DEFAULT_GPU_BATCH_SAMPLES",
-    "default_batch_samples",
     "DEFAULT_BATCH_CLIPS",
     "ReadFile",
     "read_source",
@@ -58,16 +56,6 @@ __all__ = [
 #: frames x joints per encode batch: 4M samples hold at most 4M x 6 channels x 8 bytes = 192 MiB
 #: of float64 motion (CMU clips, ~1.7 channels per joint: ~55 MiB)
 DEFAULT_BATCH_SAMPLES = 1 << 22
-#: the same on a GPU, 4x: a batch's kernels take about as long for 36 CMU clips as for a few
-#: hundred (launches, synchronisations and per-batch set-up), so small batches leave the card
-#: waiting (a 1,000-file CUDA pack in 4M-sample batches spent 7.2 s in the device stages, one
-#: 1,005-clip group 0.7 s); at most 768 MiB of motion a batch (CMU: ~220 MiB)
-DEFAULT_GPU_BATCH_SAMPLES = 1 << 24
-
-
-def default_batch_samples(device: str | None) -> int:
-    """Samples per encode batch for ``device`` (None: numpy)."""
-    return DEFAULT_GPU_BATCH_SAMPLES if device is not None and str(device).startswith("cuda") else DEFAULT_BATCH_SAMPLES
 #: clips per encode batch at most: a batch of tiny clips is bounded by its clip count, since
 #: each parsed clip and its coded result cost far more than its samples suggest
 DEFAULT_BATCH_CLIPS = 512
