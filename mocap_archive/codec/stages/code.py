@@ -5,8 +5,9 @@ first integers, two-angle poles, IK chain data) and the payload (the stream code
 the residual streams, each ``F - 1`` long), sealed in the checksummed container of
 :mod:`mocap_archive.codec.format`. A coder with a device path (``encode_strided``: the ctx
 coder) codes every clip's residuals where they are, in one launch, and only coded bytes and
-first integers come back to the host; other coders get each clip's streams on a thread pool
-(zstd releases the GIL). Both give the same bytes.
+first integers come back to the host; other coders get each clip's residual block on a thread
+pool (zstd releases the GIL). Both give the same bytes. Of two candidate representations
+(``auto``) each clip keeps the smaller; zstd first ranks them with a cheap estimate.
 """
 
 from __future__ import annotations
@@ -143,7 +144,8 @@ def code(
     """
     cands = [_Candidate(p, coder) for p in ([candidates] if isinstance(candidates, Predicted) else candidates)]
     count = cands[0].predicted.quantized.plan.batch.num_clips if cands else 0
-    estimator = getattr(coder, "estimator", None) if len(cands) > 1 else None
+    # an estimator codes on the host: a device coder's payloads are made already (and it has none)
+    estimator = getattr(coder, "estimator", None) if len(cands) > 1 and not cands[0].on_device else None
 
     def one(c: int) -> EncodedClip | EncodeError:
         todo = cands
