@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import settings as hypothesis_settings
+from hypothesis import strategies as st
 
 from mocap_archive.bvh import read_bvh, write_bvh
 from mocap_archive.codec import CodecSettings, decode, encode
@@ -185,7 +188,7 @@ def test_damaged_bytes_raise(walk):
 
 def test_format_constants_are_pinned():
     assert MAGIC == b"MCAC"
-    assert FORMAT_VERSION == 1
+    assert FORMAT_VERSION == 2
     assert REPRESENTATION_IDS == {"local": 0, "two-angle": 1}
     assert PREDICTOR_IDS == {"last": 0, "linear": 1, "damped": 2, "ik": 3, "ik-velocity": 4}
 
@@ -249,3 +252,46 @@ def test_clips_past_the_value_limit_are_refused_on_both_sides(monkeypatch, walk)
     monkeypatch.setattr(clips_module, "MAX_CLIP_VALUES", walk.num_frames * max(sk.num_joints, 1) - 1)
     with pytest.raises(CorruptClipError, match="more values than a clip may hold"):
         decode(data, sk)
+
+
+_float = st.one_of(
+    st.floats(allow_nan=True, allow_infinity=True, width=64),
+    st.sampled_from([0.0, -0.0, 1e-300, 5e-324, 1.7976931348623157e308, 12.3456, -0.000123, 1e20, 123456789012345678.0]),
+    st.decimals(min_value=-1000, max_value=1000, places=6, allow_nan=False).map(float),
+)
+
+
+@hypothesis_settings(max_examples=300, deadline=None)
+@given(st.lists(st.tuples(_float, _float, st.booleans()), max_size=40))
+def test_fixed_values_are_stored_exactly(rows):
+    """Version 2's FIXED values (prediction / shortest decimal / float64) read back bit for bit,
+    whatever the value (NaN, infinities, -0.0 against a 0.0 prediction, subnormals)."""
+    from mocap_archive.codec.format import ByteReader, ByteWriter, read_fixed, write_fixed
+
+    values = np.array([v if not same else p for v, p, same in rows], np.float64)
+    predicted = np.array([p for _, p, _ in rows], np.float64)
+    w = ByteWriter()
+    write_fixed(w, values, predicted)
+    r = ByteReader(w.getvalue())
+    out = read_fixed(r, predicted)
+    r.done()
+    assert out.view(np.int64).tolist() == values.view(np.int64).tolist()
+
+
+def test_fixed_values_cost_less_than_float64_and_damage_is_refused():
+    from mocap_archive.codec.format import ByteReader, ByteWriter, read_fixed, write_fixed
+
+    values = np.array([0.0, 0.0, 12.5, -3.25, 0.000001, 90.0, np.pi * 1e200])  # BVH-like, and one past a decimal
+    predicted = np.array([0.0, 0.0, 12.5, 0.0, 0.0, 0.0, 0.0])
+    w = ByteWriter()
+    write_fixed(w, values, predicted)
+    data = w.getvalue()
+    assert len(data) < 8 * len(values) / 2
+    r = ByteReader(data)
+    assert read_fixed(r, predicted).tolist() == values.tolist()
+    r.done()
+    for bad in (bytes([data[0] | 0b11]) + data[1:], data[:1] + bytes([data[1] | 0xC0]) + data[2:]):  # kind 3, padding
+        with pytest.raises(CorruptClipError):
+            read_fixed(ByteReader(bad), predicted)
+    with pytest.raises(CorruptClipError):  # truncated
+        read_fixed(ByteReader(data[:-1]), predicted)

@@ -18,6 +18,7 @@ from mocap_archive.codec.format import (
     REPRESENTATION_IDS,
     ByteReader,
     decode_step,
+    read_fixed,
     unpack_container,
 )
 from mocap_archive.codec.layout import Layout, RotMode, StreamKind, TransMode
@@ -146,7 +147,10 @@ def parse_clip(
     if c.frames * max(layout.num_streams, skeleton.num_joints) > MAX_CLIP_VALUES:
         raise CorruptClipError(f"{c.frames} frames of {layout.num_streams} streams: more values than a clip may hold "
                                f"({MAX_CLIP_VALUES:,})")
-    fixed = r.array(len(layout.fixed_columns()), "<f8")
+    if c.version >= 2:
+        fixed = read_fixed(r, layout.fixed_predictions)
+    else:
+        fixed = r.array(len(layout.fixed_columns()), "<f8")
     steps = decode_step(r.array(len(layout.groups), "<u2"))
     pred_ids = r.array(layout.num_streams, "u1")
     if pred_ids.max(initial=0) > max(PREDICTOR_IDS.values()):

@@ -10,6 +10,11 @@ Byte layout (little endian)::
 
 Untrusted bytes are checked (lengths, checksum) before anything is decoded, so a damaged clip
 raises :class:`CorruptClipError` instead of turning into wrong motion.
+
+Versions (the header body's layout; a reader decodes every version up to its own and refuses
+newer ones): 1 stored FIXED channel values as float64; 2 stores each as its prediction, its
+shortest decimal or its float64 (:func:`write_fixed`), the same values in fewer bytes (on
+short 30 Hz clips with many constant channels, about 5 % of the clip).
 """
 
 from __future__ import annotations
@@ -37,6 +42,8 @@ __all__ = [
     "unpack_container",
     "ByteWriter",
     "ByteReader",
+    "write_fixed",
+    "read_fixed",
     "encode_step",
     "decode_step",
 ]
@@ -48,7 +55,7 @@ __all__ = [
 MAX_CLIP_VALUES = 1 << 26
 
 MAGIC = b"MCAC"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 _FIXED = struct.Struct("<4sBBBBIII")
 _CHECK = 8
 _MAX_HEADER_BYTES = 1 << 28  # far above any real header (a few bytes per stream)
@@ -74,12 +81,13 @@ class Container:
     frames: int
     header: bytes  # uncompressed header body
     payload: bytes
+    version: int = FORMAT_VERSION  # of the header body's layout (a reader's: what it read)
 
 
 def pack_container(c: Container) -> bytes:
     header = _zstd()[0].compress(c.header)
     body = _FIXED.pack(
-        MAGIC, FORMAT_VERSION, c.coder_id, c.representation_id, 0, c.frames, len(header), len(c.payload)
+        MAGIC, c.version, c.coder_id, c.representation_id, 0, c.frames, len(header), len(c.payload)
     ) + header + c.payload
     return body + _checksum(body)
 
@@ -109,7 +117,7 @@ def unpack_container(data: bytes, *, checked: bool = False) -> Container:
         header = _zstd()[1].decompress(raw, max_output_size=_MAX_HEADER_BYTES)
     except (zstandard.ZstdError, MemoryError) as exc:
         raise CorruptClipError(f"coded clip header does not decompress: {exc}") from None
-    return Container(coder_id, rep_id, frames, header, bytes(view[_FIXED.size + hlen : end]))
+    return Container(coder_id, rep_id, frames, header, bytes(view[_FIXED.size + hlen : end]), version)
 
 
 # ---- header body primitives -------------------------------------------------------------
@@ -179,6 +187,73 @@ class ByteReader:
         self._pos += n
         return out
 
+
+
+# ---- FIXED channel values (version 2) ------------------------------------------------------
+
+# a value's kind, 2 bits each, four to a byte (the first value in the low bits)
+_AS_PREDICTED, _DECIMAL, _FLOAT64 = 0, 1, 2
+
+
+def write_fixed(w: ByteWriter, values: np.ndarray, predicted: np.ndarray) -> None:
+    """FIXED channel values, exactly: each one is its prediction (bit for bit: the joint's
+    OFFSET component for a position channel, 0.0 for a rotation), or the shortest decimal that
+    reads back to it (``repr``: a zigzag-varint mantissa, then its power of ten as one signed
+    byte), or else its 8 bytes. BVH files write such values as short decimals, most of them 0
+    or the offset: 8 bytes each in version 1."""
+    vals = np.asarray(values, np.float64).reshape(-1)
+    same = vals.view(np.int64) == np.asarray(predicted, np.float64).reshape(-1).view(np.int64)
+    kinds = np.where(same, _AS_PREDICTED, _FLOAT64).astype(np.uint8)
+    mantissas, exponents = [], []
+    for i in np.flatnonzero(~same).tolist():
+        parts = _decimal(float(vals[i]))
+        if parts is not None:
+            kinds[i] = _DECIMAL
+            mantissas.append(parts[0])
+            exponents.append(parts[1])
+    padded = np.zeros(-(-kinds.size // 4) * 4, np.uint8)
+    padded[: kinds.size] = kinds
+    w.array((padded.reshape(-1, 4) << np.array([0, 2, 4, 6], np.uint8)).sum(axis=1, dtype=np.uint8), "u1")
+    w.ints(np.array(mantissas, np.int64))
+    w.array(np.array(exponents, np.int8), "i1")
+    w.array(vals[kinds == _FLOAT64], "<f8")
+
+
+def read_fixed(r: ByteReader, predicted: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`write_fixed` (``predicted`` as written)."""
+    pred = np.asarray(predicted, np.float64).reshape(-1)
+    n = pred.size
+    packed = r.array(-(-n // 4), "u1")
+    kinds = ((packed[:, None] >> np.array([0, 2, 4, 6], np.uint8)) & 3).reshape(-1)
+    if kinds[n:].any() or (kinds[:n] > _FLOAT64).any():
+        raise CorruptClipError("bad FIXED value kinds in the coded clip header")
+    kinds = kinds[:n]
+    decimal = np.flatnonzero(kinds == _DECIMAL)
+    mantissas = r.ints(decimal.size)
+    exponents = r.array(decimal.size, "i1")
+    out = pred.copy()
+    out[decimal] = [float(f"{m}e{e}") for m, e in zip(mantissas.tolist(), exponents.tolist())]
+    raw = kinds == _FLOAT64
+    out[raw] = r.array(int(raw.sum()), "<f8")
+    return out
+
+
+def _decimal(x: float) -> tuple[int, int] | None:
+    """``(m, e)`` with ``float(f"{m}e{e}")`` bit-identical to ``x``, from its shortest repr; None
+    where none fits (not finite, -0.0, a power of ten outside a signed byte)."""
+    text = repr(x)
+    if text in ("-0.0", "nan", "inf", "-inf"):
+        return None
+    digits, _, power = text.partition("e")
+    whole, _, frac = digits.partition(".")
+    frac = frac.rstrip("0")
+    m, e = int(whole + frac), int(power or 0) - len(frac)
+    while m and m % 10 == 0:
+        m //= 10
+        e += 1
+    if not -128 <= e <= 127 or m.bit_length() > 62 or float(f"{m}e{e}") != x:
+        return None
+    return m, e
 
 
 # ---- step sizes: 1/256-octave log codes, always rounded down (finer is safe) -------------

@@ -146,6 +146,15 @@ class Layout:
         return [(order, np.array(j, np.int64), np.array(p, np.int64)) for order, (j, p) in by_order.items()]
 
     @cached_property
+    def fixed_predictions(self) -> np.ndarray:
+        """float64, one a FIXED value (:meth:`fixed_columns`): what a header predicts it is, the
+        joint's OFFSET component for a position channel, 0.0 for a rotation (``format.write_fixed``)."""
+        out = np.zeros(len(self._fixed_columns))
+        joints, axes, positions = self.fixed_translation_slots
+        out[positions] = self.skeleton.offsets[joints, axes]
+        return out
+
+    @cached_property
     def fixed_translation_slots(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(joints, axes, positions in the stored fixed values) of FIXED position channels."""
         sk = self.skeleton

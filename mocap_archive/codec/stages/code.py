@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mocap_archive.codec.entropy import CODER_IDS, StreamCoder
-from mocap_archive.codec.format import ByteWriter, Container, pack_container
+from mocap_archive.codec.format import ByteWriter, Container, pack_container, write_fixed
 from mocap_archive.codec.layout import RotMode
 from mocap_archive.codec.stages.predict import Predicted
 from mocap_archive.errors import MocapArchiveError
@@ -104,7 +104,7 @@ class _Candidate:
         w = ByteWriter()
         w.text(clip.frame_time_text)
         w.array(layout.rot_mode | (layout.trans_mode << 4), "u1")
-        w.array(plan.fixed[c], "<f8")
+        write_fixed(w, plan.fixed[c], layout.fixed_predictions)
         w.array(quantized.codes[plan.group_start[c] : plan.group_start[c + 1]], "<u2")
         w.array(ids, "u1")
         w.ints(first)
