@@ -140,11 +140,10 @@ def pole_frame_axes(pole: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarra
 
 
 def pole_from_moments(moments: np.ndarray) -> np.ndarray:
-    """Unit poles ``(..., 3)`` (float32-exact, as headers store them) least aligned with the
-    directions whose moment matrices ``sum u u^T`` are ``moments (..., 3, 3)``."""
+    """Unit poles ``(..., 3)`` least aligned with the directions whose moment matrices
+    ``sum u u^T`` are ``moments (..., 3, 3)`` (the encoder stores them as octahedral codes)."""
     _, vecs = np.linalg.eigh(moments)
-    pole = vecs[..., :, 0].astype(np.float32).astype(np.float64)
-    return pole / np.linalg.norm(pole, axis=-1, keepdims=True)
+    return vecs[..., :, 0] / np.linalg.norm(vecs[..., :, 0], axis=-1, keepdims=True)
 
 
 def spherical_to_unit_numpy(theta: np.ndarray, phi: np.ndarray, x, y, z) -> np.ndarray:

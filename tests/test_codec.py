@@ -295,3 +295,18 @@ def test_fixed_values_cost_less_than_float64_and_damage_is_refused():
             read_fixed(ByteReader(bad), predicted)
     with pytest.raises(CorruptClipError):  # truncated
         read_fixed(ByteReader(data[:-1]), predicted)
+
+
+def test_pole_codes_name_unit_vectors_near_the_pole():
+    """Every one of the 65,536 octahedral codes decodes to a unit vector, and a unit vector's
+    code decodes within 0.94 degrees of it (version 2's 2-byte poles)."""
+    from mocap_archive.codec.format import decode_poles, encode_poles
+
+    codes = np.stack(np.meshgrid(np.arange(256), np.arange(256), indexing="ij"), -1).reshape(-1, 2).astype(np.uint8)
+    v = decode_poles(codes)
+    np.testing.assert_allclose(np.linalg.norm(v, axis=1), 1.0, atol=1e-15)
+    rng = np.random.default_rng(5)
+    u = rng.normal(size=(20000, 3))
+    u = np.concatenate([u / np.linalg.norm(u, axis=1, keepdims=True), np.eye(3), -np.eye(3)])
+    angle = np.degrees(np.arccos(np.clip(np.sum(decode_poles(encode_poles(u)) * u, axis=1), -1.0, 1.0)))
+    assert angle.max() < 0.94

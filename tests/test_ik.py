@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from mocap_archive.codec import CodecSettings, decode, encode
-from mocap_archive.codec.chains import chain_table, decoded_poles, motion_chains
+from mocap_archive.codec.chains import chain_table, motion_chains
 from mocap_archive.codec.stages import analyse, plan
 from mocap_archive.kernels import ik
 from mocap_archive.kernels.predict import residual_cost, residuals_numpy
@@ -22,7 +22,7 @@ def _setup(clip, eps=0.01, s_ee=None):
     layout = p.layouts[0].layout
     q = quantize_numpy(p.batch, p.base_steps[p.stream_group]).q.reshape(clip.num_frames, -1)
     chains = motion_chains(layout)
-    table = chain_table(layout, chains, decoded_poles(p.poles[0]), p.base_steps)
+    table = chain_table(layout, chains, p.poles[0], p.base_steps)
     s_ee = eps if s_ee is None else s_ee
     tip = [c.end_effector for c in chains]
     base = [c.base for c in chains]

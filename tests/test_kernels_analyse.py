@@ -161,10 +161,13 @@ def test_poles_are_least_visited_directions(clips):
         u = quat_rotate(grot[:, j], np.broadcast_to(layout.rest_axis[j], (clip.num_frames, 3)))
         pole = p.poles[0][j]
         assert np.isclose(np.linalg.norm(pole), 1.0)
-        # the pole's mean squared alignment is the smallest over a sphere of candidates
+        # the least-visited direction's mean squared alignment is the smallest over a sphere of
+        # candidates, and the pole is that direction to within its 2-byte code (0.94 degrees)
+        exact = np.linalg.eigh(u.T @ u)[1][:, 0]
         cand = np.random.default_rng(0).normal(size=(500, 3))
         cand /= np.linalg.norm(cand, axis=1, keepdims=True)
-        assert np.mean((u @ pole) ** 2) <= np.mean((u @ cand.T) ** 2, axis=0).min() + 1e-6
+        assert np.mean((u @ exact) ** 2) <= np.mean((u @ cand.T) ** 2, axis=0).min() + 1e-6
+        assert np.degrees(np.arccos(min(1.0, abs(float(pole @ exact))))) < 0.94
         x, y, z = pole_frame_axes(pole)
         assert np.allclose([x @ y, y @ z, x @ z], 0, atol=1e-12)
 

@@ -22,7 +22,7 @@ from mocap_archive.codec.layout import Layout, RotMode, StreamKind, TransMode
 from mocap_archive.kernels.geometry import pole_frame_axes
 from mocap_archive.kernels.ik import ChainTable
 
-__all__ = ["Chain", "ChainTable", "motion_chains", "chain_table", "decoded_poles"]
+__all__ = ["Chain", "ChainTable", "motion_chains", "chain_table"]
 
 
 @dataclass(frozen=True)
@@ -72,21 +72,11 @@ def motion_chains(layout: Layout) -> list[Chain]:
     return out
 
 
-def decoded_poles(poles: np.ndarray) -> np.ndarray:
-    """Poles as a decoder has them: float32 in the header, renormalised in float64.
-
-    The IK predictors run on these on both sides, so encoder and decoder use one geometry.
-    """
-    p = np.asarray(poles, dtype=np.float32).astype(np.float64)
-    n = np.linalg.norm(p, axis=-1, keepdims=True)
-    return np.where(n > 0, p / np.where(n > 0, n, 1.0), 0.0)
-
-
 def chain_table(layout: Layout, chains: list[Chain], poles: np.ndarray, steps: np.ndarray) -> ChainTable:
     """Padded chain geometry for the IK kernels.
 
     Args:
-        poles: float64 (J, 3) unit poles as the decoder has them (see :func:`decoded_poles`).
+        poles: float64 (J, 3) unit poles as the decoder has them (the encoder's plan keeps those).
         steps: float64 (G,) decoded step of every group.
     """
     sk = layout.skeleton

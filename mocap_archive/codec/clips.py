@@ -17,6 +17,7 @@ from mocap_archive.codec.format import (
     PREDICTOR_IDS,
     REPRESENTATION_IDS,
     ByteReader,
+    decode_poles,
     decode_step,
     read_fixed,
     unpack_container,
@@ -158,7 +159,9 @@ def parse_clip(
     first = r.ints(layout.num_streams)
     direction = np.flatnonzero(layout.rot_mode == RotMode.DIRECTION)
     poles = np.zeros((skeleton.num_joints, 3))
-    if len(direction):
+    if len(direction) and c.version >= 2:
+        poles[direction] = decode_poles(r.array(len(direction) * 2, "u1").reshape(-1, 2))
+    elif len(direction):
         p = r.array(len(direction) * 3, "<f4").reshape(-1, 3)
         if not np.all(np.isfinite(p)):  # checked before the cast: a signalling NaN warns there
             raise CorruptClipError("bad two-angle pole (not a finite vector)")

@@ -12,9 +12,10 @@ Untrusted bytes are checked (lengths, checksum) before anything is decoded, so a
 raises :class:`CorruptClipError` instead of turning into wrong motion.
 
 Versions (the header body's layout; a reader decodes every version up to its own and refuses
-newer ones): 1 stored FIXED channel values as float64; 2 stores each as its prediction, its
-shortest decimal or its float64 (:func:`write_fixed`), the same values in fewer bytes (on
-short 30 Hz clips with many constant channels, about 5 % of the clip).
+newer ones): 1 stored FIXED channel values as float64 and two-angle poles as 3 float32s; 2
+stores each FIXED value as its prediction, its shortest decimal or its float64
+(:func:`write_fixed`: the same values in fewer bytes) and each pole as a 2-byte octahedral
+code (:func:`encode_poles`).
 """
 
 from __future__ import annotations
@@ -44,6 +45,8 @@ __all__ = [
     "ByteReader",
     "write_fixed",
     "read_fixed",
+    "encode_poles",
+    "decode_poles",
     "encode_step",
     "decode_step",
 ]
@@ -254,6 +257,37 @@ def _decimal(x: float) -> tuple[int, int] | None:
     if not -128 <= e <= 127 or m.bit_length() > 62 or float(f"{m}e{e}") != x:
         return None
     return m, e
+
+
+# ---- two-angle poles (version 2): octahedral codes ------------------------------------------
+
+
+def encode_poles(poles: np.ndarray) -> np.ndarray:
+    """uint8 ``(..., 2)`` octahedral codes of nonzero vectors ``(..., 3)``: the sphere folded onto
+    a square, 8 bits an axis, within 0.94 degrees of the vector (a pole only has to be a direction
+    the link seldom visits; 12 bytes a joint as float32s in version 1, 2 now). The encoder keeps
+    the codes it made: :func:`decode_poles` of them is the pole both sides use."""
+    v = np.asarray(poles, np.float64)
+    v = v / np.abs(v).sum(axis=-1, keepdims=True)
+    x, y = _unfold(v[..., 0], v[..., 1], v[..., 2])
+    return np.stack([np.rint((x + 1.0) * 127.5), np.rint((y + 1.0) * 127.5)], axis=-1).astype(np.uint8)
+
+
+def decode_poles(codes: np.ndarray) -> np.ndarray:
+    """float64 unit vectors ``(..., 3)`` of octahedral codes ``(..., 2)`` (every code is one)."""
+    c = np.asarray(codes, np.float64)
+    x, y = c[..., 0] / 127.5 - 1.0, c[..., 1] / 127.5 - 1.0
+    z = 1.0 - np.abs(x) - np.abs(y)
+    x, y = _unfold(x, y, z)
+    v = np.stack([x, y, z], axis=-1)
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+def _unfold(x: np.ndarray, y: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The octahedral fold of the lower hemisphere (its own inverse)."""
+    sx, sy = np.where(x < 0, -1.0, 1.0), np.where(y < 0, -1.0, 1.0)
+    lower = z < 0
+    return np.where(lower, (1.0 - np.abs(y)) * sx, x), np.where(lower, (1.0 - np.abs(x)) * sy, y)
 
 
 # ---- step sizes: 1/256-octave log codes, always rounded down (finer is safe) -------------

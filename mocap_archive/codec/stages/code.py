@@ -108,7 +108,7 @@ class _Candidate:
         w.array(quantized.codes[plan.group_start[c] : plan.group_start[c + 1]], "<u2")
         w.array(ids, "u1")
         w.ints(first)
-        w.array(plan.poles[c][layout.rot_mode == RotMode.DIRECTION], "<f4")
+        w.array(plan.pole_codes[c][layout.rot_mode == RotMode.DIRECTION], "u1")
         header = w.getvalue() + (ik.header if ik is not None else b"")
         data = pack_container(Container(CODER_IDS[coder.name], self.representation, clip.num_frames, header, payload))
         counts = {_PREDICTOR_NAMES[int(i)]: int(n) for i, n in zip(*np.unique(ids, return_counts=True))}

@@ -24,6 +24,7 @@ from mocap_archive.codec.settings import CodecSettings
 from mocap_archive.codec.stages.analyse import Analysis, skeleton_tables
 from mocap_archive.codec.steps import BoundTerms, allocate_steps, bound_terms
 from mocap_archive.kernels.analyse import stream_values
+from mocap_archive.codec.format import decode_poles, encode_poles
 from mocap_archive.kernels.geometry import pole_from_moments
 from mocap_archive.kernels.quantize import DeviceQuantizeBatch, QuantizeBatch
 from mocap_archive.skeleton import Skeleton
@@ -67,7 +68,8 @@ class Plan:
         representation: "local" or "two-angle".
         layouts: per clip.
         fixed: per clip, the exact channel values of FIXED joints (header).
-        poles: per clip, ``(J, 3)`` unit poles (rows of non-DIRECTION joints unused).
+        poles: per clip, ``(J, 3)`` unit poles (rows of non-DIRECTION joints unused), those a
+            decoder makes of ``pole_codes``, the header's uint8 ``(J, 2)`` octahedral codes.
         batch: the quantize batch (tables on the host; ``cont`` and the true transforms numpy
             or on the device).
         device_batch: ``batch`` on the analysis' device (None for numpy).
@@ -81,6 +83,7 @@ class Plan:
     layouts: list[CodedLayout]
     fixed: list[np.ndarray]
     poles: list[np.ndarray]
+    pole_codes: list[np.ndarray]
     batch: QuantizeBatch
     device_batch: DeviceQuantizeBatch | None
     stream_group: np.ndarray
@@ -122,11 +125,14 @@ def plan(a: Analysis, settings: CodecSettings, representation: str) -> Plan:
         coded_layout(clip.skeleton, rot[joint_base[c] : joint_base[c + 1]], trans[joint_base[c] : joint_base[c + 1]])
         for c, clip in enumerate(a.clips)
     ]
+    all_codes = np.zeros((a.batch.num_joints, 2), np.uint8)
     all_poles = np.zeros((a.batch.num_joints, 3))
     rows = np.flatnonzero(rot == RotMode.DIRECTION)
-    if len(rows):
-        all_poles[rows] = pole_from_moments(a.moments[rows])
+    if len(rows):  # the header's octahedral codes, and the poles a decoder makes of them
+        all_codes[rows] = encode_poles(pole_from_moments(a.moments[rows]))
+        all_poles[rows] = decode_poles(all_codes[rows])
     poles = [all_poles[joint_base[c] : joint_base[c + 1]] for c in range(a.num_clips)]
+    pole_codes = [all_codes[joint_base[c] : joint_base[c + 1]] for c in range(a.num_clips)]
     fixed = [clip.motion[0, cl.layout.fixed_columns()] for clip, cl in zip(a.clips, layouts)]
     tables = batch_joint_tables([cl.layout for cl in layouts], fixed, poles)
     frames = [c.num_frames for c in a.clips]
@@ -144,4 +150,4 @@ def plan(a: Analysis, settings: CodecSettings, representation: str) -> Plan:
     shell = settings.shell_distance if settings.metric == "shell" else None
     off = [a.scan.off_axis_length[joint_base[c] : joint_base[c + 1]] for c in range(a.num_clips)]
     base = allocate_steps([cl.terms for cl in layouts], links, settings.error_bound, shell, off)
-    return Plan(a, representation, layouts, fixed, poles, batch, device_batch, stream_group, group_start, base)
+    return Plan(a, representation, layouts, fixed, poles, pole_codes, batch, device_batch, stream_group, group_start, base)

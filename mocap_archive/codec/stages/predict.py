@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from mocap_archive.codec.chains import chain_table, decoded_poles, motion_chains
+from mocap_archive.codec.chains import chain_table, motion_chains
 from mocap_archive.codec.format import ByteWriter
 from mocap_archive.codec.settings import CodecSettings
 from mocap_archive.codec.stages.search import Quantized
@@ -116,7 +116,7 @@ def _ik_streams(quantized: Quantized, settings: CodecSettings) -> dict[int, IkSt
         if quantized.failed[c] or not chains:
             continue
         group_steps = steps[plan.group_start[c] : plan.group_start[c + 1]]
-        table = chain_table(layout, chains, decoded_poles(plan.poles[c]), group_steps)
+        table = chain_table(layout, chains, plan.poles[c], group_steps)
         pos = true_pos[b.sample_start[c] : b.sample_start[c + 1]].reshape(len(q), layout.skeleton.num_joints, 3)
         tip = [ch.end_effector for ch in chains]
         base = [ch.base for ch in chains]
