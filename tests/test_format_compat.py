@@ -157,3 +157,41 @@ def test_ctx_now_writes_id_4_and_ctx1_only_decodes(capsys: pytest.CaptureFixture
     with pytest.raises(SystemExit) as exit_:
         cli_main(["pack", "--coder", "ctx1", "nothing", "nowhere"])
     assert exit_.value.code == 2 and "read-only legacy format" in capsys.readouterr().err
+
+
+def test_a_version_1_header_keeps_its_fixed_values_and_poles() -> None:
+    """A clip re-written with version 1's header (FIXED values as float64, poles as float32)
+    decodes to the FIXED values of its version-2 form, bit for bit, and to the same motion up
+    to the float32 poles. The legacy files above hold no FIXED joints, so this writes one."""
+    from mocap_archive.codec.format import (
+        ByteReader, ByteWriter, Container, decode_poles, pack_container, read_fixed,
+    )
+    from mocap_archive.codec.layout import RotMode
+
+    clip = synthetic_humanoid(seed=11, frames=80, fps=30.0)
+    sk = clip.skeleton
+    motion = clip.motion.copy()
+    for j in (5, 9):  # two joints held still: FIXED
+        cols = slice(int(sk.channel_start[j]), int(sk.channel_start[j + 1]))
+        motion[:, cols] = motion[0, cols] + np.array([0.5, 0.0, -12.25])[: cols.stop - cols.start]
+    clip = type(clip)(sk, motion, clip.frame_time, frame_time_text=clip.frame_time_text)
+    new = Encoder(CodecSettings(representation="two-angle")).encode(clip).data
+    c = unpack_container(new)
+    coded = parse_clip(new, sk)
+    assert c.version == 2 and len(coded.fixed) and (coded.layout.rot_mode == RotMode.DIRECTION).any()
+    r, w = ByteReader(c.header), ByteWriter()
+    w.text(r.text())
+    w.array(r.array(sk.num_joints, "u1"), "u1")
+    w.array(read_fixed(r, coded.layout.fixed_predictions), "<f8")
+    w.array(r.array(len(coded.layout.groups), "<u2"), "<u2")
+    w.array(r.array(coded.num_streams, "u1"), "u1")
+    w.ints(r.ints(coded.num_streams))
+    direction = int((coded.layout.rot_mode == RotMode.DIRECTION).sum())
+    w.array(decode_poles(r.array(2 * direction, "u1").reshape(-1, 2)), "<f4")
+    r.done()
+    old = pack_container(Container(c.coder_id, c.representation_id, c.frames, w.getvalue(), c.payload, version=1))
+    legacy = parse_clip(old, sk)
+    assert legacy.fixed.tobytes() == coded.fixed.tobytes()
+    np.testing.assert_allclose(legacy.poles, coded.poles, atol=1e-7)
+    a, b = Decoder().decode(old, sk), Decoder().decode(new, sk)
+    np.testing.assert_allclose(a.rotations, b.rotations, atol=1e-5)
