@@ -167,6 +167,11 @@ class ByteReader:
         self._pos += n
         return varint.unzigzag(u)
 
+    def small_ints(self, count: int) -> list[int]:
+        """:meth:`ints` as Python ints, read in Python: cheaper for a few tens of values."""
+        values, self._pos = varint.read_ints(self._data, self._pos, count, "coded clip header")
+        return values
+
     def text(self) -> str:
         n = self.uint()
         raw = self._take(n)
@@ -178,6 +183,10 @@ class ByteReader:
     def array(self, count: int, dtype: str) -> np.ndarray:
         size = np.dtype(dtype).itemsize * count
         return np.frombuffer(self._take(size), dtype=dtype).copy()
+
+    def bytes(self, count: int) -> bytes:
+        """The next ``count`` bytes as they are."""
+        return self._take(count)
 
     def done(self) -> None:
         if self._pos != len(self._data):
@@ -223,22 +232,27 @@ def write_fixed(w: ByteWriter, values: np.ndarray, predicted: np.ndarray) -> Non
 
 
 def read_fixed(r: ByteReader, predicted: np.ndarray) -> np.ndarray:
-    """Inverse of :func:`write_fixed` (``predicted`` as written)."""
+    """Inverse of :func:`write_fixed` (``predicted`` as written), in plain Python: a clip has
+    tens of FIXED values, where numpy's cost a call would double the header parse."""
     pred = np.asarray(predicted, np.float64).reshape(-1)
     n = pred.size
-    packed = r.array(-(-n // 4), "u1")
-    kinds = ((packed[:, None] >> np.array([0, 2, 4, 6], np.uint8)) & 3).reshape(-1)
-    if kinds[n:].any() or (kinds[:n] > _FLOAT64).any():
+    kinds = [(byte >> shift) & 3 for byte in r.bytes(-(-n // 4)) for shift in (0, 2, 4, 6)]
+    if any(kinds[n:]) or max(kinds, default=0) > _FLOAT64:
         raise CorruptClipError("bad FIXED value kinds in the coded clip header")
-    kinds = kinds[:n]
-    decimal = np.flatnonzero(kinds == _DECIMAL)
-    mantissas = r.ints(decimal.size)
-    exponents = r.array(decimal.size, "i1")
-    out = pred.copy()
-    out[decimal] = [float(f"{m}e{e}") for m, e in zip(mantissas.tolist(), exponents.tolist())]
-    raw = kinds == _FLOAT64
-    out[raw] = r.array(int(raw.sum()), "<f8")
-    return out
+    del kinds[n:]
+    decimals, floats = kinds.count(_DECIMAL), kinds.count(_FLOAT64)
+    if not decimals and not floats:
+        return pred.copy()
+    parts = iter(zip(r.small_ints(decimals), r.array(decimals, "i1").tolist()))
+    raw = iter(r.array(floats, "<f8").tolist())
+    out = pred.tolist()
+    for i, kind in enumerate(kinds):
+        if kind == _DECIMAL:
+            m, e = next(parts)
+            out[i] = float(f"{m}e{e}")
+        elif kind == _FLOAT64:
+            out[i] = next(raw)
+    return np.array(out, np.float64)
 
 
 def _decimal(x: float) -> tuple[int, int] | None:

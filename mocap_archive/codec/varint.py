@@ -13,7 +13,7 @@ import numpy as np
 
 from mocap_archive.errors import CorruptClipError
 
-__all__ = ["MAX_BYTES", "zigzag", "unzigzag", "encode", "decode", "read_uint"]
+__all__ = ["MAX_BYTES", "zigzag", "unzigzag", "encode", "decode", "read_uint", "read_ints"]
 
 MAX_BYTES = 10  # LEB128 bytes of a 64-bit value
 
@@ -75,6 +75,16 @@ def decode(buf: np.ndarray, count: int, what: str) -> tuple[np.ndarray, int]:
     shift = (np.arange(n) - np.repeat(starts, glen)).astype(np.uint64) * np.uint64(7)
     parts = (buf[:n].astype(np.uint64) & np.uint64(0x7F)) << shift
     return np.bitwise_or.reduceat(parts, starts), n
+
+
+def read_ints(data: bytes | memoryview, pos: int, count: int, what: str) -> tuple[list[int], int]:
+    """``count`` zigzag LEB128 values at ``pos`` as Python ints, read in Python (for a few tens:
+    fewer calls than :func:`decode`); returns (values, next position)."""
+    out = []
+    for _ in range(count):
+        u, pos = read_uint(data, pos, what)
+        out.append((u >> 1) ^ -(u & 1))
+    return out, pos
 
 
 def read_uint(data: bytes | memoryview, pos: int, what: str) -> tuple[int, int]:
