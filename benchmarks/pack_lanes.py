@@ -32,15 +32,15 @@ WARM_FILES = 20  # an untimed pack of this many files per coder first
 
 def run_pack(files: list[Path], out: Path, device: str, coder: str, batch_samples: int | None) -> dict:
     """One timed pack of ``files``."""
+    batch_samples = batch_samples or DEFAULT_BATCH_SAMPLES
     shutil.rmtree(out, ignore_errors=True)
     t0 = time.perf_counter()
-    report = pack(files, out, settings=CodecSettings(coder=coder), device=device,
-                  batch_samples=batch_samples or DEFAULT_BATCH_SAMPLES)
+    report = pack(files, out, settings=CodecSettings(coder=coder), device=device, batch_samples=batch_samples)
     seconds = time.perf_counter() - t0
     mb = sum(p.stat().st_size for p in files) / 1e6
     tm = report.timings
     return {
-        "coder": coder, "batch_samples": batch_samples or DEFAULT_BATCH_SAMPLES, "files": len(files),
+        "coder": coder, "batch_samples": batch_samples, "files": len(files),
         "packed": len(report.packed), "failed": len(report.failed), "bvh_mb": mb, "seconds": seconds,
         "mb_per_s": mb / seconds, "frames_per_s": report.totals()["frames"] / seconds,
         "first_read_s": tm.stages.get("first_read", 0.0), "readers": f"{tm.read_workers} {tm.read_pool}",

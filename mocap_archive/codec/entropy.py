@@ -177,48 +177,44 @@ class ZstdStreamCoder:
         return self._local.dctx
 
     def encode(self, streams: Sequence[np.ndarray]) -> bytes:
-        arrs = _as_streams(streams)
-        if arrs and all(a.size == arrs[0].size for a in arrs):
-            return self.encode_columns(np.stack(arrs, axis=1))
-        return self._encode_streams(arrs)
+        return self._encode_streams(_as_streams(streams))
 
     def _encode_streams(self, arrs: list[np.ndarray]) -> bytes:
-        """The layout above for streams of any lengths, a few numpy calls a stream."""
-        zz = [varint.zigzag(s) for s in arrs]
-        mains = [np.minimum(z, _ESC).astype(np.uint8) for z in zz]
-        groups = np.array([np.searchsorted(self._EDGES, m.mean()) if m.size else 0 for m in mains], np.uint8)
-        out = [_pack2(groups)]
-        for g in range(4):
-            idx = np.flatnonzero(groups == g)
-            main = np.concatenate([mains[i] for i in idx]) if idx.size else np.zeros(0, np.uint8)
-            if main.size:
-                z = np.concatenate([zz[i] for i in idx])
-                out.append(self._cctx.compress(main.tobytes() + varint.encode(z[z >= _ESC] - np.uint64(_ESC))))
-        return b"".join(out)
+        """The layout above for streams of any lengths."""
+        lengths = np.array([a.size for a in arrs], np.int64)
+        flat = np.concatenate(arrs) if arrs else np.zeros(0, np.int64)
+        return self._encode_flat(varint.zigzag(flat), lengths)
 
     def encode_columns(self, block: np.ndarray) -> bytes:
         """:meth:`encode` of the columns of ``block`` (equal-length streams), a few numpy calls
-        in all: the same bytes (a stream's mean byte is its exact integer sum over its length)."""
+        in all rather than a few a stream."""
         block = np.asarray(block)
         if block.ndim != 2 or block.dtype.kind not in "iu":
             raise SettingsError(f"a residual block must be a 2-D integer array, got {block.dtype} {block.shape}")
         if block.dtype == np.uint64 and block.size and int(block.max()) > np.iinfo(np.int64).max:
             raise SettingsError("residual values must fit in int64")
         length, count = block.shape
-        zz = varint.zigzag(block.astype(np.int64, copy=False))
+        flat = block.astype(np.int64, copy=False).T.ravel()  # stream after stream
+        return self._encode_flat(varint.zigzag(flat), np.full(count, length, np.int64))
+
+    def _encode_flat(self, zz: np.ndarray, lengths: np.ndarray) -> bytes:
+        """The layout above from every stream's zigzag values back to back (uint64) and the
+        streams' lengths. A stream's group comes from its mean byte, its exact integer sum over
+        its length (empty streams: group 0)."""
         mains = np.minimum(zz, np.uint64(_ESC)).astype(np.uint8)
-        if length:
-            groups = np.searchsorted(self._EDGES, mains.sum(axis=0, dtype=np.int64) / length).astype(np.uint8)
-        else:
-            groups = np.zeros(count, np.uint8)
-        out = [_pack2(groups)]
-        if length:
-            for g in range(4):
-                idx = np.flatnonzero(groups == g)
-                if idx.size:
-                    z = zz[:, idx].T.ravel()  # stream after stream
-                    main = mains[:, idx].T.tobytes()
-                    out.append(self._cctx.compress(main + varint.encode(z[z >= _ESC] - np.uint64(_ESC))))
+        starts = np.cumsum(lengths) - lengths
+        sums = np.concatenate([[0], np.cumsum(mains, dtype=np.int64)])
+        means = (sums[starts + lengths] - sums[starts]) / np.maximum(lengths, 1)
+        groups = np.searchsorted(self._EDGES, means).astype(np.uint8)
+        out = [varint.pack2(groups)]
+        for g in range(4):
+            idx = np.flatnonzero(groups == g)
+            n = lengths[idx]
+            total = int(n.sum())
+            if total:
+                at = np.repeat(starts[idx] - (np.cumsum(n) - n), n) + np.arange(total)  # the group's values in order
+                z = zz[at]
+                out.append(self._cctx.compress(mains[at].tobytes() + varint.encode(z[z >= _ESC] - np.uint64(_ESC))))
         return b"".join(out)
 
     def decode(self, data: bytes, lengths: Sequence[int]) -> list[np.ndarray]:
@@ -256,7 +252,7 @@ class ZstdStreamCoder:
         nhead = (lens.size + 3) // 4
         if len(rest) < nhead:
             raise CorruptClipError("truncated stream group table")
-        groups = _unpack2(rest[:nhead], lens.size)
+        groups = varint.unpack2(rest[:nhead], lens.size, "stream group table")
         rest = rest[nhead:]
         dctx = self._dctx
         out = []
@@ -301,21 +297,6 @@ def _escapes(content: np.ndarray, total: int) -> tuple[np.ndarray, np.ndarray]:
     """Positions of the escape bytes in ``content[:total]`` and the int64 values they stand for."""
     esc = np.flatnonzero(content[:total] == _ESC)
     return esc, varint.unzigzag(_decode_all(content[total:], esc.size) + np.uint64(_ESC))
-
-
-def _pack2(groups: np.ndarray) -> bytes:
-    g = np.zeros(-(-groups.size // 4) * 4, np.uint8)
-    g[: groups.size] = groups
-    g = g.reshape(-1, 4)
-    return (g[:, 0] | g[:, 1] << 2 | g[:, 2] << 4 | g[:, 3] << 6).astype(np.uint8).tobytes()
-
-
-def _unpack2(head: bytes, n: int) -> np.ndarray:
-    b = np.frombuffer(head, np.uint8)
-    g = np.stack([(b >> k) & 3 for k in (0, 2, 4, 6)], axis=1).ravel()
-    if g[n:].any():
-        raise CorruptClipError("nonzero padding in the stream group table")
-    return g[:n]
 
 
 # ---------------------------------------------------------------------------- rANS

@@ -148,6 +148,10 @@ class ByteWriter:
         """Raw little-endian array of a known length (the reader is told the count)."""
         self._parts.append(np.ascontiguousarray(a, dtype=dtype).tobytes())
 
+    def bytes(self, data: bytes) -> None:
+        """Bytes as they are (the reader is told the count)."""
+        self._parts.append(data)
+
     def getvalue(self) -> bytes:
         return b"".join(self._parts)
 
@@ -203,7 +207,7 @@ class ByteReader:
 
 # ---- FIXED channel values (version 2) ------------------------------------------------------
 
-# a value's kind, 2 bits each, four to a byte (the first value in the low bits)
+# a value's kind, 2 bits each (varint.pack2)
 _AS_PREDICTED, _DECIMAL, _FLOAT64 = 0, 1, 2
 
 
@@ -223,23 +227,21 @@ def write_fixed(w: ByteWriter, values: np.ndarray, predicted: np.ndarray) -> Non
             kinds[i] = _DECIMAL
             mantissas.append(parts[0])
             exponents.append(parts[1])
-    padded = np.zeros(-(-kinds.size // 4) * 4, np.uint8)
-    padded[: kinds.size] = kinds
-    w.array((padded.reshape(-1, 4) << np.array([0, 2, 4, 6], np.uint8)).sum(axis=1, dtype=np.uint8), "u1")
+    w.bytes(varint.pack2(kinds))
     w.ints(np.array(mantissas, np.int64))
     w.array(np.array(exponents, np.int8), "i1")
     w.array(vals[kinds == _FLOAT64], "<f8")
 
 
 def read_fixed(r: ByteReader, predicted: np.ndarray) -> np.ndarray:
-    """Inverse of :func:`write_fixed` (``predicted`` as written), in plain Python: a clip has
-    tens of FIXED values, where numpy's cost a call would double the header parse."""
+    """Inverse of :func:`write_fixed` (``predicted`` as written). The values go through Python
+    lists: a clip has tens of FIXED values, where numpy's cost a call would double the parse."""
     pred = np.asarray(predicted, np.float64).reshape(-1)
     n = pred.size
-    kinds = [(byte >> shift) & 3 for byte in r.bytes(-(-n // 4)) for shift in (0, 2, 4, 6)]
-    if any(kinds[n:]) or max(kinds, default=0) > _FLOAT64:
+    packed = varint.unpack2(r.bytes(-(-n // 4)), n, "FIXED value kinds of the coded clip header")
+    if packed.max(initial=0) > _FLOAT64:
         raise CorruptClipError("bad FIXED value kinds in the coded clip header")
-    del kinds[n:]
+    kinds = packed.tolist()
     decimals, floats = kinds.count(_DECIMAL), kinds.count(_FLOAT64)
     if not decimals and not floats:
         return pred.copy()

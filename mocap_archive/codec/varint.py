@@ -1,4 +1,5 @@
-"""The one LEB128 varint and zigzag of the codec (container headers and stream coders).
+"""The one LEB128 varint and zigzag of the codec (container headers and stream coders), and
+its one packing of 2-bit values (zstd stream groups, FIXED value kinds).
 
 LEB128: 7 bits a byte, low bits first, the high bit set on every byte but the last; at most
 10 bytes for a uint64. Zigzag maps signed integers to unsigned ones, small magnitudes to small
@@ -13,7 +14,7 @@ import numpy as np
 
 from mocap_archive.errors import CorruptClipError
 
-__all__ = ["MAX_BYTES", "zigzag", "unzigzag", "encode", "decode", "read_uint", "read_ints"]
+__all__ = ["MAX_BYTES", "zigzag", "unzigzag", "encode", "decode", "read_uint", "read_ints", "pack2", "unpack2"]
 
 MAX_BYTES = 10  # LEB128 bytes of a 64-bit value
 
@@ -101,3 +102,22 @@ def read_uint(data: bytes | memoryview, pos: int, what: str) -> tuple[int, int]:
                 raise CorruptClipError(f"{what} holds a malformed varint")
             return value, pos + i + 1
     raise CorruptClipError(f"{what} holds a malformed varint")
+
+
+def pack2(values: np.ndarray) -> bytes:
+    """Values 0..3, four to a byte, value ``i`` in bits ``2 * (i % 4)``; the last byte zero-padded."""
+    v = np.asarray(values, np.uint8).reshape(-1)
+    g = np.zeros(-(-v.size // 4) * 4, np.uint8)
+    g[: v.size] = v
+    g = g.reshape(-1, 4)
+    return (g[:, 0] | g[:, 1] << 2 | g[:, 2] << 4 | g[:, 3] << 6).astype(np.uint8).tobytes()
+
+
+def unpack2(data: bytes, count: int, what: str) -> np.ndarray:
+    """uint8 ``(count,)``: the inverse of :func:`pack2` over all of ``data``; nonzero padding
+    raises :class:`CorruptClipError` naming ``what`` was being read."""
+    b = np.frombuffer(data, np.uint8)
+    g = np.stack([(b >> k) & 3 for k in (0, 2, 4, 6)], axis=1).ravel()
+    if g[count:].any():
+        raise CorruptClipError(f"nonzero padding in the {what}")
+    return g[:count]
