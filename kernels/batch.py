@@ -25,7 +25,7 @@ import warp as wp
 if TYPE_CHECKING:
     from mocap_archive.clip import Clip
 
-__all__ = ["ClipBatch", "DeviceClipBatch", "warp_types", "starts", "gather"]
+__all__ = ["ClipBatch", "DeviceClipBatch", "warp_types", "starts", "gather", "scatter", "scatter_numpy"]
 
 _INT32_MAX = np.iinfo(np.int32).max
 
@@ -221,3 +221,27 @@ def gather(src: wp.array, index: np.ndarray) -> np.ndarray:
     wp.launch(gather_kernel, dim=len(index), inputs=[src, wp.array(np.asarray(index, np.int64), dtype=wp.int64, device=dev)],
               outputs=[dst], device=dev)
     return dst.numpy()
+
+
+@wp.kernel
+def scatter_kernel(index: wp.array(dtype=wp.int64), values: wp.array(dtype=wp.int64), dst: wp.array(dtype=wp.int64)):
+    i = wp.tid()
+    dst[index[i]] = values[i]
+
+
+def scatter(dst: wp.array, index: np.ndarray, values: np.ndarray) -> None:
+    """``dst[index] = values`` on an int64 device array, uploading only those values (not the
+    whole array): a batch's first values into its residual rows on a GPU. Indices must be
+    distinct and inside ``dst``."""
+    if not len(index):
+        return
+    dev = dst.device
+    wp.launch(scatter_kernel, dim=len(index),
+              inputs=[wp.array(np.asarray(index, np.int64), dtype=wp.int64, device=dev),
+                      wp.array(np.asarray(values, np.int64), dtype=wp.int64, device=dev)],
+              outputs=[dst], device=dev)
+
+
+def scatter_numpy(dst: np.ndarray, index: np.ndarray, values: np.ndarray) -> None:
+    """The reference of :func:`scatter`."""
+    dst[np.asarray(index, np.int64)] = values

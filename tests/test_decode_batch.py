@@ -144,6 +144,27 @@ def test_integration_matches_numpy(device, width):
         assert block.size == q.size
 
 
+def test_scatter_matches_numpy(device):
+    """``kernels.batch.scatter`` (a batch's first values into its residual rows on a GPU) writes
+    what its numpy reference writes and leaves every other value alone."""
+    import warp as wp
+
+    from mocap_archive.kernels.batch import scatter, scatter_numpy
+
+    rng = np.random.default_rng(3)
+    base = rng.integers(-(2**40), 2**40, 1000)
+    index = rng.choice(1000, 137, replace=False)
+    values = rng.integers(-(2**62), 2**62, 137)
+    dst = wp.array(base, dtype=wp.int64, device=device)
+    scatter(dst, index, values)
+    want = base.copy()
+    scatter_numpy(want, index, values)
+    np.testing.assert_array_equal(dst.numpy(), want)
+    assert not np.array_equal(want, base)
+    scatter(dst, np.zeros(0, np.int64), np.zeros(0, np.int64))  # nothing to write
+    np.testing.assert_array_equal(dst.numpy(), want)
+
+
 def _residuals(q: np.ndarray, preds: np.ndarray) -> np.ndarray:
     from mocap_archive.kernels.predict import residuals_numpy
 

@@ -28,6 +28,7 @@ import warp as wp
 from mocap_archive.codec.clips import CodedClip
 from mocap_archive.codec.entropy import LaneStreamCoder, ZstdStreamCoder
 from mocap_archive.errors import MocapArchiveError
+from mocap_archive.kernels.batch import scatter, scatter_numpy
 from mocap_archive.kernels.launch import Launcher
 from mocap_archive.kernels.symbols import SymbolArrays, decode_escapes, host_layout
 
@@ -127,22 +128,14 @@ def prepare_residuals(
     chosen = set(symbol_clips)
     ctx_clips = [i for i, c in enumerate(coded) if symbols and ctx_rows(c, int(lengths[i]))]
     on_device = set(ctx_clips)
-    total = int(res_start[-1])
-    res = buffers.alloc("res", wp.int64, total) if device.is_cpu else None
-    rows_of = (res.numpy() if res is not None else np.empty(total, np.int64)) if total else np.zeros(0, np.int64)
-    for i, c in enumerate(coded):
-        n = int(lengths[i])
-        if n and i not in chosen:
-            rows = rows_of[res_start[i] : res_start[i] + c.num_streams * n].reshape(c.num_streams, n)
-            if i in on_device:
-                rows[:, 0] = c.first
-                continue
-            try:
-                host_rows(c, n, rows)
-            except MocapArchiveError as exc:
-                failed[i] = str(exc)
-    if res is None:
-        res = wp.array(rows_of, dtype=wp.int64, device=device)
+    res = _host_decoded_rows(coded, lengths, res_start, chosen | on_device, buffers, host_rows, failed)
+    if ctx_clips:  # their rows start with the first values; the ctx kernels write the rest
+        at = np.concatenate([res_start[i] + np.arange(coded[i].num_streams) * int(lengths[i]) for i in ctx_clips])
+        values = np.concatenate([coded[i].first for i in ctx_clips])
+        if device.is_cpu:
+            scatter_numpy(res.numpy(), at, values)
+        else:
+            scatter(res, at, values)
     for fmt in dict.fromkeys(coded[i].coder.name for i in ctx_clips):  # one launch per ctx format
         picked = [i for i in ctx_clips if coded[i].coder.name == fmt]
         ctx = [coded[i] for i in picked]
@@ -170,6 +163,31 @@ def prepare_residuals(
         for g in np.flatnonzero(escapes.group_bad.numpy()[: len(g_clip)]):
             failed.setdefault(int(g_clip[g]), "damaged escape section in a zstd frame")
     return Residuals(res, buffers.put("rank", rank, wp.int32), buffers.put("first", first, wp.int64), escapes, failed)
+
+
+def _host_decoded_rows(
+    coded: Sequence[CodedClip], lengths: np.ndarray, res_start: np.ndarray, skip: set[int], buffers: Buffers,
+    host_rows: HostRows, failed: dict[int, str],
+) -> wp.array:
+    """``res`` with the rows of every clip not in ``skip`` decoded on the host (IK-predicted,
+    rANS, numpy's reference). On the CPU they are decoded in place; on a GPU into a host buffer
+    of their own, each then copied to its place: ``res`` of a batch of ctx clips is gigabytes
+    that the device fills, and is not uploaded (that upload was a third of a GPU batch decode)."""
+    total = int(res_start[-1])
+    res = buffers.alloc("res", wp.int64, total)
+    host = [i for i in range(len(coded)) if int(lengths[i]) and i not in skip]
+    own = res.numpy() if buffers.device.is_cpu else None
+    for i in host:
+        c, n = coded[i], int(lengths[i])
+        rows = own[res_start[i] : res_start[i + 1]] if own is not None else np.empty(c.num_streams * n, np.int64)
+        try:
+            host_rows(c, n, rows.reshape(c.num_streams, n))
+        except MocapArchiveError as exc:
+            failed[i] = str(exc)
+            continue
+        if own is None:
+            wp.copy(res, wp.array(rows, dtype=wp.int64, device="cpu", copy=False), dest_offset=int(res_start[i]), count=rows.size)
+    return res
 
 
 def _stage(buffers: Buffers, clips: list[tuple[int, list]], sizes: np.ndarray) -> wp.array:
