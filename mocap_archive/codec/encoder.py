@@ -71,8 +71,10 @@ class Encoder:
             timings: when given, seconds per stage are added to it (keys "analyse", "plan",
                 "search", "predict", "code"; the device is synchronised after each stage, and
                 CPU groups on several threads add up their threads' times).
-            threads: CPU groups in flight (Warp CPU devices); default the cores this process
-                may run on. A worker given one core (a Ray CPU actor) passes 1.
+            threads: groups in flight, each on a thread of its own. Warp CPU devices: default
+                the cores this process may run on (a Ray CPU actor given one core passes 1).
+                CUDA: default 1; more let one group's kernels run while another's host work
+                does.
         """
         dev = None if device is None else wp.get_device(device)
         results: list[EncodedClip | MocapArchiveError | None] = [None] * len(clips)
@@ -86,8 +88,12 @@ class Encoder:
                                          f"a clip may hold ({MAX_CLIP_VALUES:,}); split the take")
             else:
                 todo.append(i)
-        cores = threads if threads is not None else len(os.sched_getaffinity(0))
-        workers = 1 if dev is None or dev.is_cuda else max(1, min(int(cores), len(todo)))
+        if dev is None:
+            workers = 1
+        elif dev.is_cuda:
+            workers = max(1, int(threads)) if threads is not None else 1
+        else:
+            workers = max(1, min(int(threads if threads is not None else len(os.sched_getaffinity(0))), len(todo)))
         frames = sum(clips[i].num_frames for i in todo)
         per_group = min(max(1, int(max_frames)), -(-frames // workers) if frames else 1)
         groups = _groups([clips[i] for i in todo], per_group, _budget(dev, max_bytes) // workers)

@@ -27,7 +27,7 @@ from mocap_archive.errors import MocapArchiveError
 from mocap_archive.ids import PREDICTOR_IDS, REPRESENTATION_IDS
 from mocap_archive.metrics import acl_raw_bytes
 
-__all__ = ["EncodedClip", "EncodeError", "REPRESENTATION_MARGIN", "code"]
+__all__ = ["EncodedClip", "EncodeError", "REPRESENTATION_MARGIN", "DEVICE_CODED_WORKERS", "code"]
 
 _PREDICTOR_NAMES = {v: k for k, v in PREDICTOR_IDS.items()}
 
@@ -35,6 +35,12 @@ _PREDICTOR_NAMES = {v: k for k, v in PREDICTOR_IDS.items()}
 #: (zstd-3 ranked as zstd-19 on all 532 codings of the 266 dev clips at both metrics, 0.01 cm;
 #: at 0.02 one clip was coded in the larger form, at 0.005 five; 13 % of them are coded in both)
 REPRESENTATION_MARGIN = 0.03
+
+
+#: threads that assemble device-coded clips (headers, containers: Python under the GIL, which
+#: a pool only slows: the code stage of 30 CMU clips, ctx on the 2-core CPU, took 0.42 s on one
+#: thread and 0.45-0.47 s on two)
+DEVICE_CODED_WORKERS = 1
 
 
 class EncodeError(MocapArchiveError):
@@ -140,7 +146,8 @@ def code(
     :data:`REPRESENTATION_MARGIN` of the smallest estimate (where all estimates are equal, the
     same streams: no joint took the two-angle form, only the first). Other coders (ctx codes on
     the device, fast) code every candidate. One task a clip on a thread pool (zstd releases the
-    GIL), so a batch waits once, for its slowest clip.
+    GIL), so a batch waits once, for its slowest clip; device-coded clips are only assembled
+    here (:data:`DEVICE_CODED_WORKERS`).
     """
     cands = [_Candidate(p, coder) for p in ([candidates] if isinstance(candidates, Predicted) else candidates)]
     count = cands[0].predicted.quantized.plan.batch.num_clips if cands else 0
@@ -163,7 +170,7 @@ def code(
         assert best is not None
         return best
 
-    workers = min(32, os.cpu_count() or 1, count)
+    workers = min(DEVICE_CODED_WORKERS if cands and cands[0].on_device else 32, os.cpu_count() or 1, count)
     if workers <= 1:
         return [one(c) for c in range(count)]
     with ThreadPoolExecutor(workers) as pool:
