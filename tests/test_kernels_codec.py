@@ -424,6 +424,16 @@ def test_groups_and_options_do_not_change_results(warp_cpu, clips):
     assert whole[1].data == enc.encode(clips[1]).data
 
 
+@pytest.mark.parametrize("coder", ["zstd", "ctx"])
+def test_groups_in_flight_do_not_change_bytes(device, clips, coder):
+    """Groups encoded at once on threads of their own (``threads=``, on a GPU too) give the
+    bytes of one group at a time."""
+    enc = Encoder(CodecSettings(coder=coder))
+    one = enc.encode_batch(clips, device, threads=1)
+    spread = enc.encode_batch(clips, device, threads=3, max_frames=max(c.num_frames for c in clips))
+    assert [r.data for r in spread] == [r.data for r in one]
+
+
 def test_auto_representation_keeps_the_smaller(warp_cpu, clips):
     enc = Encoder(CodecSettings(representation="auto"))
     got = enc.encode_batch(clips[:2], warp_cpu)
