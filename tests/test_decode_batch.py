@@ -171,9 +171,14 @@ def _residuals(q: np.ndarray, preds: np.ndarray) -> np.ndarray:
     return np.stack([residuals_numpy(q[:, s : s + 1], int(p))[:, 0] for s, p in enumerate(preds)], axis=1)
 
 
-def test_decode_matches_numpy_reference(device, coded_items):
+@pytest.mark.parametrize("ctx_host_below", [0, 1 << 40], ids=["ctx-lanes-on-device", "ctx-lanes-on-host"])
+def test_decode_matches_numpy_reference(device, coded_items, ctx_host_below, monkeypatch):
     """Every mode (local, two-angle, IK, FIXED joints, 1-2 frames) against the numpy walk + FK,
-    to round-off (two-angle joints' swing normalisation amplifies it to about 1e-12)."""
+    to round-off (two-angle joints' swing normalisation amplifies it to about 1e-12). On a GPU,
+    ctx lanes decode there or (a small batch: ``CTX_HOST_BELOW``) on the host."""
+    from mocap_archive.codec import device_entropy as DE
+
+    monkeypatch.setattr(DE, "CTX_HOST_BELOW", ctx_host_below)
     batch = Decoder().decode_many(coded_items, device=device)
     assert not batch.failed
     ref = Decoder(use_kernels=False)

@@ -32,10 +32,14 @@ from mocap_archive.kernels.batch import scatter, scatter_numpy
 from mocap_archive.kernels.launch import Launcher
 from mocap_archive.kernels.symbols import SymbolArrays, decode_escapes, host_layout
 
-__all__ = ["Residuals", "prepare_residuals", "res_lengths", "as_symbols", "ctx_rows", "host_map"]
+__all__ = ["CTX_HOST_BELOW", "Residuals", "prepare_residuals", "res_lengths", "as_symbols", "ctx_rows", "host_map"]
 
 T = TypeVar("T")
 _SERIAL_BELOW = 16  # clips: fewer are not worth a thread hand-off
+#: ctx values of a GPU batch below which its lanes decode on the host, then upload: a GPU
+#: thread takes a lane of 16,384 values in about 12 ms (the ctx by-id decode on an H100: 12.4
+#: ms; on its host's CPU 4.4 ms)
+CTX_HOST_BELOW = 1 << 21
 _pool: ThreadPoolExecutor | None = None
 
 #: (clip, frames, rows (S, frames) int64) -> None: a clip's first values and residuals, on the host
@@ -127,6 +131,8 @@ def prepare_residuals(
     symbol_clips = [i for i, c in enumerate(coded) if symbols and as_symbols(c, int(lengths[i]))]
     chosen = set(symbol_clips)
     ctx_clips = [i for i, c in enumerate(coded) if symbols and ctx_rows(c, int(lengths[i]))]
+    if not device.is_cpu and sum(coded[i].num_streams * int(lengths[i]) for i in ctx_clips) < CTX_HOST_BELOW:
+        ctx_clips = []  # a GPU runs a lane on one slow thread: few lanes decode sooner on the host
     on_device = set(ctx_clips)
     res = _host_decoded_rows(coded, lengths, res_start, chosen | on_device, buffers, host_rows, failed)
     if ctx_clips:  # their rows start with the first values; the ctx kernels write the rest
