@@ -5,6 +5,7 @@ reference path of one clip.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -157,7 +158,7 @@ def parse_clip(
     if pred_ids.max(initial=0) > max(PREDICTOR_IDS.values()):
         raise CorruptClipError("unknown predictor id")
     first = r.ints(layout.num_streams)
-    direction = np.flatnonzero(layout.rot_mode == RotMode.DIRECTION)
+    direction = _layout_fact(layout, "direction", lambda: np.flatnonzero(layout.rot_mode == RotMode.DIRECTION))
     poles = np.zeros((skeleton.num_joints, 3))
     if len(direction) and c.version >= 2:
         poles[direction] = decode_poles(r.array(len(direction) * 2, "u1").reshape(-1, 2))
@@ -179,7 +180,8 @@ def parse_clip(
         ik = IKHeader(chains, modes, s_ee, r.ints(3 * len(modes)).reshape(-1, 3))
     r.done()
     return CodedClip(
-        layout, c.frames, frame_time, frame_time_text, fixed, steps, steps[_stream_groups(layout)], pred_ids,
+        layout, c.frames, frame_time, frame_time_text, fixed, steps, steps[_layout_fact(layout, "groups", layout.stream_groups)],
+        pred_ids,
         first, poles, coder, c.payload, ik,
     )
 
@@ -204,15 +206,18 @@ def _layout(skeleton: Skeleton, modes: np.ndarray, cache: dict[tuple[str, bytes]
     return layout
 
 
-_GROUPS_ATTR = "_decoder_stream_groups"
+_FACTS_ATTR = "_decoder_facts"
 
 
-def _stream_groups(layout: Layout) -> np.ndarray:
-    """``layout.stream_groups()``, kept on the (cached) layout: it is a Python loop over streams."""
-    groups = layout.__dict__.get(_GROUPS_ATTR)
-    if groups is None:
-        groups = layout.__dict__[_GROUPS_ATTR] = layout.stream_groups()
-    return groups
+def _layout_fact(layout: Layout, name: str, make: Callable[[], np.ndarray]) -> np.ndarray:
+    """``make()``, kept on the (cached) layout under ``name``: what every clip of a layout
+    shares (its streams' groups, a Python loop over streams; its DIRECTION joints) is worked
+    out once, not once a header."""
+    facts: dict[str, np.ndarray] = layout.__dict__.setdefault(_FACTS_ATTR, {})
+    value = facts.get(name)
+    if value is None:
+        value = facts[name] = make()
+    return value
 
 
 def decode_numpy(coded: CodedClip, frames: slice | None) -> DecodedClip:

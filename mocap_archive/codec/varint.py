@@ -113,11 +113,14 @@ def pack2(values: np.ndarray) -> bytes:
     return (g[:, 0] | g[:, 1] << 2 | g[:, 2] << 4 | g[:, 3] << 6).astype(np.uint8).tobytes()
 
 
+#: the four 2-bit values of every byte (one table lookup a header, not four shifts and a stack)
+_UNPACK2 = (np.arange(256, dtype=np.uint8)[:, None] >> np.array([0, 2, 4, 6], np.uint8)) & np.uint8(3)
+
+
 def unpack2(data: bytes, count: int, what: str) -> np.ndarray:
     """uint8 ``(count,)``: the inverse of :func:`pack2` over all of ``data``; nonzero padding
     raises :class:`CorruptClipError` naming ``what`` was being read."""
-    b = np.frombuffer(data, np.uint8)
-    g = np.stack([(b >> k) & 3 for k in (0, 2, 4, 6)], axis=1).ravel()
+    g = _UNPACK2[np.frombuffer(data, np.uint8)].reshape(-1)
     if g[count:].any():
         raise CorruptClipError(f"nonzero padding in the {what}")
     return g[:count]
