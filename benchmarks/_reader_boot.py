@@ -1,6 +1,6 @@
 """Imported by ``tuning.py``'s forkserver before it forks readers: Warp started on the CPU and
 the parse kernel loaded once, so each forked reader starts with both."""
 
-from mocap_archive.archive.pipeline import _init_reader
+from mocap_archive.archive.pipeline import init_reader
 
-_init_reader()
+init_reader()

@@ -27,7 +27,7 @@ import warp as wp
 from _common import RESULTS, best_time, device_name, md_table, write_results
 from throughput import base_inputs, replicate, sync
 
-from mocap_archive.archive.pipeline import _init_reader, read_source
+from mocap_archive.archive.pipeline import init_reader, read_source
 from mocap_archive.archive.sources import SourceFile
 from mocap_archive.bvh import parse_bvh_text
 from mocap_archive.codec import CodecSettings, Decoder, Encoder
@@ -87,7 +87,7 @@ def sweep_readers(workers: int) -> list[dict]:
         ctx = get_context(method)
         if method == "forkserver":
             ctx.set_forkserver_preload(["_reader_boot"])
-        pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_reader if method == "spawn" else None)
+        pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=init_reader if method == "spawn" else None)
         jobs = [pool.submit(read_source, i, SourceFile(files[i % len(files)], str(i))) for i in range(2 * workers)]
         jobs[0].result()
         first = time.perf_counter() - t0

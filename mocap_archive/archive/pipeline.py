@@ -80,8 +80,8 @@ if TYPE_CHECKING:
     from mocap_archive.codec import Encoder
 
 __all__ = [
-    "READ_AHEAD_BYTES", "PROCESS_POOL_MIN_BYTES", "PROCESS_POOL_MIN_WORKERS", "use_processes", "encode_depth", "ReadPool",
-    "run_pipeline"
+    "READ_AHEAD_BYTES", "PROCESS_POOL_MIN_BYTES", "PROCESS_POOL_MIN_WORKERS", "use_processes", "encode_depth", "init_reader",
+    "ReadPool", "run_pipeline"
 ]
 
 #: BVH text being read and parsed ahead of the driver at most (one file always goes)
@@ -97,7 +97,7 @@ def use_processes(workers: int, total_bytes: int) -> bool:
     return workers >= PROCESS_POOL_MIN_WORKERS and total_bytes >= PROCESS_POOL_MIN_BYTES
 
 
-def _init_reader() -> None:
+def init_reader() -> None:
     """A reader process parses on the CPU: hide the GPUs (no CUDA context per process), and
     load the parse kernel once. With the GPUs hidden, Warp's native init prints "CUDA error
     100: no CUDA-capable device" on a machine that has one (once per reader): its stderr is
@@ -138,7 +138,7 @@ class ReadPool:
         self.ahead = self.next = 0
         self.executor: Executor
         if processes:
-            self.executor = ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_init_reader)
+            self.executor = ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=init_reader)
             self._fill()
         else:
             import warp as wp
