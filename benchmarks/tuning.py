@@ -27,7 +27,7 @@ import warp as wp
 from _common import RESULTS, best_time, device_name, md_table, write_results
 from throughput import base_inputs, replicate, sync
 
-from mocap_archive.archive.pipeline import init_reader, read_source
+from mocap_archive.archive.pipeline import ReadPool, read_source
 from mocap_archive.archive.sources import SourceFile
 from mocap_archive.bvh import parse_bvh_text
 from mocap_archive.codec import CodecSettings, Decoder, Encoder
@@ -78,24 +78,40 @@ def sweep_ctx_route(items: list, device: str) -> list[dict]:
     return rows
 
 
+def _first_and_all(reads, t0: float) -> tuple[float, float]:
+    """Seconds from ``t0`` (before the pool started) to the first and to the last of ``reads``."""
+    it = iter(reads)
+    next(it)
+    first = time.perf_counter() - t0
+    for _ in it:
+        pass
+    return first, time.perf_counter() - t0
+
+
 def sweep_readers(workers: int) -> list[dict]:
+    """The pack's own read pool (spawned processes, ``pipeline.ReadPool``) against readers forked
+    from a forkserver that has Warp and the parse kernel loaded (``_reader_boot``)."""
     files = dev_bvh_files("cmu-cgspeed-120hz")
-    sys.path.insert(0, str(Path(__file__).resolve().parent))  # the forkserver imports _reader_boot from here
+    sources = [SourceFile(files[i % len(files)], str(i)) for i in range(2 * workers)]
+    sizes = [s.path.stat().st_size for s in sources]
     rows = []
-    for method in ("spawn", "forkserver"):
-        t0 = time.perf_counter()
-        ctx = get_context(method)
-        if method == "forkserver":
-            ctx.set_forkserver_preload(["_reader_boot"])
-        pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=init_reader if method == "spawn" else None)
-        jobs = [pool.submit(read_source, i, SourceFile(files[i % len(files)], str(i))) for i in range(2 * workers)]
-        jobs[0].result()
-        first = time.perf_counter() - t0
-        for j in jobs:
-            j.result()
-        rows.append({"start": method, "workers": workers, "first_s": first, "all_s": time.perf_counter() - t0})
-        pool.shutdown()
-        print(f"readers {method}: first file after {first:.2f} s", flush=True)
+    t0 = time.perf_counter()
+    pool = ReadPool(sources, sizes, workers, processes=True)
+    try:
+        first, whole = _first_and_all(pool, t0)
+    finally:
+        pool.close()
+    rows.append({"start": "spawn (ReadPool)", "workers": workers, "first_s": first, "all_s": whole})
+    sys.path.insert(0, str(Path(__file__).resolve().parent))  # the forkserver imports _reader_boot from here
+    ctx = get_context("forkserver")
+    ctx.set_forkserver_preload(["_reader_boot"])
+    t0 = time.perf_counter()
+    with ProcessPoolExecutor(workers, mp_context=ctx) as forked:
+        jobs = [forked.submit(read_source, i, s) for i, s in enumerate(sources)]
+        first, whole = _first_and_all((j.result() for j in jobs), t0)
+    rows.append({"start": "forkserver, Warp preloaded", "workers": workers, "first_s": first, "all_s": whole})
+    for r in rows:
+        print(f"readers {r['start']}: first file after {r['first_s']:.2f} s", flush=True)
     return rows
 
 

@@ -179,10 +179,9 @@ def parse_clip(
             raise CorruptClipError(f"bad end-effector step {s_ee!r}")
         ik = IKHeader(chains, modes, s_ee, r.ints(3 * len(modes)).reshape(-1, 3))
     r.done()
+    stream_steps = steps[_layout_fact(layout, "groups", layout.stream_groups)]
     return CodedClip(
-        layout, c.frames, frame_time, frame_time_text, fixed, steps, steps[_layout_fact(layout, "groups", layout.stream_groups)],
-        pred_ids,
-        first, poles, coder, c.payload, ik,
+        layout, c.frames, frame_time, frame_time_text, fixed, steps, stream_steps, pred_ids, first, poles, coder, c.payload, ik,
     )
 
 

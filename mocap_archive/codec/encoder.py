@@ -88,12 +88,9 @@ class Encoder:
                                          f"a clip may hold ({MAX_CLIP_VALUES:,}); split the take")
             else:
                 todo.append(i)
-        if dev is None:
-            workers = 1
-        elif dev.is_cuda:
-            workers = max(1, int(threads)) if threads is not None else 1
-        else:
-            workers = max(1, min(int(threads if threads is not None else len(os.sched_getaffinity(0))), len(todo)))
+        if threads is None:
+            threads = 1 if dev is None or dev.is_cuda else len(os.sched_getaffinity(0))
+        workers = 1 if dev is None else max(1, min(int(threads), len(todo)))
         frames = sum(clips[i].num_frames for i in todo)
         per_group = min(max(1, int(max_frames)), -(-frames // workers) if frames else 1)
         groups = _groups([clips[i] for i in todo], per_group, _budget(dev, max_bytes) // workers)
