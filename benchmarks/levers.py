@@ -12,9 +12,10 @@ Rows, each adding one lever to the row above:
 2. + per-stream predictor choice (last / linear / damped);
 3. + the verified gain search (one gain per clip loosens every step while the bound holds);
 4. + the representation per clip (local rotation vectors or two-angle, the smaller);
-5. + the ctx coder (context-modelled adaptive rANS) in place of zstd-19.
+5. + seekable segments (``codec.segments``: a cost in bytes, bought for partial decodes);
+6. + the ctx coder (context-modelled adaptive rANS) in place of zstd-19.
 
-Rows 1-4 end at the default settings; the off-axis twist lever (``codec.steps``) is on in every
+Rows 1-5 end at the default settings; the off-axis twist lever (``codec.steps``) is on in every
 row. Only sizes are measured (``bounds.py`` checks the bound). Writes ``results/levers.{json,md}``.
 
     python benchmarks/levers.py [--device cpu]
@@ -37,10 +38,11 @@ from mocap_archive.errors import MocapArchiveError
 TARGET_CM = 0.01
 LEVERS = [
     ("paper: two-angle, last-frame prediction, no gain search, zstd-19",
-     dict(representation="two-angle", predictor="last", gain_search=False)),
-    ("+ predictor per stream (auto)", dict(representation="two-angle", gain_search=False)),
-    ("+ verified gain search", dict(representation="two-angle")),
-    ("+ representation per clip (auto): the default", dict()),
+     dict(representation="two-angle", predictor="last", gain_search=False, segment_frames=0)),
+    ("+ predictor per stream (auto)", dict(representation="two-angle", gain_search=False, segment_frames=0)),
+    ("+ verified gain search", dict(representation="two-angle", segment_frames=0)),
+    ("+ representation per clip (auto)", dict(segment_frames=0)),
+    ("+ seekable segments (K = 1024 frames; a cost, for seeks): the default", dict()),
     ("+ ctx coder", dict(coder="ctx")),
 ]
 
@@ -105,8 +107,8 @@ def main() -> int:
         f"{len(sets['dev'])} dev clips, shell metric at 1e-4 of each clip's extent. Each row adds one "
         f"lever to the row above; the change is against that row. Run time {time.perf_counter() - started:.0f} s.",
         "", md_table(headers, [[r[h] for h in headers] for r in rows]), "",
-        "Not built, so not in the table: rate-optimal step allocation, RDO quantisation, "
-        "seekable segments (issue 12).",
+        "Not built, so not in the table: rate-optimal step allocation, RDO quantisation (issue 12). "
+        "Segments cost bytes only on clips of at least 2,048 frames (seek times: `segments.md`).",
     ])
     write_results("levers", {"device": f"encoder: Warp {args.device}; {cpu_name()}", "rows": rows}, body,
                   "What each size lever buys")

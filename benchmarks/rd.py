@@ -69,8 +69,9 @@ def code_all_predictors(clip, rep: str, eps: float, predictors: list[str]):
         enc = Encoder(settings.with_(predictor=p))
         predicted = predict(quantized, enc.settings)
         coded = code(predicted, enc.coder, eps)[0]
-        _, residuals = predicted.clip_streams(0, predicted.host_residuals()[0])
-        out[p] = (coded, np.stack(residuals[:streams], axis=1) if streams else np.zeros((clip.num_frames - 1, 0), np.int64), enc)
+        # the residual streams of the clip's segments one after the other (key frames left out)
+        residuals = np.concatenate([r for _, r in predicted.clip_streams(0, predicted.host_residuals()[0])])
+        out[p] = (coded, residuals[:, :streams], enc)  # the IK clips' end-effector streams follow
     return out
 
 

@@ -199,7 +199,8 @@ def stage_entropy(clips, settings) -> dict:
     coder = get_coder(settings.coder, **({"level": settings.zstd_level} if settings.coder == "zstd" else {}))
     s = settings.with_(gain_search=False)
     predicted = predict(search_gains(plan(analyse(clips), s, "local"), s), s)
-    streams_all = [predicted.clip_streams(c, block)[1] for c, block in enumerate(predicted.host_residuals())]
+    streams_all = [np.concatenate([r for _, r in predicted.clip_streams(c, block)])  # segments one after the other
+                   for c, block in enumerate(predicted.host_residuals())]
     values = sum(s.size for st in streams_all for s in st)
     coded = [coder.encode(st) for st in streams_all]
     t_enc = min(_timed(lambda: [coder.encode(st) for st in streams_all]) for _ in range(2))

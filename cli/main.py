@@ -327,6 +327,10 @@ def _codec_args(p: argparse.ArgumentParser, *, defaults: bool = True) -> None:
     p.add_argument("--coder", type=_coder, choices=coder_names(), default=default(d.coder),
                    help=f"entropy coder of the residual streams (default {d.coder}; rans needs "
                         "pip install 'mocap-archive[rans]')")
+    p.add_argument("--segment-frames", type=int, default=default(d.segment_frames), metavar="K",
+                   help=f"seekable segments: clips of at least 2K frames are cut into segments of about K "
+                        f"frames that decode on their own, so 'get --frames' reads only what it needs "
+                        f"(default {d.segment_frames}; 0: one segment a clip)")
 
 
 def _codec_values(args: argparse.Namespace) -> dict[str, Any]:
@@ -338,7 +342,7 @@ def _codec_values(args: argparse.Namespace) -> dict[str, Any]:
         values["shell_distance"] = _in_file_units(args.shell_distance, args.units, "--shell-distance")
     elif args.units is not None and (args.metric == "shell"):
         values["shell_distance"] = ACL_SHELL_DISTANCE_M / UNITS[args.units]
-    for name in ("metric", "representation", "predictor", "coder"):
+    for name in ("metric", "representation", "predictor", "coder", "segment_frames"):
         if getattr(args, name) is not None:
             values[name] = getattr(args, name)
     return values

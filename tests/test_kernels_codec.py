@@ -399,8 +399,8 @@ def test_device_coded_payloads_equal_the_per_clip_coder(device, clips, predictor
     predicted = predict(search_gains(plan(analyse(clips, device), settings, "two-angle"), settings), settings)
     coded = code(predicted, enc.coder, settings.error_bound)
     for c, (clip, res) in enumerate(zip(clips, coded)):
-        _, streams = predicted.clip_streams(c, predicted.host_residuals()[c])
-        assert unpack_container(res.data).payload == enc.coder.encode_columns(streams)
+        parts = predicted.clip_streams(c, predicted.host_residuals()[c])
+        assert unpack_container(res.data).payload == b"".join(enc.coder.encode_columns(s) for _, s in parts)
         assert decoded_error(enc, clip, res.data) <= settings.error_bound
 
 

@@ -14,8 +14,8 @@ any device.
 
 Every window of a batch has the same shape, so the flat sample arrays are ``(B, L, J)`` views:
 ``torch.from_dlpack(batch.positions)`` is a ``(B, L, J, 3)`` float64 tensor on the device.
-With the size issue's segments, a sampler could decode only the segments its windows touch
-instead of keeping whole clips.
+Clips cut into seekable segments (``codec.segments``) are integrated segment by segment; a
+window that crosses a segment boundary is rebuilt from both, in one launch all the same.
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ import numpy as np
 import warp as wp
 
 from mocap_archive.codec import Decoder
-from mocap_archive.codec.decode_batch import StreamBatch, integrate_coded
+from mocap_archive.codec.decode_batch import StreamBatch, integrate_coded, segment_pieces
 from mocap_archive.errors import ClipNotFoundError, CorruptClipError, SettingsError
 from mocap_archive.skeleton import Skeleton
 
@@ -110,9 +110,13 @@ class WindowSampler:
                 coded.append(decoder.parse(archive.coded_bytes(cid), self.skeleton, checked=True))
             except CorruptClipError as exc:
                 raise CorruptClipError(f"{cid}: {exc}") from None
-        self._streams: StreamBatch = integrate_coded(coded, frames[keep], device, None)
+        self._coded = coded
+        parts = [c.segment(j) for c in coded for j in range(c.num_segments)]
+        self._segment_base = np.cumsum([0] + [c.num_segments for c in coded])
+        self._streams: StreamBatch = integrate_coded(parts, [p.frames for p in parts], device, None)
         if self._streams.failed:
-            i, reason = min(self._streams.failed.items())
+            p, reason = min(self._streams.failed.items())
+            i = int(np.searchsorted(self._segment_base, p, side="right")) - 1
             raise CorruptClipError(f"{self.clip_ids[i]}: {reason}")
 
     @property
@@ -135,7 +139,10 @@ class WindowSampler:
 
     def _batch(self, clips: np.ndarray, starts: np.ndarray) -> WindowBatch:
         b, n, j = self.batch_size, self.length, self.skeleton.num_joints
-        out = self._streams.reconstruct(clips, starts, np.ones(b, np.int64), np.full(b, n, np.int64), self.world)
+        # a window that crosses into the next segment is rebuilt as two pieces, one after the other
+        sel, seg, first, step, count = segment_pieces(
+            self._coded, clips, starts, np.ones(b, np.int64), np.full(b, n, np.int64))
+        out = self._streams.reconstruct(self._segment_base[clips[sel]] + seg, first, step, count, self.world)
         shape = (b, n, j)
         return WindowBatch(
             out.rotations.reshape(shape), out.translations.reshape(shape),

@@ -17,15 +17,18 @@ from mocap_archive.codec.format import (
     MAX_CLIP_VALUES,
     PREDICTOR_IDS,
     REPRESENTATION_IDS,
+    SEGMENTS_VERSION,
     ByteReader,
     decode_poles,
     decode_step,
     read_fixed,
+    read_segments,
     unpack_container,
 )
 from mocap_archive.codec.layout import Layout, RotMode, StreamKind, TransMode
 from mocap_archive.codec.reconstruct import reconstruct
 from mocap_archive.errors import CorruptClipError
+from mocap_archive.ids import TEMPORAL_PREDICTORS
 from mocap_archive.kernels.fk import fk_numpy
 from mocap_archive.kernels.ik import ik_integrate_numpy
 from mocap_archive.kernels.predict import integrate_numpy
@@ -102,6 +105,13 @@ class CodedClip:
     coder: StreamCoder
     payload: bytes
     ik: IKHeader | None
+    #: seekable segments (``codec.segments``): their length (0: the clip is one segment), the
+    #: predictor ids ``(n - 1, S)`` of all but the first (whose are :attr:`predictors`), the
+    #: first integers ``(n, S)`` of all, and their payloads' offsets ``(n + 1,)`` in :attr:`payload`
+    segment_frames: int = 0
+    segment_predictors: np.ndarray | None = None
+    segment_first: np.ndarray | None = None
+    segment_ends: np.ndarray | None = None
 
     @property
     def num_streams(self) -> int:
@@ -111,9 +121,31 @@ class CodedClip:
         """Residual streams in the payload (the layout's, then 3 end-effector streams a chain)."""
         return self.num_streams + (3 * len(self.ik.modes) if self.ik else 0)
 
+    @property
+    def num_segments(self) -> int:
+        return 1 if self.segment_ends is None else len(self.segment_ends) - 1
+
+    def segment(self, j: int) -> "CodedClip":
+        """Segment ``j`` as a clip of its own (one segment): its frames, first integers,
+        predictor ids and payload."""
+        if self.segment_ends is None:
+            if j != 0:
+                raise IndexError(f"segment {j} of a clip of one segment")
+            return self
+        assert self.segment_first is not None and self.segment_predictors is not None
+        k = self.segment_frames
+        frames = min(k, self.frames - j * k)
+        return CodedClip(
+            self.layout, frames, self.frame_time, self.frame_time_text, self.fixed, self.group_steps, self.stream_steps,
+            self.predictors if j == 0 else self.segment_predictors[j - 1], self.segment_first[j], self.poles,
+            self.coder, self.payload[self.segment_ends[j] : self.segment_ends[j + 1]], None,
+        )
+
     def integers(self) -> np.ndarray:
         """int64 ``(F, S)`` integer streams, integrated in numpy: the reference path, and the
         path of IK-predicted clips (their chains integrate frame by frame on the host)."""
+        if self.segment_ends is not None:
+            return np.concatenate([self.segment(j).integers() for j in range(self.num_segments)])
         n = max(self.frames - 1, 0)
         if self.frames == 0:
             return np.zeros((0, self.num_streams), np.int64)
@@ -171,18 +203,27 @@ def parse_clip(
         if not np.all(norm > 0):
             raise CorruptClipError("bad two-angle pole (a zero vector)")
         poles[direction] = p / norm
+    segments = read_segments(r, c.frames, first, len(c.payload)) if c.version >= SEGMENTS_VERSION else ()
     ik = None
     chains, modes = _ik_chains(layout, pred_ids) if pred_ids.max(initial=0) >= PREDICTOR_IDS["ik"] else ([], ())
     if len(modes):
         s_ee = float(r.array(1, "<f8")[0])
         if not s_ee > 0:
             raise CorruptClipError(f"bad end-effector step {s_ee!r}")
+        if segments:
+            raise CorruptClipError("an IK-predicted clip cut into segments")
         ik = IKHeader(chains, modes, s_ee, r.ints(3 * len(modes)).reshape(-1, 3))
     r.done()
     stream_steps = steps[_layout_fact(layout, "groups", layout.stream_groups)]
-    return CodedClip(
+    coded = CodedClip(
         layout, c.frames, frame_time, frame_time_text, fixed, steps, stream_steps, pred_ids, first, poles, coder, c.payload, ik,
     )
+    if segments:
+        coded.segment_frames, ids, coded.segment_first, coded.segment_ends = segments
+        if ids.max(initial=0) > max(TEMPORAL_PREDICTORS):  # IK clips are never cut
+            raise CorruptClipError("unknown predictor id")
+        coded.segment_predictors = ids
+    return coded
 
 
 

@@ -32,7 +32,10 @@ from mocap_archive.skeleton import Skeleton
 if TYPE_CHECKING:
     from mocap_archive.codec.decoder import Decoder
 
-__all__ = ["DecodedBatch", "StreamBatch", "Frames", "Workspace", "decode_items", "decode_coded", "integrate_coded"]
+__all__ = [
+    "DecodedBatch", "StreamBatch", "Frames", "Workspace", "decode_items", "decode_coded", "integrate_coded",
+    "segment_pieces",
+]
 
 _INT32_MAX = np.iinfo(np.int32).max
 ERRORS = ("raise", "skip")
@@ -415,21 +418,71 @@ def _host_rows(c: CodedClip, length: int, rows: np.ndarray) -> None:
 # ---- whole decodes --------------------------------------------------------------------------------
 
 
+def segment_pieces(
+    coded: Sequence[CodedClip], clips: np.ndarray, first: np.ndarray, step: np.ndarray, count: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Frame selections ``first[i] + k * step[i]`` (``k < count[i]``) of clips
+    ``coded[clips[i]]``, cut where they cross from one seekable segment into the next.
+
+    Returns per piece, in selection order and then frame order: the selection ``i``, the
+    segment, the piece's first frame within the segment, its step and its count. A selection
+    of a clip of one segment (or of no frames) is one piece of segment 0, so a batch without
+    segments comes back as it went in."""
+    clips, first, step, count = (np.asarray(x, np.int64) for x in (clips, first, step, count))
+    n = len(clips)
+    k = np.array([coded[c].segment_frames or max(coded[c].frames, 1) for c in clips], np.int64)
+    if n == 0 or np.all(k >= np.array([max(coded[c].frames, 1) for c in clips])):
+        return np.arange(n), np.zeros(n, np.int64), first, step, count
+    backward = step < 0
+    last = first + np.maximum(count - 1, 0) * step
+    lo, hop = np.where(backward, last, first), np.abs(step)  # the frames in ascending order
+    j0, j1 = lo // k, np.maximum(lo, np.where(backward, first, last)) // k
+    pieces = j1 - j0 + 1
+    sel = np.repeat(np.arange(n), pieces)
+    offset = np.zeros(n + 1, np.int64)
+    np.cumsum(pieces, out=offset[1:])
+    seg = j0[sel] + np.arange(len(sel)) - offset[sel]
+    base = seg * k[sel]
+    # selected frames of the ascending order inside [base, base + k): indices [i0, i1)
+    i0 = np.maximum(0, -((lo[sel] - base) // hop[sel]))
+    i1 = np.minimum(count[sel], -((lo[sel] - base - k[sel]) // hop[sel]))
+    num = np.maximum(i1 - i0, 0)
+    keep = (num > 0) | (count[sel] == 0)
+    sel, seg, i0, num = sel[keep], seg[keep], i0[keep], num[keep]
+    local = lo[sel] + i0 * hop[sel] - seg * k[sel]
+    back = backward[sel]
+    local = np.where(back, local + np.maximum(num - 1, 0) * hop[sel], local)
+    if back.any():  # a backward selection visits its segments last to first
+        order = np.lexsort((np.where(back, -seg, seg), sel))
+        sel, seg, local, num = sel[order], seg[order], local[order], num[order]
+    return sel, seg, local, step[sel], num
+
+
 def decode_coded(
     coded: Sequence[CodedClip], frames: Sequence[slice | None], device: str, *, world: bool,
     workspace: Workspace | None, zstd_symbols: bool = True,
 ) -> DecodedBatch:
-    """Stages 2-4 for parsed clips: one output clip each, ``frames[c]`` of clip ``c``. Clips
-    found damaged get zero frames and a ``failed`` entry (position -> reason)."""
+    """Stages 2-4 for parsed clips: one output clip each, ``frames[c]`` of clip ``c``; of a
+    clip cut into segments only the segments those frames touch are decoded. Clips found
+    damaged get zero frames and a ``failed`` entry (position -> reason)."""
     spans = np.array([_span(c.frames, f) for c, f in zip(coded, frames)], np.int64).reshape(-1, 3)
-    streams = integrate_coded(coded, [_needed(tuple(s)) for s in spans], device, workspace, zstd_symbols=zstd_symbols)
-    spans[list(streams.failed), 2] = 0
-    out = streams.reconstruct(np.arange(len(coded)), spans[:, 0], spans[:, 1], spans[:, 2], world)
+    sel, seg, first, step, count = segment_pieces(coded, np.arange(len(coded)), spans[:, 0], spans[:, 1], spans[:, 2])
+    parts = [coded[i].segment(j) for i, j in zip(sel.tolist(), seg.tolist())]
+    needed = [_needed(s) for s in zip(first.tolist(), step.tolist(), count.tolist())]
+    streams = integrate_coded(parts, needed, device, workspace, zstd_symbols=zstd_symbols)
+    failed: dict[int, str] = {}
+    for p, reason in sorted(streams.failed.items()):
+        failed.setdefault(int(sel[p]), reason)
+    count = np.where(np.isin(sel, list(failed)), 0, count)
+    out = streams.reconstruct(np.arange(len(parts)), first, step, count, world)
+    clip_piece = np.searchsorted(sel, np.arange(len(coded) + 1))
+    joints = np.array([c.layout.skeleton.num_joints for c in coded], np.int64)
+    parents = _cat([c.layout.skeleton.parents for c in coded], ()).astype(np.int32)
     return DecodedBatch(
         [c.layout.skeleton for c in coded], [c.frame_time for c in coded], [c.frame_time_text for c in coded],
-        out.frame_start, _starts(streams.info[:, K.JOINTS].astype(np.int64), "joints"), out.sample_start,
-        streams.parents, out.rotations, out.translations, out.positions, out.world_rotations,
-        failed=dict(streams.failed), _host=dict(out.host),
+        out.frame_start[clip_piece], _starts(joints, "joints"), out.sample_start[clip_piece],
+        parents, out.rotations, out.translations, out.positions, out.world_rotations,
+        failed=failed, _host=dict(out.host),
     )
 
 

@@ -15,7 +15,9 @@ Versions (the header body's layout; a reader decodes every version up to its own
 newer ones): 1 stored FIXED channel values as float64 and two-angle poles as 3 float32s; 2
 stores each FIXED value as its prediction, its shortest decimal or its float64
 (:func:`write_fixed`: the same values in fewer bytes) and each pole as a 2-byte octahedral
-code (:func:`encode_poles`).
+code (:func:`encode_poles`); 3 (:data:`SEGMENTS_VERSION`, written only for clips cut into
+seekable segments, ``codec.segments``) adds the other segments' fields after the poles
+(:func:`write_segments`), the payload then being the segments' payloads one after the other.
 """
 
 from __future__ import annotations
@@ -49,6 +51,9 @@ __all__ = [
     "decode_poles",
     "encode_step",
     "decode_step",
+    "SEGMENTS_VERSION",
+    "write_segments",
+    "read_segments",
 ]
 
 #: values a clip may hold, frames x max(channels or streams, joints): 2^26, about 50 minutes of a
@@ -58,7 +63,9 @@ __all__ = [
 MAX_CLIP_VALUES = 1 << 26
 
 MAGIC = b"MCAC"
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3
+#: the version of clips cut into segments (others are written as version 2, byte for byte)
+SEGMENTS_VERSION = 3
 _FIXED = struct.Struct("<4sBBBBIII")
 _CHECK = 8
 _MAX_HEADER_BYTES = 1 << 28  # far above any real header (a few bytes per stream)
@@ -139,6 +146,10 @@ class ByteWriter:
         """Signed integers as zigzag LEB128 varints (count not stored)."""
         self._parts.append(varint.encode(varint.zigzag(values)))
 
+    def uints(self, values: np.ndarray) -> None:
+        """Unsigned integers as LEB128 varints (count not stored)."""
+        self._parts.append(varint.encode(np.asarray(values, np.uint64)))
+
     def text(self, s: str) -> None:
         b = s.encode("utf-8")
         self.uint(len(b))
@@ -170,6 +181,11 @@ class ByteReader:
         u, n = varint.decode(self._buf[self._pos :], count, "coded clip header")
         self._pos += n
         return varint.unzigzag(u)
+
+    def uints(self, count: int) -> np.ndarray:
+        u, n = varint.decode(self._buf[self._pos :], count, "coded clip header")
+        self._pos += n
+        return u
 
     def small_ints(self, count: int) -> list[int]:
         """:meth:`ints` as Python ints, read in Python: cheaper for a few tens of values."""
@@ -273,6 +289,47 @@ def _decimal(x: float) -> tuple[int, int] | None:
     if not -128 <= e <= 127 or m.bit_length() > 62 or float(f"{m}e{e}") != x:
         return None
     return m, e
+
+
+# ---- seekable segments (version 3) ------------------------------------------------------------
+
+
+def write_segments(
+    w: ByteWriter, length: int, ids: list[np.ndarray], firsts: list[np.ndarray], payloads: list[bytes]
+) -> None:
+    """The fields of a clip's segments after its first (whose ids and integers the header
+    holds already): the segment length, their predictor ids, their first integers as
+    differences from the previous segment's (a key frame is near the one before it in quiet
+    streams), and the payload lengths of all segments but the last."""
+    w.uint(length)
+    w.array(np.concatenate(ids[1:]), "u1")
+    w.ints(np.diff(np.stack(firsts), axis=0).ravel())
+    w.uints(np.array([len(p) for p in payloads[:-1]], np.uint64))
+
+
+def read_segments(
+    r: ByteReader, frames: int, first: np.ndarray, payload_bytes: int
+) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
+    """Inverse of :func:`write_segments`: (segment length, predictor ids ``(n - 1, S)``,
+    first integers ``(n, S)`` of all ``n`` segments, payload offsets ``(n + 1,)``)."""
+    length = r.uint()
+    if not 1 <= length < frames:
+        raise CorruptClipError(f"bad segment length {length} for a clip of {frames} frames")
+    n, streams = -(-frames // length), len(first)
+    ids = r.array((n - 1) * streams, "u1").reshape(n - 1, streams)
+    firsts = np.empty((n, streams), np.int64)
+    firsts[0] = first
+    firsts[1:] = r.ints((n - 1) * streams).reshape(n - 1, streams)
+    np.cumsum(firsts, axis=0, out=firsts)
+    sizes = r.uints(n - 1)
+    if np.any(sizes > payload_bytes):
+        raise CorruptClipError("segment payload lengths exceed the payload")
+    ends = np.zeros(n + 1, np.int64)
+    np.cumsum(sizes.astype(np.int64), out=ends[1:n])
+    ends[n] = payload_bytes
+    if np.any(np.diff(ends) < 0):
+        raise CorruptClipError("segment payload lengths exceed the payload")
+    return length, ids, firsts, ends
 
 
 # ---- two-angle poles (version 2): octahedral codes ------------------------------------------

@@ -7,6 +7,7 @@ from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
 from mocap_archive.codec.entropy import check_encoder
+from mocap_archive.codec.segments import DEFAULT_SEGMENT_FRAMES
 from mocap_archive.errors import SettingsError
 
 __all__ = ["CodecSettings", "REPRESENTATIONS", "PREDICTORS", "METRICS"]
@@ -39,6 +40,9 @@ class CodecSettings:
         zstd_level: zstd level for the "zstd" coder.
         gain_search: loosen all steps by one verified gain per clip (the bound still holds).
         ik_ee_step: end-effector grid step of the IK predictors, as a multiple of eps.
+        segment_frames: target frames of a seekable segment (``codec.segments``: clips of at
+            least twice as many frames are cut into segments that decode on their own); 0
+            keeps every clip one segment. IK-predicted clips are always one segment.
     """
 
     error_bound: float = 0.01
@@ -50,6 +54,7 @@ class CodecSettings:
     zstd_level: int = 19
     gain_search: bool = True
     ik_ee_step: float = 1.0
+    segment_frames: int = DEFAULT_SEGMENT_FRAMES
 
     def __post_init__(self) -> None:
         self._check_types()
@@ -71,6 +76,8 @@ class CodecSettings:
             raise SettingsError("zstd_level must be in 1..22")
         if not self.ik_ee_step > 0:
             raise SettingsError("ik_ee_step must be positive")
+        if self.segment_frames < 0:
+            raise SettingsError(f"segment_frames must be 0 (no segments) or positive, got {self.segment_frames}")
 
     def _check_types(self) -> None:
         """Settings also come from archive manifests: a wrong type is a SettingsError here,

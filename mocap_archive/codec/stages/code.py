@@ -1,8 +1,9 @@
 """Stage 5, coding: residual streams -> entropy-coded payload + header -> container bytes.
 
 Per clip: the header (frame time text, joint modes, FIXED values, step codes, predictor ids,
-first integers, two-angle poles, IK chain data) and the payload (the stream coder's bytes of
-the residual streams, each ``F - 1`` long), sealed in the checksummed container of
+first integers, two-angle poles, the other segments' predictor ids, first integers and payload
+lengths, IK chain data) and the payload (the stream coder's bytes of each segment's residual
+streams, each one frame shorter than its segment, one after the other), sealed in the checksummed container of
 :mod:`mocap_archive.codec.format`. A coder with a device path (``encode_strided``: the ctx
 coder) codes every clip's residuals where they are, in one launch, and only coded bytes and
 first integers come back to the host; other coders get each clip's residual block on a thread
@@ -20,7 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mocap_archive.codec.entropy import CODER_IDS, StreamCoder
-from mocap_archive.codec.format import ByteWriter, Container, pack_container, write_fixed
+from mocap_archive.codec.format import SEGMENTS_VERSION, ByteWriter, Container, pack_container, write_fixed, write_segments
 from mocap_archive.codec.layout import RotMode
 from mocap_archive.codec.stages.predict import Predicted
 from mocap_archive.errors import MocapArchiveError
@@ -74,7 +75,7 @@ class EncodedClip:
 
 class _Candidate:
     """One representation of a batch, ready to code clip by clip on any thread: its residual
-    blocks on the host, or (a device coder) its payloads and first integers."""
+    blocks on the host, or (a device coder) its segments' payloads and first integers."""
 
     def __init__(self, predicted: Predicted, coder: StreamCoder) -> None:
         self.predicted = predicted
@@ -87,37 +88,51 @@ class _Candidate:
             self.blocks = predicted.host_residuals()
         self.representation = REPRESENTATION_IDS[plan.representation]
 
+    def segments(self, c: int, coder: StreamCoder) -> list[tuple[np.ndarray, np.ndarray, bytes]]:
+        """Clip ``c``'s segments: (predictor ids, first integers, payload) each."""
+        predicted = self.predicted
+        ids = predicted.segment_ids(c)
+        ik = predicted.ik.get(c)
+        if self.on_device:
+            seg = predicted.segments
+            g = range(seg.clip_start[c], seg.clip_start[c + 1])
+            if ik is not None:
+                return [(ids[0], self.firsts[g[0]], coder.encode_columns(ik.residuals))]
+            return [(i, self.firsts[k], self.payloads[k]) for i, k in zip(ids, g)]
+        parts = predicted.clip_streams(c, self.blocks[c])
+        return [(i, first, coder.encode_columns(streams)) for i, (first, streams) in zip(ids, parts)]
+
     def clip(self, c: int, coder: StreamCoder, error_bound: float) -> EncodedClip | EncodeError:
         """Clip ``c`` coded with ``coder`` (the stage's coder, or its estimator on the host)."""
         predicted = self.predicted
         quantized = predicted.quantized
         plan = quantized.plan
-        b = plan.batch
         if quantized.failed[c]:
             return EncodeError(f"cannot meet error bound {error_bound:g}: its values are too large for steps that fine")
         clip = plan.analysis.clips[c]
         layout = plan.layouts[c].layout
         ik = predicted.ik.get(c)
-        if self.on_device:
-            first = self.firsts[c]
-            ids = predicted.predictors[b.stream_start[c] : b.stream_start[c + 1]] if ik is None else ik.predictors
-            payload = self.payloads[c] if ik is None else coder.encode_columns(ik.residuals)
-        else:
-            block = self.blocks[c]
-            first = block[0] if len(block) else np.zeros(layout.num_streams, np.int64)
-            ids, streams = predicted.clip_streams(c, block)
-            payload = coder.encode_columns(streams)
+        segments = self.segments(c, coder)
+        ids = [i for i, _, _ in segments]
+        firsts = [f for _, f, _ in segments]
+        payloads = [p for _, _, p in segments]
         w = ByteWriter()
         w.text(clip.frame_time_text)
         w.array(layout.rot_mode | (layout.trans_mode << 4), "u1")
         write_fixed(w, plan.fixed[c], layout.fixed_predictions)
         w.array(quantized.codes[plan.group_start[c] : plan.group_start[c + 1]], "<u2")
-        w.array(ids, "u1")
-        w.ints(first)
+        w.array(ids[0], "u1")
+        w.ints(firsts[0])
         w.array(plan.pole_codes[c][layout.rot_mode == RotMode.DIRECTION], "u1")
+        if len(segments) > 1:
+            write_segments(w, int(predicted.segments.length[c]), ids, firsts, payloads)
         header = w.getvalue() + (ik.header if ik is not None else b"")
-        data = pack_container(Container(CODER_IDS[coder.name], self.representation, clip.num_frames, header, payload))
-        counts = {_PREDICTOR_NAMES[int(i)]: int(n) for i, n in zip(*np.unique(ids, return_counts=True))}
+        payload = b"".join(payloads)
+        version = SEGMENTS_VERSION if len(segments) > 1 else 2  # unsegmented clips keep version 2's bytes
+        data = pack_container(Container(CODER_IDS[coder.name], self.representation, clip.num_frames, header, payload,
+                                        version))
+        all_ids = np.concatenate(ids)
+        counts = {_PREDICTOR_NAMES[int(i)]: int(n) for i, n in zip(*np.unique(all_ids, return_counts=True))}
         return EncodedClip(
             data=data,
             frames=clip.num_frames,
@@ -181,34 +196,25 @@ def _size(r: EncodedClip | EncodeError) -> float:
     return float(r.size) if isinstance(r, EncodedClip) else np.inf
 
 
-def _stream_layout(predicted: Predicted) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(start, length, stride) of every residual stream of the batch in ``predicted.residuals``:
-    frames 1 .. F - 1 of stream s of clip c (row 0 holds the first integers)."""
-    b = predicted.quantized.plan.batch
-    streams = np.diff(b.stream_start).astype(np.int64)
-    clip = np.repeat(np.arange(b.num_clips), streams)
-    local = np.arange(len(clip)) - b.stream_start[clip]
-    frames = np.diff(b.frame_start).astype(np.int64)[clip]
-    return b.value_start[clip] + streams[clip] + local, np.maximum(frames - 1, 0), np.maximum(streams[clip], 1)
-
-
 def _device_payloads(predicted: Predicted, coder: StreamCoder) -> list[bytes]:
-    """Every clip's payload, coded on the device straight from the residual array."""
+    """Every segment's payload, coded on the device straight from the residual array."""
     from mocap_archive.kernels.predict import StreamLayout
 
     plan = predicted.quantized.plan
-    layout = StreamLayout(*_stream_layout(predicted), device=plan.device)
-    return coder.encode_strided(predicted.residuals, layout, plan.batch.stream_start)
+    b = plan.batch
+    streams = np.diff(b.stream_start).astype(np.int64)
+    layout = StreamLayout(*predicted.segments.streams(b.value_start, streams, 1), device=plan.device)
+    return coder.encode_strided(predicted.residuals, layout, predicted.stream_start)
 
 
 def _first_rows(predicted: Predicted) -> list[np.ndarray]:
-    """Row 0 of every clip's residual block (its first integers, ``(S,)``): the only residuals
-    a device-coded clip downloads."""
+    """The first row of every segment (its integers, ``(S,)``): the only residuals a
+    device-coded clip downloads."""
     from mocap_archive.kernels.batch import gather
 
     b = predicted.quantized.plan.batch
     streams = np.diff(b.stream_start).astype(np.int64)
-    clip = np.repeat(np.arange(b.num_clips), streams)
-    index = b.value_start[clip] + np.arange(len(clip)) - b.stream_start[clip]
-    rows = gather(predicted.residuals, index)
-    return [rows[b.stream_start[c] : b.stream_start[c + 1]] for c in range(b.num_clips)]
+    start, _, _ = predicted.segments.streams(b.value_start, streams, 0)
+    rows = gather(predicted.residuals, start)
+    offsets = predicted.stream_start
+    return [rows[offsets[g] : offsets[g + 1]] for g in range(len(offsets) - 1)]

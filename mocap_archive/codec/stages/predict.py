@@ -1,6 +1,7 @@
 """Stage 4, prediction: integer streams -> residual streams, a temporal predictor per stream.
 
-``predictor="auto"`` picks per stream the cheapest of last (the paper's SPBLF), linear and
+Each seekable segment (``codec.segments``) is predicted on its own: its first frame is sent
+as is. ``predictor="auto"`` picks per stream and segment the cheapest of last (the paper's SPBLF), linear and
 damped (:func:`mocap_archive.kernels.predict.choose_predictors`: one thread per stream of the
 whole batch, closed loop in the integer domain); a named temporal predictor forces it. The
 IK predictors (``"ik"``, ``"ik-velocity"``, two-angle only, opt-in: on the dev clips they
@@ -17,6 +18,7 @@ import numpy as np
 
 from mocap_archive.codec.chains import chain_table, motion_chains
 from mocap_archive.codec.format import ByteWriter
+from mocap_archive.codec.segments import SegmentTable
 from mocap_archive.codec.settings import CodecSettings
 from mocap_archive.codec.stages.search import Quantized
 from mocap_archive.ids import LINEAR, PREDICTOR_IDS
@@ -42,14 +44,19 @@ class Predicted:
 
     Attributes:
         quantized: what was predicted.
-        predictors: uint8 ``(total_streams,)`` predictor id of every stream.
-        residuals: int64 ``(total_values,)`` in the layout of ``quantized.q``; row 0 of each
-            clip holds its first integers, row n >= 1 the residuals of frame n (numpy or on the
-            device).
-        ik: the clips coded with IK prediction, by clip index (they replace the above).
+        segments: the clips' seekable segments (``codec.segments``); prediction restarts at
+            each one's first frame.
+        predictors: uint8 ``(total segment streams,)``: the predictor id of every stream of
+            every segment (``segments.stream_start`` offsets).
+        residuals: int64 ``(total_values,)`` in the layout of ``quantized.q``; the row of each
+            segment's first frame holds its integers, every other row the residuals of its
+            frame (numpy or on the device).
+        ik: the clips coded with IK prediction, by clip index (one segment each; they
+            replace the above).
     """
 
     quantized: Quantized
+    segments: SegmentTable
     predictors: np.ndarray
     residuals: Any
     ik: dict[int, IkStreams] = field(default_factory=dict)
@@ -59,26 +66,48 @@ class Predicted:
         flat = self.residuals if self.quantized.plan.device is None else self.residuals.numpy()
         return self.quantized.plan.batch.split_values(flat)
 
-    def clip_streams(self, c: int, block: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Clip ``c``'s predictor ids and the residual streams its payload codes, as the
-        columns of an ``(F - 1, S)`` array (IK clips add their end-effector streams), from its
-        ``block``."""
+    def segment_ids(self, c: int) -> list[np.ndarray]:
+        """Clip ``c``'s predictor ids, one ``(S,)`` array a segment."""
         ik = self.ik.get(c)
-        b = self.quantized.plan.batch
-        ids = self.predictors[b.stream_start[c] : b.stream_start[c + 1]] if ik is None else ik.predictors
-        return ids, block[1:] if ik is None else ik.residuals
+        if ik is not None:
+            return [ik.predictors]
+        seg, start = self.segments, self.stream_start
+        return [self.predictors[start[g] : start[g + 1]] for g in range(seg.clip_start[c], seg.clip_start[c + 1])]
+
+    def clip_streams(self, c: int, block: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Clip ``c``'s segments from its ``block``: (first integers ``(S,)``, the residual
+        streams its payload codes as the columns of an ``(F_g - 1, S)`` array) each (IK clips
+        add their end-effector streams)."""
+        ik = self.ik.get(c)
+        if ik is not None:
+            return [(block[0], ik.residuals)]
+        seg = self.segments
+        out = []
+        for g in range(seg.clip_start[c], seg.clip_start[c + 1]):
+            a, n = int(seg.frame0[g]), int(seg.frames[g])
+            out.append((block[a], block[a + 1 : a + n]))
+        return out
+
+    @property
+    def stream_start(self) -> np.ndarray:
+        """int64 ``(N + 1,)``: offsets of each segment's streams in :attr:`predictors`."""
+        return self.segments.stream_start(np.diff(self.quantized.plan.batch.stream_start))
 
 
 def predict(quantized: Quantized, settings: CodecSettings) -> Predicted:
-    """Stage 4 of ``quantized`` with ``settings.predictor``."""
+    """Stage 4 of ``quantized`` with ``settings.predictor``, segment by segment."""
     plan = quantized.plan
     b = plan.batch
     name = settings.predictor
     forced = None if name == "auto" or name.startswith("ik") else PREDICTOR_IDS[name]
+    frames, streams = np.diff(b.frame_start).astype(np.int64), np.diff(b.stream_start).astype(np.int64)
+    segments = SegmentTable.of(frames, 0 if name.startswith("ik") else settings.segment_frames)
     if plan.device is None:
         residuals = np.zeros(b.num_values, np.int64)
         ids = []
-        for q, r in zip(b.split_values(quantized.q), b.split_values(residuals)):
+        blocks = list(zip(b.split_values(quantized.q), b.split_values(residuals)))
+        for c, a, n in zip(segments.clip, segments.frame0, segments.frames):
+            q, r = blocks[c][0][a : a + n], blocks[c][1][a : a + n]
             if forced is None:
                 pid, res = choose_predictors_numpy(q)
             else:
@@ -87,15 +116,11 @@ def predict(quantized: Quantized, settings: CodecSettings) -> Predicted:
             ids.append(pid.astype(np.uint8))
         predictors = np.concatenate(ids or [np.zeros(0, np.uint8)])
     else:
-        frames = np.diff(b.frame_start).astype(np.int64)
-        streams = np.diff(b.stream_start).astype(np.int64)
-        clip = np.repeat(np.arange(b.num_clips), streams)
-        local = np.arange(len(clip)) - b.stream_start[clip]
-        layout = StreamLayout(b.value_start[clip] + local, frames[clip], np.maximum(streams[clip], 1), device=plan.device)
+        layout = StreamLayout(*segments.streams(b.value_start, streams, 0), device=plan.device)
         residuals, ids_dev, _ = choose_predictors(quantized.q, layout, forced)
         predictors = ids_dev.numpy().astype(np.uint8)
     ik = _ik_streams(quantized, settings) if name.startswith("ik") else {}
-    return Predicted(quantized, predictors, residuals, ik)
+    return Predicted(quantized, segments, predictors, residuals, ik)
 
 
 def _ik_streams(quantized: Quantized, settings: CodecSettings) -> dict[int, IkStreams]:
