@@ -42,8 +42,7 @@ from mocap_archive.codec.entropy import (  # noqa: E402
     get_coder,
     per_stream_entropy_bits,
 )
-from mocap_archive.codec.format import ByteReader, unpack_container  # noqa: E402
-from mocap_archive.codec.layout import Layout  # noqa: E402
+from mocap_archive.codec.clips import parse_clip  # noqa: E402
 from mocap_archive.devdata import dev_bvh_root  # noqa: E402
 from mocap_archive.errors import MocapArchiveError, SettingsError  # noqa: E402
 from mocap_archive.kernels import ctxcoder as cc  # noqa: E402
@@ -131,15 +130,14 @@ class ClipStreams:
 
 
 def residual_streams(path: str, coded: EncodedClip, skeleton: Skeleton) -> ClipStreams:
-    c = unpack_container(coded.data)
-    r = ByteReader(c.header)
-    r.text()
-    modes = r.array(skeleton.num_joints, "u1")
-    layout = Layout(skeleton, modes & 0x0F, modes >> 4)
+    """The clip's residual streams as its payload codes them (its segments' one after the other)."""
     if any(v in coded.predictors for v in ("ik", "ik-velocity")):
         raise ValueError("IK end-effector streams are not read back here")
-    streams = coder_from_id(c.coder_id).decode(c.payload, [max(c.frames - 1, 0)] * layout.num_streams)
-    return ClipStreams(path, c.frames, streams, [s.kind.name for s in layout.streams], coded.payload_bytes)
+    clip = parse_clip(coded.data, skeleton)
+    parts = [seg.coder.decode(seg.payload, [max(seg.frames - 1, 0)] * seg.num_streams)
+             for seg in (clip.segment(j) for j in range(clip.num_segments))]
+    streams = [np.concatenate(column) for column in zip(*parts)]
+    return ClipStreams(path, clip.frames, streams, [s.kind.name for s in clip.layout.streams], coded.payload_bytes)
 
 
 def acl_sets(limit: int) -> dict[str, list[ClipStreams]]:

@@ -326,7 +326,8 @@ def stage_decode(archive_dir: Path, decodes: int, backends: list[str], counts: l
     probe = Decoder()
     coded = [probe.parse(*it) for it in items]
     t_parse = min(_timed(lambda: [probe.parse(*it) for it in items]) for _ in range(3))
-    t_zstd = min(_timed(lambda: [c.coder.decode(c.payload, [c.frames - 1] * c.num_streams) for c in coded])
+    segments = [c.segment(j) for c in coded for j in range(c.num_segments)]
+    t_zstd = min(_timed(lambda: [s.coder.decode(s.payload, [s.frames - 1] * s.num_streams) for s in segments])
                  for _ in range(3))
     host = {"parse_us_per_clip": 1e6 * t_parse / len(items), "zstd_us_per_clip": 1e6 * t_zstd / len(items)}
     streams = max(c.num_streams for c in coded)
