@@ -105,9 +105,9 @@ class CodedClip:
     coder: StreamCoder
     payload: bytes
     ik: IKHeader | None
-    #: seekable segments (``codec.segments``): their length (0: the clip is one segment), the
-    #: predictor ids ``(n - 1, S)`` of all but the first (whose are :attr:`predictors`), the
-    #: first integers ``(n, S)`` of all, and their payloads' offsets ``(n + 1,)`` in :attr:`payload`
+    #: seekable segments (``codec.segments``): their length (0: the clip is one segment), their
+    #: predictor ids and first integers ``(n, S)`` (:attr:`predictors` and :attr:`first` are
+    #: segment 0's), and their payloads' offsets ``(n + 1,)`` in :attr:`payload`
     segment_frames: int = 0
     segment_predictors: np.ndarray | None = None
     segment_first: np.ndarray | None = None
@@ -137,7 +137,7 @@ class CodedClip:
         frames = min(k, self.frames - j * k)
         return CodedClip(
             self.layout, frames, self.frame_time, self.frame_time_text, self.fixed, self.group_steps, self.stream_steps,
-            self.predictors if j == 0 else self.segment_predictors[j - 1], self.segment_first[j], self.poles,
+            self.segment_predictors[j], self.segment_first[j], self.poles,
             self.coder, self.payload[self.segment_ends[j] : self.segment_ends[j + 1]], None,
         )
 
@@ -186,10 +186,16 @@ def parse_clip(
     else:
         fixed = r.array(len(layout.fixed_columns()), "<f8")
     steps = decode_step(r.array(len(layout.groups), "<u2"))
-    pred_ids = r.array(layout.num_streams, "u1")
-    if pred_ids.max(initial=0) > max(PREDICTOR_IDS.values()):
-        raise CorruptClipError("unknown predictor id")
-    first = r.ints(layout.num_streams)
+    segments = read_segments(r, c.frames, layout.num_streams, len(c.payload)) if c.version >= SEGMENTS_VERSION else ()
+    if segments:
+        pred_ids, first = segments[1][0], segments[2][0]
+        if segments[1].max(initial=0) > max(TEMPORAL_PREDICTORS):  # IK-predicted clips are never cut
+            raise CorruptClipError("unknown predictor id")
+    else:
+        pred_ids = r.array(layout.num_streams, "u1")
+        if pred_ids.max(initial=0) > max(PREDICTOR_IDS.values()):
+            raise CorruptClipError("unknown predictor id")
+        first = r.ints(layout.num_streams)
     direction = _layout_fact(layout, "direction", lambda: np.flatnonzero(layout.rot_mode == RotMode.DIRECTION))
     poles = np.zeros((skeleton.num_joints, 3))
     if len(direction) and c.version >= 2:
@@ -203,7 +209,6 @@ def parse_clip(
         if not np.all(norm > 0):
             raise CorruptClipError("bad two-angle pole (a zero vector)")
         poles[direction] = p / norm
-    segments = read_segments(r, c.frames, first, len(c.payload)) if c.version >= SEGMENTS_VERSION else ()
     ik = None
     chains, modes = _ik_chains(layout, pred_ids) if pred_ids.max(initial=0) >= PREDICTOR_IDS["ik"] else ([], ())
     if len(modes):
@@ -219,10 +224,7 @@ def parse_clip(
         layout, c.frames, frame_time, frame_time_text, fixed, steps, stream_steps, pred_ids, first, poles, coder, c.payload, ik,
     )
     if segments:
-        coded.segment_frames, ids, coded.segment_first, coded.segment_ends = segments
-        if ids.max(initial=0) > max(TEMPORAL_PREDICTORS):  # IK clips are never cut
-            raise CorruptClipError("unknown predictor id")
-        coded.segment_predictors = ids
+        coded.segment_frames, coded.segment_predictors, coded.segment_first, coded.segment_ends = segments
     return coded
 
 

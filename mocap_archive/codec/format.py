@@ -16,7 +16,8 @@ newer ones): 1 stored FIXED channel values as float64 and two-angle poles as 3 f
 stores each FIXED value as its prediction, its shortest decimal or its float64
 (:func:`write_fixed`: the same values in fewer bytes) and each pole as a 2-byte octahedral
 code (:func:`encode_poles`); 3 (:data:`SEGMENTS_VERSION`, written only for clips cut into
-seekable segments, ``codec.segments``) adds the other segments' fields after the poles
+seekable segments, ``codec.segments``) writes every segment's predictor ids and first
+integers, with the segment length and payload lengths, where version 2 has the clip's
 (:func:`write_segments`), the payload then being the segments' payloads one after the other.
 """
 
@@ -182,10 +183,12 @@ class ByteReader:
         self._pos += n
         return varint.unzigzag(u)
 
-    def uints(self, count: int) -> np.ndarray:
-        u, n = varint.decode(self._buf[self._pos :], count, "coded clip header")
-        self._pos += n
-        return u
+    def small_uints(self, count: int) -> list[int]:
+        """``count`` unsigned varints as Python ints, read in Python (for a few values)."""
+        out = []
+        for _ in range(count):
+            out.append(self.uint())
+        return out
 
     def small_ints(self, count: int) -> list[int]:
         """:meth:`ints` as Python ints, read in Python: cheaper for a few tens of values."""
@@ -297,38 +300,40 @@ def _decimal(x: float) -> tuple[int, int] | None:
 def write_segments(
     w: ByteWriter, length: int, ids: list[np.ndarray], firsts: list[np.ndarray], payloads: list[bytes]
 ) -> None:
-    """The fields of a clip's segments after its first (whose ids and integers the header
-    holds already): the segment length, their predictor ids, their first integers as
-    differences from the previous segment's (a key frame is near the one before it in quiet
-    streams), and the payload lengths of all segments but the last."""
+    """A cut clip's predictor ids and first integers, in place of an uncut one's: the segment
+    length, every segment's predictor ids, every segment's first integers (the first segment's
+    as they are, the others' as differences from the previous segment's: a key frame is near
+    the one before it in quiet streams) in one varint run, and the payload lengths of all
+    segments but the last."""
     w.uint(length)
-    w.array(np.concatenate(ids[1:]), "u1")
-    w.ints(np.diff(np.stack(firsts), axis=0).ravel())
+    w.array(np.concatenate(ids), "u1")
+    keys = np.stack(firsts)
+    keys[1:] -= np.stack(firsts[:-1])
+    w.ints(keys.ravel())
     w.uints(np.array([len(p) for p in payloads[:-1]], np.uint64))
 
 
 def read_segments(
-    r: ByteReader, frames: int, first: np.ndarray, payload_bytes: int
+    r: ByteReader, frames: int, streams: int, payload_bytes: int
 ) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
-    """Inverse of :func:`write_segments`: (segment length, predictor ids ``(n - 1, S)``,
-    first integers ``(n, S)`` of all ``n`` segments, payload offsets ``(n + 1,)``)."""
+    """Inverse of :func:`write_segments`: (segment length, predictor ids ``(n, S)`` and first
+    integers ``(n, S)`` of all ``n`` segments, payload offsets ``(n + 1,)``)."""
     length = r.uint()
     if not 1 <= length < frames:
         raise CorruptClipError(f"bad segment length {length} for a clip of {frames} frames")
-    n, streams = -(-frames // length), len(first)
-    ids = r.array((n - 1) * streams, "u1").reshape(n - 1, streams)
-    firsts = np.empty((n, streams), np.int64)
-    firsts[0] = first
-    firsts[1:] = r.ints((n - 1) * streams).reshape(n - 1, streams)
+    n = -(-frames // length)
+    ids = r.array(n * streams, "u1").reshape(n, streams)
+    firsts = r.ints(n * streams).reshape(n, streams)
     np.cumsum(firsts, axis=0, out=firsts)
-    sizes = r.uints(n - 1)
-    if np.any(sizes > payload_bytes):
-        raise CorruptClipError("segment payload lengths exceed the payload")
+    sizes = r.small_uints(n - 1)
     ends = np.zeros(n + 1, np.int64)
-    np.cumsum(sizes.astype(np.int64), out=ends[1:n])
+    total = 0
+    for j, size in enumerate(sizes):
+        total += size
+        if total > payload_bytes:
+            raise CorruptClipError("segment payload lengths exceed the payload")
+        ends[j + 1] = total
     ends[n] = payload_bytes
-    if np.any(np.diff(ends) < 0):
-        raise CorruptClipError("segment payload lengths exceed the payload")
     return length, ids, firsts, ends
 
 

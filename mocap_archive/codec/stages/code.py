@@ -1,8 +1,8 @@
 """Stage 5, coding: residual streams -> entropy-coded payload + header -> container bytes.
 
 Per clip: the header (frame time text, joint modes, FIXED values, step codes, predictor ids,
-first integers, two-angle poles, the other segments' predictor ids, first integers and payload
-lengths, IK chain data) and the payload (the stream coder's bytes of each segment's residual
+first integers (with segments: their length, every segment's predictor ids and first integers,
+the payload lengths), two-angle poles, IK chain data) and the payload (the stream coder's bytes of each segment's residual
 streams, each one frame shorter than its segment, one after the other), sealed in the checksummed container of
 :mod:`mocap_archive.codec.format`. A coder with a device path (``encode_strided``: the ctx
 coder) codes every clip's residuals where they are, in one launch, and only coded bytes and
@@ -121,11 +121,12 @@ class _Candidate:
         w.array(layout.rot_mode | (layout.trans_mode << 4), "u1")
         write_fixed(w, plan.fixed[c], layout.fixed_predictions)
         w.array(quantized.codes[plan.group_start[c] : plan.group_start[c + 1]], "<u2")
-        w.array(ids[0], "u1")
-        w.ints(firsts[0])
-        w.array(plan.pole_codes[c][layout.rot_mode == RotMode.DIRECTION], "u1")
         if len(segments) > 1:
             write_segments(w, int(predicted.segments.length[c]), ids, firsts, payloads)
+        else:
+            w.array(ids[0], "u1")
+            w.ints(firsts[0])
+        w.array(plan.pole_codes[c][layout.rot_mode == RotMode.DIRECTION], "u1")
         header = w.getvalue() + (ik.header if ik is not None else b"")
         payload = b"".join(payloads)
         version = SEGMENTS_VERSION if len(segments) > 1 else 2  # unsegmented clips keep version 2's bytes
