@@ -157,11 +157,16 @@ def test_training_windows_cross_segments(tmp_path, device):
     archive = Archive.open(tmp_path / "lib.mca")
     whole = archive.decode_many(["long"], device=device).clip(0)
     crossed = 0
-    for batch in archive.windows(40, 16, seed=3, device=device, batches=3):
+    streamed = archive.windows(40, 16, seed=3, device=device, batches=3, resident=False)
+    for batch, other in zip(archive.windows(40, 16, seed=3, device=device, batches=3), streamed, strict=True):
         rot = batch.rotations.numpy()
         for b, start in enumerate(batch.starts):
             np.testing.assert_array_equal(rot[b], whole.rotations[start : start + 40])
             crossed += (start // 100) != ((start + 39) // 100)
+        # decoding only the touched segments a batch gives the same windows
+        assert other.starts.tolist() == batch.starts.tolist()
+        np.testing.assert_array_equal(other.rotations.numpy(), rot)
+        np.testing.assert_array_equal(other.positions.numpy(), batch.positions.numpy())
     assert crossed  # some windows did span two segments
 
 

@@ -273,13 +273,14 @@ class Archive:
 
     def windows(
         self, length: int, batch_size: int, *, seed: int = 0, device: str = "cpu", ids: Sequence[str] | None = None,
-        world: bool = True, batches: int | None = None,
+        world: bool = True, batches: int | None = None, resident: bool = True,
     ) -> WindowSampler:
         """Batches of random fixed-length windows of decoded frames as device arrays, for
         training: see :class:`~mocap_archive.archive.training.WindowSampler`."""
         from mocap_archive.archive.training import WindowSampler  # imports Warp
 
-        return WindowSampler(self, length, batch_size, seed=seed, device=device, ids=ids, world=world, batches=batches)
+        return WindowSampler(self, length, batch_size, seed=seed, device=device, ids=ids, world=world, batches=batches,
+                             resident=resident)
 
     def get_clip(self, clip_id: str, frames: slice | None = None) -> Clip:
         """A BVH-ready :class:`Clip` (write it with :func:`mocap_archive.bvh.write_bvh`)."""

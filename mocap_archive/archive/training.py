@@ -15,7 +15,9 @@ any device.
 Every window of a batch has the same shape, so the flat sample arrays are ``(B, L, J)`` views:
 ``torch.from_dlpack(batch.positions)`` is a ``(B, L, J, 3)`` float64 tensor on the device.
 Clips cut into seekable segments (``codec.segments``) are integrated segment by segment; a
-window that crosses a segment boundary is rebuilt from both, in one launch all the same.
+window that crosses a segment boundary is rebuilt from both, in one launch all the same. With
+``resident=False`` nothing is kept: each batch entropy-decodes and integrates only the segments
+its windows touch, so a library far larger than the device's memory can be sampled.
 """
 
 from __future__ import annotations
@@ -68,6 +70,10 @@ class WindowSampler:
         ids: the clips to draw from (default: all); they must share one skeleton.
         world: also give world positions and rotations (forward kinematics in the same launch).
         batches: stop after this many batches (default: never).
+        resident: integrate every clip once and keep its values on the device (fast batches,
+            8 bytes a stream a frame); False decodes, for each batch, only the seekable segments
+            its windows touch (memory bounded by the batch, for libraries larger than the
+            device; clips coded without segments are decoded whole). Same batches either way.
     """
 
     def __init__(
@@ -81,6 +87,7 @@ class WindowSampler:
         ids: Sequence[str] | None = None,
         world: bool = True,
         batches: int | None = None,
+        resident: bool = True,
     ) -> None:
         if length < 1 or batch_size < 1:
             raise SettingsError(f"window length and batch size must be >= 1, got {length} and {batch_size}")
@@ -111,17 +118,26 @@ class WindowSampler:
             except CorruptClipError as exc:
                 raise CorruptClipError(f"{cid}: {exc}") from None
         self._coded = coded
-        parts = [c.segment(j) for c in coded for j in range(c.num_segments)]
         self._segment_base = np.cumsum([0] + [c.num_segments for c in coded])
-        self._streams: StreamBatch = integrate_coded(parts, [p.frames for p in parts], device, None)
-        if self._streams.failed:
-            p, reason = min(self._streams.failed.items())
-            i = int(np.searchsorted(self._segment_base, p, side="right")) - 1
-            raise CorruptClipError(f"{self.clip_ids[i]}: {reason}")
+        self._device = wp.get_device(device)
+        self.resident = resident
+        self._streams: StreamBatch | None = None
+        if resident:
+            self._streams = self._integrate(np.arange(self._segment_base[-1]))
 
     @property
     def device(self) -> wp.Device:
-        return self._streams.device
+        return self._device
+
+    def _integrate(self, segments: np.ndarray) -> StreamBatch:
+        """Global segments ``segments`` (``_segment_base`` numbering) integrated on the device."""
+        clip = np.searchsorted(self._segment_base, segments, side="right") - 1
+        parts = [self._coded[c].segment(int(g - self._segment_base[c])) for c, g in zip(clip.tolist(), segments.tolist())]
+        streams = integrate_coded(parts, [p.frames for p in parts], self._device, None)
+        if streams.failed:
+            p, reason = min(streams.failed.items())
+            raise CorruptClipError(f"{self.clip_ids[clip[p]]}: {reason}")
+        return streams
 
     def draw(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         """(clip positions, start frames) of one batch's windows."""
@@ -142,7 +158,13 @@ class WindowSampler:
         # a window that crosses into the next segment is rebuilt as two pieces, one after the other
         sel, seg, first, step, count = segment_pieces(
             self._coded, clips, starts, np.ones(b, np.int64), np.full(b, n, np.int64))
-        out = self._streams.reconstruct(self._segment_base[clips[sel]] + seg, first, step, count, self.world)
+        segments = self._segment_base[clips[sel]] + seg
+        streams = self._streams
+        if streams is None:  # streaming: integrate just the segments these windows touch
+            segments, entry = np.unique(segments, return_inverse=True)
+            streams = self._integrate(segments)
+            segments = entry.reshape(-1)
+        out = streams.reconstruct(segments, first, step, count, self.world)
         shape = (b, n, j)
         return WindowBatch(
             out.rotations.reshape(shape), out.translations.reshape(shape),
