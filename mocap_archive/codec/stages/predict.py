@@ -12,6 +12,7 @@ host, over the chains of its layout.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -88,7 +89,7 @@ class Predicted:
             out.append((block[a], block[a + 1 : a + n]))
         return out
 
-    @property
+    @cached_property
     def stream_start(self) -> np.ndarray:
         """int64 ``(N + 1,)``: offsets of each segment's streams in :attr:`predictors`."""
         return self.segments.stream_start(np.diff(self.quantized.plan.batch.stream_start))
