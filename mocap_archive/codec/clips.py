@@ -215,8 +215,6 @@ def parse_clip(
         s_ee = float(r.array(1, "<f8")[0])
         if not s_ee > 0:
             raise CorruptClipError(f"bad end-effector step {s_ee!r}")
-        if segments:
-            raise CorruptClipError("an IK-predicted clip cut into segments")
         ik = IKHeader(chains, modes, s_ee, r.ints(3 * len(modes)).reshape(-1, 3))
     r.done()
     stream_steps = steps[_layout_fact(layout, "groups", layout.stream_groups)]

@@ -430,9 +430,9 @@ def segment_pieces(
     segments comes back as it went in."""
     clips, first, step, count = (np.asarray(x, np.int64) for x in (clips, first, step, count))
     n = len(clips)
-    k = np.array([coded[c].segment_frames or max(coded[c].frames, 1) for c in clips], np.int64)
-    if n == 0 or np.all(k >= np.array([max(coded[c].frames, 1) for c in clips])):
+    if not any(coded[c].segment_frames for c in set(clips.tolist())):
         return np.arange(n), np.zeros(n, np.int64), first, step, count
+    k = np.array([coded[c].segment_frames or max(coded[c].frames, 1) for c in clips], np.int64)
     backward = step < 0
     last = first + np.maximum(count - 1, 0) * step
     lo, hop = np.where(backward, last, first), np.abs(step)  # the frames in ascending order

@@ -326,13 +326,10 @@ def read_segments(
     firsts = r.ints(n * streams).reshape(n, streams)
     np.cumsum(firsts, axis=0, out=firsts)
     sizes = r.small_uints(n - 1)
+    if sum(sizes) > payload_bytes:  # Python ints: a damaged length cannot overflow here
+        raise CorruptClipError("segment payload lengths exceed the payload")
     ends = np.zeros(n + 1, np.int64)
-    total = 0
-    for j, size in enumerate(sizes):
-        total += size
-        if total > payload_bytes:
-            raise CorruptClipError("segment payload lengths exceed the payload")
-        ends[j + 1] = total
+    np.cumsum(sizes, out=ends[1:n])
     ends[n] = payload_bytes
     return length, ids, firsts, ends
 
