@@ -27,6 +27,7 @@ import hashlib
 import struct
 import threading
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 import zstandard
@@ -141,7 +142,7 @@ class ByteWriter:
         self._parts: list[bytes] = []
 
     def uint(self, v: int) -> None:
-        self._parts.append(varint.encode(np.array([v], dtype=np.uint64)))
+        self._parts.append(varint.encode_uint(int(v)))
 
     def ints(self, values: np.ndarray) -> None:
         """Signed integers as zigzag LEB128 varints (count not stored)."""
@@ -240,8 +241,9 @@ def write_fixed(w: ByteWriter, values: np.ndarray, predicted: np.ndarray) -> Non
     same = vals.view(np.int64) == np.asarray(predicted, np.float64).reshape(-1).view(np.int64)
     kinds = np.where(same, _AS_PREDICTED, _FLOAT64).astype(np.uint8)
     mantissas, exponents = [], []
+    bits = vals.view(np.int64)
     for i in np.flatnonzero(~same).tolist():
-        parts = _decimal(float(vals[i]))
+        parts = _decimal(int(bits[i]))
         if parts is not None:
             kinds[i] = _DECIMAL
             mantissas.append(parts[0])
@@ -276,9 +278,13 @@ def read_fixed(r: ByteReader, predicted: np.ndarray) -> np.ndarray:
     return np.array(out, np.float64)
 
 
-def _decimal(x: float) -> tuple[int, int] | None:
-    """``(m, e)`` with ``float(f"{m}e{e}")`` bit-identical to ``x``, from its shortest repr; None
-    where none fits (not finite, -0.0, a power of ten outside a signed byte)."""
+@lru_cache(maxsize=1 << 14)
+def _decimal(bits: int) -> tuple[int, int] | None:
+    """``(m, e)`` with ``float(f"{m}e{e}")`` bit-identical to the float64 of int64 ``bits``, from
+    its shortest repr; None where none fits (not finite, -0.0, a power of ten outside a signed
+    byte). Keyed by the bits, not the float (0.0 == -0.0), and cached: a batch's clips share
+    skeletons, so the same values recur clip after clip."""
+    x = float(np.int64(bits).view(np.float64))
     text = repr(x)
     if text in ("-0.0", "nan", "inf", "-inf"):
         return None

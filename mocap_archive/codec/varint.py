@@ -14,7 +14,7 @@ import numpy as np
 
 from mocap_archive.errors import CorruptClipError
 
-__all__ = ["MAX_BYTES", "zigzag", "unzigzag", "encode", "decode", "read_uint", "read_ints", "pack2", "unpack2"]
+__all__ = ["MAX_BYTES", "zigzag", "unzigzag", "encode", "encode_uint", "decode", "read_uint", "read_ints", "pack2", "unpack2"]
 
 MAX_BYTES = 10  # LEB128 bytes of a 64-bit value
 
@@ -31,28 +31,39 @@ def unzigzag(u: np.ndarray) -> np.ndarray:
     return (u >> np.uint64(1)).view(np.int64) ^ -(u & np.uint64(1)).view(np.int64)
 
 
+#: the smallest value of each length past one byte, and each byte's shift
+_LENGTH_STEPS = np.array([1 << (7 * k) for k in range(1, MAX_BYTES)], np.uint64)
+_SHIFTS = np.arange(0, 7 * MAX_BYTES, 7, dtype=np.uint64)
+_BYTE_POS = np.arange(MAX_BYTES)
+
+
 def encode(values: np.ndarray) -> bytes:
-    """LEB128 of unsigned values, back to back (one pass a byte position, so a short array of
-    small values costs a few numpy calls)."""
+    """LEB128 of unsigned values, back to back: every value's bytes as one row of a
+    ``(n, longest)`` table, in a fixed handful of numpy calls (a header writes a few short
+    arrays a clip, where the per-call cost is what counts)."""
     v = np.asarray(values, np.uint64).reshape(-1)
     if v.size == 0:
         return b""
-    nbytes = np.ones(v.size, np.int64)
-    for k in range(1, MAX_BYTES):
-        more = v >= np.uint64(1 << (7 * k))
-        if not more.any():
-            break
-        nbytes += more
-    if nbytes.max() == 1:
+    extra = np.searchsorted(_LENGTH_STEPS, v, side="right")  # bytes after the first
+    top = int(extra.max())
+    if top == 0:
         return v.astype(np.uint8).tobytes()
-    starts = np.cumsum(nbytes) - nbytes
-    out = np.empty(int(nbytes.sum()), np.uint8)
-    for j in range(int(nbytes.max())):
-        m = nbytes > j
-        byte = (v[m] >> np.uint64(7 * j)) & np.uint64(0x7F)
-        byte |= np.where(nbytes[m] - 1 > j, np.uint64(0x80), np.uint64(0))
-        out[starts[m] + j] = byte.astype(np.uint8)
-    return out.tobytes()
+    pos = _BYTE_POS[: top + 1]
+    table = (v[:, None] >> _SHIFTS[: top + 1]) & np.uint64(0x7F)
+    table |= np.where(pos < extra[:, None], np.uint64(0x80), np.uint64(0))
+    return table[pos <= extra[:, None]].astype(np.uint8).tobytes()
+
+
+def encode_uint(value: int) -> bytes:
+    """:func:`encode` of one value, in Python (a numpy call costs more than a short varint)."""
+    if not 0 <= value < 1 << 64:
+        raise ValueError(f"{value} is not a uint64")
+    out = bytearray()
+    while value >= 0x80:
+        out.append((value & 0x7F) | 0x80)
+        value >>= 7
+    out.append(value)
+    return bytes(out)
 
 
 def decode(buf: np.ndarray, count: int, what: str) -> tuple[np.ndarray, int]:

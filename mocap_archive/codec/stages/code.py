@@ -132,8 +132,8 @@ class _Candidate:
         version = SEGMENTS_VERSION if len(segments) > 1 else 2  # unsegmented clips keep version 2's bytes
         data = pack_container(Container(CODER_IDS[coder.name], self.representation, clip.num_frames, header, payload,
                                         version))
-        all_ids = np.concatenate(ids)
-        counts = {_PREDICTOR_NAMES[int(i)]: int(n) for i, n in zip(*np.unique(all_ids, return_counts=True))}
+        tally = np.bincount(np.concatenate(ids)).tolist()
+        counts = {_PREDICTOR_NAMES[i]: n for i, n in enumerate(tally) if n}
         return EncodedClip(
             data=data,
             frames=clip.num_frames,
