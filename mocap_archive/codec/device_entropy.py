@@ -41,6 +41,7 @@ _SERIAL_BELOW = 16  # clips: fewer are not worth a thread hand-off
 #: ms; on its host's CPU 4.4 ms)
 CTX_HOST_BELOW = 1 << 21
 _pool: ThreadPoolExecutor | None = None
+_WORKERS = min(32, os.cpu_count() or 1)
 
 #: (clip, frames, rows (S, frames) int64) -> None: a clip's first values and residuals, on the host
 HostRows = Callable[[CodedClip, int, np.ndarray], None]
@@ -85,8 +86,12 @@ def host_map(fn: Callable[[int], T], indices: Sequence[int]) -> list[T | MocapAr
     if len(indices) < _SERIAL_BELOW:
         return [safe(i) for i in indices]
     if _pool is None:
-        _pool = ThreadPoolExecutor(max_workers=min(32, os.cpu_count() or 1), thread_name_prefix="mocap-decode")
-    return list(_pool.map(safe, indices, chunksize=max(1, len(indices) // (4 * _pool._max_workers))))
+        _pool = ThreadPoolExecutor(max_workers=_WORKERS, thread_name_prefix="mocap-decode")
+    # a task a run of indices: a thread pool's map makes a future an item (its chunksize is
+    # for process pools), and a thousand futures cost more than the zstd calls they carry
+    size = -(-len(indices) // (4 * _WORKERS))
+    runs = [indices[k : k + size] for k in range(0, len(indices), size)]
+    return [r for run in _pool.map(lambda run: [safe(i) for i in run], runs) for r in run]
 
 
 @dataclass(frozen=True, eq=False)

@@ -93,8 +93,13 @@ def read_ints(data: bytes | memoryview, pos: int, count: int, what: str) -> tupl
     """``count`` zigzag LEB128 values at ``pos`` as Python ints, read in Python (for a few tens:
     fewer calls than :func:`decode`); returns (values, next position)."""
     out = []
+    n = len(data)
     for _ in range(count):
-        u, pos = read_uint(data, pos, what)
+        if pos < n and data[pos] < 0x80:  # one byte: most header values
+            u = data[pos]
+            pos += 1
+        else:
+            u, pos = read_uint(data, pos, what)
         out.append((u >> 1) ^ -(u & 1))
     return out, pos
 
@@ -102,9 +107,12 @@ def read_ints(data: bytes | memoryview, pos: int, count: int, what: str) -> tupl
 def read_uint(data: bytes | memoryview, pos: int, what: str) -> tuple[int, int]:
     """One LEB128 value at ``pos``, read in Python (a numpy call costs more than a short
     varint); returns (value, next position)."""
+    n = len(data)
+    if pos < n and data[pos] < 0x80:
+        return data[pos], pos + 1
     value = 0
     for i in range(MAX_BYTES):
-        if pos + i >= len(data):
+        if pos + i >= n:
             raise CorruptClipError(f"{what} is truncated")
         b = data[pos + i]
         value |= (b & 0x7F) << (7 * i)
