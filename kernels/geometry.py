@@ -28,6 +28,7 @@ __all__ = [
     "spherical_to_unit",
     "rotvec_to_quat",
     "continuous_rotvec",
+    "atan_ratio",
     "pole_frame_axes",
     "pole_from_moments",
     "swing_quat_numpy",
@@ -36,6 +37,7 @@ __all__ = [
     "direction_rotation_numpy",
     "spherical_to_unit_numpy",
     "continuous_rotvec_numpy",
+    "atan_ratio_numpy",
 ]
 
 # ---- Warp functions -----------------------------------------------------------------------
@@ -109,15 +111,41 @@ def rotvec_to_quat(r: wp.vec3d) -> wp.quatd:
     return wp.quatd(r[0] * k, r[1] * k, r[2] * k, wp.cos(half))
 
 
+#: ``atan(t) / t = sum_k (-1)**k t**(2k) / (2k + 1)``: on ``t**2 <= 1/16`` (rotations of up to
+#: 2 atan(1/4), 28 degrees: most joints of most frames) its first 13 terms leave a remainder
+#: below 1e-17, so the encoder's hottest map (a rotation vector a joint, a frame and a trial)
+#: needs no atan2, sqrt or division by |v| there. Kernel and twin add the terms in one order.
+ATAN_RATIO_TERMS = tuple((-1) ** k / (2 * k + 1) for k in range(13))
+ATAN_RATIO_MAX_T2 = 0.0625
+(_C0, _C1, _C2, _C3, _C4, _C5, _C6, _C7, _C8, _C9, _C10, _C11, _C12) = (wp.constant(wp.float64(c)) for c in ATAN_RATIO_TERMS)
+_W_T2_MAX = wp.constant(wp.float64(ATAN_RATIO_MAX_T2))
+
+
+@wp.func
+def atan_ratio(x: wp.float64) -> wp.float64:
+    """``atan(t) / t`` for ``x = t**2 <= 1/16`` (:func:`atan_ratio_numpy`), in Estrin form."""
+    x2 = x * x
+    x4 = x2 * x2
+    x8 = x4 * x4
+    a = (_C0 + _C1 * x) + (_C2 + _C3 * x) * x2
+    b = (_C4 + _C5 * x) + (_C6 + _C7 * x) * x2
+    c = (_C8 + _C9 * x) + (_C10 + _C11 * x) * x2
+    return (a + b * x4) + (c + _C12 * x4) * x8
+
+
 @wp.func
 def continuous_rotvec(q: wp.quatd) -> wp.vec3d:
     """Rotation vector with angle 2 atan2(|v|, w) in [0, 2 pi): no flip at half a turn
     (:func:`continuous_rotvec_numpy`)."""
     v = wp.vec3d(q[0], q[1], q[2])
-    s = wp.length(v)
+    w = q[3]
+    s2 = v[0] * v[0] + v[1] * v[1] + v[2] * v[2]
+    if w > wp.float64(0.0) and s2 <= _W_T2_MAX * (w * w):
+        return v * (wp.float64(2.0) * atan_ratio(s2 / (w * w)) / w)
+    s = wp.sqrt(s2)
     scale = wp.float64(2.0)
     if s >= wp.float64(1e-12):
-        scale = wp.float64(2.0) * wp.atan2(s, q[3]) / s
+        scale = wp.float64(2.0) * wp.atan2(s, w) / s
     return v * scale
 
 
@@ -193,10 +221,26 @@ def wrapped_twist_numpy(
     return 2.0 * np.arctan2(np.sum(d[..., :3] * u, axis=-1), d[..., 3])
 
 
+def atan_ratio_numpy(x: np.ndarray) -> np.ndarray:
+    """:func:`atan_ratio`, term for term."""
+    c = ATAN_RATIO_TERMS
+    x2 = x * x
+    x4 = x2 * x2
+    x8 = x4 * x4
+    a = (c[0] + c[1] * x) + (c[2] + c[3] * x) * x2
+    b = (c[4] + c[5] * x) + (c[6] + c[7] * x) * x2
+    d = (c[8] + c[9] * x) + (c[10] + c[11] * x) * x2
+    return (a + b * x4) + (d + c[12] * x4) * x8
+
+
 def continuous_rotvec_numpy(q: np.ndarray) -> np.ndarray:
     """Rotation vectors of quaternions ``(..., 4)``, angle 2 atan2(|v|, w) in [0, 2 pi)."""
     v = q[..., :3]
-    s = np.linalg.norm(v, axis=-1)
-    angle = 2.0 * np.arctan2(s, q[..., 3])
-    scale = np.where(s < 1e-12, 2.0, angle / np.where(s < 1e-12, 1.0, s))
-    return v * scale[..., None]
+    w = q[..., 3]
+    s2 = v[..., 0] * v[..., 0] + v[..., 1] * v[..., 1] + v[..., 2] * v[..., 2]
+    series = (w > 0.0) & (s2 <= ATAN_RATIO_MAX_T2 * (w * w))
+    w2 = np.where(series, w * w, 1.0)
+    near = 2.0 * atan_ratio_numpy(np.where(series, s2 / w2, 0.0)) / np.where(series, w, 1.0)
+    s = np.sqrt(s2)
+    far = np.where(s < 1e-12, 2.0, 2.0 * np.arctan2(s, w) / np.where(s < 1e-12, 1.0, s))
+    return v * np.where(series, near, far)[..., None]

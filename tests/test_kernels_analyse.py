@@ -121,6 +121,39 @@ def test_unwrap_kernel_is_np_unwrap(device):
         _same(got[s : s + len(seq)], np.unwrap(seq), device)
 
 
+def test_continuous_rotvec_kernel_matches_its_twin_and_the_atan2_form(device):
+    """Small rotations take the series branch (bit for bit the twin's on the CPU); every angle
+    and both signs of w give 2 atan2(|v|, w) v / |v| to round-off."""
+    import warp as wp
+
+    from mocap_archive.kernels.geometry import ATAN_RATIO_MAX_T2, continuous_rotvec, continuous_rotvec_numpy
+
+    @wp.kernel
+    def rotvecs(q: wp.array(dtype=wp.quatd), out: wp.array(dtype=wp.vec3d)):
+        i = wp.tid()
+        out[i] = continuous_rotvec(q[i])
+
+    rng = np.random.default_rng(7)
+    n = 20000
+    angle = np.concatenate([rng.uniform(0, 0.6, n // 2), rng.uniform(0, 2 * np.pi, n // 2), [0.0, 1e-13, 2 * np.arctan(0.25)]])
+    axis = rng.normal(size=(angle.size, 3))
+    axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+    q = np.concatenate([axis * np.sin(angle / 2)[:, None], np.cos(angle / 2)[:, None]], axis=1)
+    q[::7] *= -1.0  # the other hemisphere: w < 0 never takes the series
+    out = wp.empty(len(q), dtype=wp.vec3d, device=device)
+    wp.launch(rotvecs, dim=len(q), inputs=[wp.array(q, dtype=wp.quatd, device=device), out], device=device)
+    got, twin = out.numpy(), continuous_rotvec_numpy(q)
+    v, w = q[:, :3], q[:, 3]
+    s = np.linalg.norm(v, axis=1)
+    exact = v * np.where(s < 1e-12, 2.0, 2.0 * np.arctan2(s, w) / np.where(s < 1e-12, 1.0, s))[:, None]
+    np.testing.assert_allclose(twin, exact, rtol=0, atol=4e-15)
+    np.testing.assert_allclose(got, exact, rtol=0, atol=4e-15)
+    series = (w > 0) & (np.sum(v * v, axis=1) <= ATAN_RATIO_MAX_T2 * w * w)
+    assert 0.3 < series.mean() < 0.9  # both branches are exercised
+    if device == "cpu":
+        np.testing.assert_array_equal(got[series], twin[series])
+
+
 def test_wrapped_twist_is_the_twist_after_the_minimal_swing():
     """The twist part of ``world * reference^-1`` about ``u`` is the rotation about ``u`` left
     once the true rotation is swung minimally onto ``u`` (the definition), and rebuilds the
