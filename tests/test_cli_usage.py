@@ -69,6 +69,24 @@ def archive(src: Path, tmp_path_factory) -> Path:
 # ---- no traceback reaches a user ---------------------------------------------------------
 
 
+def test_a_clip_too_large_to_code_is_one_failed_line_without_numpy_warnings(src: Path, tmp_path: Path) -> None:
+    """Values near the float64 limit overflow in numpy on their way to the clip's clear error:
+    the user sees that error, not numpy's warnings, and the other clips are packed."""
+    lib = tmp_path / "lib"
+    for path in src.rglob("*.bvh"):
+        (lib / path.relative_to(src)).parent.mkdir(parents=True, exist_ok=True)
+        (lib / path.relative_to(src)).write_bytes(path.read_bytes())
+    lines = next(src.rglob("*.bvh")).read_text().splitlines(keepends=True)
+    at = [i for i, line in enumerate(lines) if line.strip().startswith("OFFSET")][1]  # a child joint's link
+    lines[at] = lines[at][: lines[at].index("OFFSET")] + "OFFSET 0 1e308 0\n"
+    (lib / "huge.bvh").write_text("".join(lines))
+    proc = cli("pack", str(lib), "-o", str(tmp_path / "out.mca"))
+    assert "Warning" not in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
+    failed = [line for line in proc.stderr.splitlines() if line.startswith("failed:")]
+    assert len(failed) == 1 and "huge.bvh" in failed[0], proc.stderr
+    assert f"{len(list(src.rglob('*.bvh')))} clips packed" in proc.stderr, proc.stderr
+
+
 def test_os_errors_are_one_line_exit_1(archive: Path) -> None:
     with open("/dev/full", "w") as full:  # every write: ENOSPC, as on a full disk
         proc = cli("get", str(archive), CLIP, "-o", "-", stdout=full)
