@@ -21,7 +21,6 @@ import secrets
 import sys
 import tempfile
 import time
-import warnings
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -888,8 +887,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(_join_dash_values(list(sys.argv[1:] if argv is None else argv)))
     debug = args.debug or os.environ.get(DEBUG_ENV, "") not in ("", "0")
     where = f"mocap-archive {args.command}"
-    if not debug:  # hostile values overflow in numpy on their way to a clear per-clip error: say only that
-        warnings.simplefilter("ignore", RuntimeWarning)
     try:
         return args.run(args)
     except _USAGE_ERRORS as exc:

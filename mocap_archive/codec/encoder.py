@@ -17,6 +17,7 @@ import time
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 
+import numpy as np
 import warp as wp
 
 from mocap_archive.clip import Clip
@@ -96,7 +97,11 @@ class Encoder:
         groups = _groups([clips[i] for i in todo], per_group, _budget(dev, max_bytes) // workers)
 
         def run(group: list[int]) -> None:
-            for k, res in zip(group, self._encode_group([clips[todo[k]] for k in group], dev, timings)):
+            # values near the float64 limit overflow on their way to the clip's EncodeError (a
+            # trial with a non-finite error fails): numpy's warnings about that are not news
+            with np.errstate(over="ignore", divide="ignore", invalid="ignore"):
+                encoded = self._encode_group([clips[todo[k]] for k in group], dev, timings)
+            for k, res in zip(group, encoded):
                 results[todo[k]] = res
 
         if workers <= 1 or len(groups) <= 1:

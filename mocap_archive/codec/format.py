@@ -238,10 +238,10 @@ def write_fixed(w: ByteWriter, values: np.ndarray, predicted: np.ndarray) -> Non
     byte), or else its 8 bytes. BVH files write such values as short decimals, most of them 0
     or the offset: 8 bytes each in version 1."""
     vals = np.asarray(values, np.float64).reshape(-1)
-    same = vals.view(np.int64) == np.asarray(predicted, np.float64).reshape(-1).view(np.int64)
+    bits = vals.view(np.int64)
+    same = bits == np.asarray(predicted, np.float64).reshape(-1).view(np.int64)
     kinds = np.where(same, _AS_PREDICTED, _FLOAT64).astype(np.uint8)
     mantissas, exponents = [], []
-    bits = vals.view(np.int64)
     for i in np.flatnonzero(~same).tolist():
         parts = _decimal(int(bits[i]))
         if parts is not None:

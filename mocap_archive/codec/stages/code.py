@@ -113,9 +113,7 @@ class _Candidate:
         layout = plan.layouts[c].layout
         ik = predicted.ik.get(c)
         segments = self.segments(c, coder)
-        ids = [i for i, _, _ in segments]
-        firsts = [f for _, f, _ in segments]
-        payloads = [p for _, _, p in segments]
+        ids, firsts, payloads = (list(part) for part in zip(*segments))
         w = ByteWriter()
         w.text(clip.frame_time_text)
         w.array(layout.rot_mode | (layout.trans_mode << 4), "u1")
