@@ -11,7 +11,9 @@ from hypothesis import strategies as st
 from mocap_archive.bvh import read_bvh, write_bvh
 from mocap_archive.codec import CodecSettings, decode, encode
 from mocap_archive.codec.entropy import get_coder
-from mocap_archive.codec.format import FORMAT_VERSION, MAGIC, PREDICTOR_IDS, REPRESENTATION_IDS, SEGMENTS_VERSION
+from mocap_archive.codec.format import (
+    FORMAT_VERSION, MAGIC, PREDICTOR_IDS, REPRESENTATION_IDS, SEGMENTED, SEGMENTS_VERSION,
+)
 from mocap_archive.errors import CorruptClipError, MocapArchiveError, SettingsError
 from mocap_archive.metrics import position_errors, shell_vertices
 from mocap_archive.rotations import quat_angle
@@ -188,8 +190,9 @@ def test_damaged_bytes_raise(walk):
 
 def test_format_constants_are_pinned():
     assert MAGIC == b"MCAC"
-    assert FORMAT_VERSION == 3
+    assert FORMAT_VERSION == 4
     assert SEGMENTS_VERSION == 3
+    assert SEGMENTED == 1
     assert REPRESENTATION_IDS == {"local": 0, "two-angle": 1}
     assert PREDICTOR_IDS == {"last": 0, "linear": 1, "damped": 2, "ik": 3, "ik-velocity": 4}
 

@@ -164,10 +164,10 @@ def test_entropy_functions() -> None:
 
 
 def test_registry_and_ids() -> None:
-    assert CODER_IDS == {"zstd": 1, "rans": 2, "ctx1": 3, "ctx": 4}  # format constants: never renumber
+    assert CODER_IDS == {"zstd1": 1, "rans": 2, "ctx1": 3, "ctx": 4, "zstd": 5}  # format constants: never renumber
     assert isinstance(get_coder(), ZstdStreamCoder)
     assert get_coder("zstd", level=3).level == 3
-    assert coder_from_id(1).name == "zstd"
+    assert coder_from_id(5).name == "zstd" and coder_from_id(1).name == "zstd1"
     assert coder_from_id(3).name == "ctx1" and coder_from_id(4).name == "ctx"
     with pytest.raises(SettingsError):
         get_coder("lzma")

@@ -1,7 +1,8 @@
 """Bytes written by a shipped version keep decoding (``tests/data/formats/``, see its README).
 
 The clips and the archive there were coded by commit bc0a4c8 (``tests/data/make_legacy.py``):
-ctx payloads of the first ctx format (coder id 3, now "ctx1") and zstd ones (id 1). Every test
+ctx payloads of the first ctx format (coder id 3, now "ctx1") and zstd ones (id 1, now "zstd1");
+those in ``formats/v3`` by commit 055dd7f: containers of versions 2 and 3 (segments). Every test
 regenerates the seeded synthetic clips they were coded from and checks the decode against them
 with the bound they were coded at; none holds a decoded number.
 """
@@ -24,6 +25,8 @@ from mocap_archive.codec.entropy import (
     CODER_IDS,
     Ctx1StreamCoder,
     CtxStreamCoder,
+    Zstd1StreamCoder,
+    ZstdStreamCoder,
     coder_from_id,
     coder_names,
     get_coder,
@@ -178,7 +181,8 @@ def test_a_version_1_header_keeps_its_fixed_values_and_poles() -> None:
     new = Encoder(CodecSettings(representation="two-angle")).encode(clip).data
     c = unpack_container(new)
     coded = parse_clip(new, sk)
-    assert c.version == 2 and len(coded.fixed) and (coded.layout.rot_mode == RotMode.DIRECTION).any()
+    assert c.version == 4 and not c.segmented  # version 2's header body
+    assert len(coded.fixed) and (coded.layout.rot_mode == RotMode.DIRECTION).any()
     r, w = ByteReader(c.header), ByteWriter()
     w.text(r.text())
     w.array(r.array(sk.num_joints, "u1"), "u1")
@@ -195,3 +199,81 @@ def test_a_version_1_header_keeps_its_fixed_values_and_poles() -> None:
     np.testing.assert_allclose(legacy.poles, coded.poles, atol=1e-7)
     a, b = Decoder().decode(old, sk), Decoder().decode(new, sk)
     np.testing.assert_allclose(a.rotations, b.rotations, atol=1e-5)
+
+
+# ---- containers of versions 2 and 3 (commit 055dd7f, ``formats/v3``): zstd frames with their magic
+
+V3 = FORMATS / "v3"
+V3_LEGACY = json.loads((V3 / "legacy.json").read_text())
+V3_CLIPS = sorted(V3_LEGACY["clips"])
+
+
+def _v3_source(name: str):
+    spec = V3_LEGACY["clips"][name]
+    clip = synthetic_humanoid(**spec["synthetic"], skeleton=humanoid_skeleton(**spec["skeleton"]))
+    return clip, CodecSettings.from_dict(spec["settings"]), (V3 / "clips" / f"{name}.mca").read_bytes()
+
+
+def test_the_v3_files_are_versions_2_and_3_with_zstd1_and_ctx() -> None:
+    """The set holds what it says: segmented clips in version 3, an uncut one in version 2, zstd
+    payloads under coder id 1 (frames with their magic: today's zstd, id 5, refuses them)."""
+    assert V3_LEGACY["written_by"].startswith("055dd7f") and V3_LEGACY["coder_ids"]["zstd"] == 1
+    for name in V3_CLIPS:
+        clip, _, data = _v3_source(name)
+        c = unpack_container(data)
+        assert c.coder_id == V3_LEGACY["clips"][name]["coder_id"]
+        assert (c.version, c.segmented) == ((3, True) if "segmented" in name else (2, False))
+        coded = parse_clip(data, clip.skeleton)
+        assert coded.num_segments > 1 if c.segmented else coded.num_segments == 1
+        if c.coder_id == 1:
+            assert isinstance(coded.coder, Zstd1StreamCoder)
+            with pytest.raises(CorruptClipError):
+                ZstdStreamCoder().decode(coded.segment(0).payload, [coded.segment(0).frames - 1] * coded.num_streams)
+
+
+@pytest.mark.parametrize("kernels", [True, False], ids=["kernels", "numpy"])
+@pytest.mark.parametrize("name", V3_CLIPS)
+def test_a_v3_clip_decodes_within_its_bound_whole_and_in_part(name: str, kernels: bool) -> None:
+    clip, settings, data = _v3_source(name)
+    decoder = Decoder(use_kernels=kernels)
+    whole = decoder.decode(data, clip.skeleton)
+    assert whole.rotations.shape[:2] == (clip.num_frames, clip.skeleton.num_joints)
+    assert _max_error(clip, whole, settings) <= settings.error_bound
+    part = slice(clip.num_frames // 3, clip.num_frames - 5, 3)  # across segment boundaries
+    np.testing.assert_array_equal(decoder.decode(data, clip.skeleton, frames=part).rotations, whole.rotations[part])
+
+
+def test_a_v3_archive_verifies_decodes_and_takes_version_4_clips(tmp_path: Path) -> None:
+    """An archive of version 2 and 3 zstd clips (id 1) opens and verifies; an append writes
+    version 4 (zstd id 5) beside them; one batch decodes all of them within their bound."""
+    root = shutil.copytree(V3 / "archive", tmp_path / "v3")
+    spec = V3_LEGACY["archive"]
+    settings = CodecSettings.from_dict(spec["settings"])
+    archive = Archive.open(root)
+    assert sorted(archive.clip_ids) == sorted(spec["clips"]) and archive.verify().ok
+    versions = {cid: unpack_container(archive.coded_bytes(cid)) for cid in spec["clips"]}
+    assert {c.coder_id for c in versions.values()} == {1} and {c.version for c in versions.values()} == {2, 3}
+    originals = {cid: synthetic_humanoid(**args) for cid, args in spec["clips"].items()}
+    originals["extra"] = synthetic_humanoid(seed=8, frames=60, fps=30.0, style="walk")
+    write_bvh(originals["extra"], tmp_path / "extra.bvh")
+    append(root, [tmp_path / "extra.bvh"])
+    archive = Archive.open(root)
+    new = unpack_container(archive.coded_bytes("extra"))
+    assert (new.version, new.coder_id) == (4, CODER_IDS["zstd"]) == (4, 5) and archive.verify().ok
+    ids = sorted(originals)
+    batch = archive.decode_many(ids)
+    for c, cid in enumerate(ids):
+        assert _max_error(originals[cid], archive.decode(cid), settings) <= settings.error_bound
+        assert _max_error(originals[cid], batch.clip(c), settings) <= settings.error_bound
+
+
+def test_zstd_now_writes_version_4_magicless_and_zstd1_only_decodes() -> None:
+    clip = synthetic_humanoid(seed=6, frames=40, fps=30.0)
+    data = Encoder(CodecSettings()).encode(clip).data
+    c = unpack_container(data)
+    assert (c.version, c.coder_id) == (4, 5)
+    assert b"\x28\xb5\x2f\xfd" not in data  # no zstd frame keeps its magic
+    assert "zstd1" not in coder_names() and "zstd" in coder_names()
+    for refuse in (lambda: get_coder("zstd1").encode([np.arange(5)]), lambda: CodecSettings(coder="zstd1")):
+        with pytest.raises(SettingsError, match="read-only legacy format.*use 'zstd'"):
+            refuse()

@@ -3,6 +3,8 @@ the segments they touch, on the CPU and (when present) CUDA."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
@@ -12,7 +14,7 @@ from mocap_archive.bvh import write_bvh
 from mocap_archive.codec import CodecSettings, Decoder, Encoder
 from mocap_archive.codec.clips import parse_clip
 from mocap_archive.codec.decode_batch import segment_pieces
-from mocap_archive.codec.format import SEGMENTS_VERSION, Container, pack_container, unpack_container
+from mocap_archive.codec.format import pack_container, unpack_container
 from mocap_archive.codec.segments import SegmentTable, segment_length, segment_starts
 from mocap_archive.errors import CorruptClipError
 from mocap_archive.synthetic import synthetic_humanoid
@@ -48,7 +50,7 @@ def test_cut_keeps_segments_long(frames, target):
 
 def test_segmented_clip_decodes_to_the_same_values(coded, clip):
     _, seg, one = coded
-    assert unpack_container(seg).version == SEGMENTS_VERSION
+    assert unpack_container(seg).segmented and not unpack_container(one).segmented
     assert parse_clip(seg, clip.skeleton).num_segments == len(segment_starts(FRAMES, segment_length(FRAMES, K))) - 1
     for use_kernels in (False, True):
         decoder = Decoder(use_kernels=use_kernels)
@@ -91,10 +93,11 @@ def test_partial_decode_reads_only_its_segments(coded, clip):
 
 
 def test_short_clips_keep_their_bytes():
-    """A clip shorter than two segments is coded as before segments existed (version 2)."""
+    """A clip shorter than two segments is coded as before segments existed (version 2's header
+    body: the container says it is not segmented)."""
     short = synthetic_humanoid(seed=1, frames=2 * K - 1)
     a, b = (Encoder(CodecSettings(segment_frames=k)).encode(short).data for k in (K, 0))
-    assert a == b and unpack_container(a).version == 2
+    assert a == b and not unpack_container(a).segmented
 
 
 def test_devices_code_segments_alike(clip, device):
@@ -183,7 +186,7 @@ def test_damaged_segment_fields_are_refused(coded, clip, data):
         header[pos] = data.draw(st.integers(0, 255))
     else:
         del header[pos:]
-    bad = pack_container(Container(c.coder_id, c.representation_id, c.frames, bytes(header), c.payload, c.version))
+    bad = pack_container(replace(c, header=bytes(header)))
     for use_kernels in (False, True):
         try:
             out = Decoder(use_kernels=use_kernels).decode(bad, clip.skeleton, frames=slice(150, 420))

@@ -17,7 +17,6 @@ from mocap_archive.codec.format import (
     MAX_CLIP_VALUES,
     PREDICTOR_IDS,
     REPRESENTATION_IDS,
-    SEGMENTS_VERSION,
     ByteReader,
     decode_poles,
     decode_step,
@@ -186,7 +185,7 @@ def parse_clip(
     else:
         fixed = r.array(len(layout.fixed_columns()), "<f8")
     steps = decode_step(r.array(len(layout.groups), "<u2"))
-    segments = read_segments(r, c.frames, layout.num_streams, len(c.payload)) if c.version >= SEGMENTS_VERSION else ()
+    segments = read_segments(r, c.frames, layout.num_streams, len(c.payload)) if c.segmented else ()
     if segments:
         pred_ids, first = segments[1][0], segments[2][0]
         if segments[1].max(initial=0) > max(TEMPORAL_PREDICTORS):  # IK-predicted clips are never cut

@@ -2,8 +2,8 @@
 
 The caller knows every stream's length, so coded bytes never store lengths. Three coders encode:
 
-* :class:`ZstdStreamCoder` (default, id 1): zigzag bytes + LEB128 escapes, a zstd frame per
-  magnitude group of streams.
+* :class:`ZstdStreamCoder` (default, id 5): zigzag bytes + LEB128 escapes, a zstd frame
+  (without its 4-byte magic) per magnitude group of streams.
 * :class:`RansStreamCoder` (id 2): a per-stream discretised Laplace model (1 byte) coded with
   rANS via the optional ``constriction`` package; wins on short clips where zstd cannot
   learn the statistics.
@@ -12,9 +12,11 @@ The caller knows every stream's length, so coded bytes never store lengths. Thre
   12 % smaller than zstd-19 on the dev clips, its decode about 1.5x zstd's on one CPU core
   (``benchmarks/results/coder.md``).
 
-and one decodes only: :class:`Ctx1StreamCoder` (id 3, "ctx1"), the binary range coder that
-``ctx`` was up to commit bc0a4c8 (:mod:`mocap_archive.kernels.ctxcoder_v1`), so archives of that
-time still decode. Both ctx formats share :class:`LaneStreamCoder`'s lanes and batch decode.
+and two decode only, so archives of their time still decode: :class:`Ctx1StreamCoder` (id 3,
+"ctx1"), the binary range coder that ``ctx`` was up to commit bc0a4c8
+(:mod:`mocap_archive.kernels.ctxcoder_v1`), and :class:`Zstd1StreamCoder` (id 1, "zstd1"),
+``zstd`` up to container version 4, its frames with their magic. Both ctx formats share
+:class:`LaneStreamCoder`'s lanes and batch decode.
 
 :func:`entropy_bits` and :func:`per_stream_entropy_bits` give the order-0 bounds that
 benchmarks compare coded sizes against.
@@ -42,6 +44,7 @@ __all__ = [
     "LaneStreamCoder",
     "CtxStreamCoder",
     "Ctx1StreamCoder",
+    "Zstd1StreamCoder",
     "CODER_IDS",
     "DEFAULT_CODER",
     "get_coder",
@@ -56,7 +59,7 @@ __all__ = [
 
 #: One-byte coder ids stored in the container header. Format constants: never renumber (a coder
 #: whose bytes change gets a new id; the old id keeps decoding, as "ctx1" does).
-CODER_IDS: dict[str, int] = {"zstd": 1, "rans": 2, "ctx1": 3, "ctx": 4}
+CODER_IDS: dict[str, int] = {"zstd1": 1, "rans": 2, "ctx1": 3, "ctx": 4, "zstd": 5}
 DEFAULT_CODER = "zstd"
 
 _ESC = ESC  # zstd coder: byte value that announces an escaped (large) value
@@ -130,7 +133,7 @@ class ZstdStreamCoder:
     """zstd over zigzag bytes, streams grouped by magnitude. Layout::
 
         groups   ceil(n/4) bytes: each stream's 2-bit group, stream i in bits 2*(i%4) of byte i//4
-        frames   for each group 0..3 holding any value: one zstd frame (with content size) of
+        frames   for each group 0..3 holding any value: one magicless zstd frame (with content size) of
                    main     min(zigzag(v), 255) for the group's streams, stream after stream
                    escapes  LEB128(zigzag(v) - 255) for every 255 in ``main``, in order
 
@@ -138,10 +141,13 @@ class ZstdStreamCoder:
     8); separate frames give each group its own literal statistics. On Laplace streams with
     b in 0.1..20 this coded 4-8 % smaller than one channel-major frame (1 % on 30-value
     streams); a frame-major transpose was 3-8 % larger and sorting streams within one frame
-    gained nothing.
+    gained nothing. The frames leave out zstd's 4-byte magic (the container says what they are):
+    0.3 % of the dev corpus.
     """
 
     name = "zstd"
+    #: zstd's frame format: without (this coder) or with (:class:`Zstd1StreamCoder`) the magic
+    frame_format = zstandard.FORMAT_ZSTD1_MAGICLESS
     _EDGES = np.array([1.0, 4.0, 16.0])
 
     def __init__(self, level: int = 19) -> None:
@@ -167,13 +173,15 @@ class ZstdStreamCoder:
     @property
     def _cctx(self) -> zstandard.ZstdCompressor:
         if not hasattr(self._local, "cctx"):
-            self._local.cctx = zstandard.ZstdCompressor(level=self.level, write_content_size=True)
+            params = zstandard.ZstdCompressionParameters.from_level(
+                self.level, format=self.frame_format, write_content_size=True)
+            self._local.cctx = zstandard.ZstdCompressor(compression_params=params)
         return self._local.cctx
 
     @property
     def _dctx(self) -> zstandard.ZstdDecompressor:
         if not hasattr(self._local, "dctx"):
-            self._local.dctx = zstandard.ZstdDecompressor()
+            self._local.dctx = zstandard.ZstdDecompressor(format=self.frame_format)
         return self._local.dctx
 
     def encode(self, streams: Sequence[np.ndarray]) -> bytes:
@@ -261,20 +269,23 @@ class ZstdStreamCoder:
             total = int(lens[idx].sum())
             if not total:
                 continue
-            raw, rest = self._decompress(dctx, rest, total, total + varint.MAX_BYTES * total)
+            raw, rest = self._decompress(dctx, self.frame_format, rest, total, total + varint.MAX_BYTES * total)
             out.append((idx, np.frombuffer(raw, np.uint8)))
         if rest:
             raise CorruptClipError("trailing bytes after the last zstd frame")
         return out
 
     @staticmethod
-    def _decompress(dctx: zstandard.ZstdDecompressor, data: bytes, min_size: int, max_size: int) -> tuple[bytes, bytes]:
-        """One whole frame off the front of ``data``: (content, remaining bytes)."""
+    def _decompress(
+        dctx: zstandard.ZstdDecompressor, fmt: int, data: bytes, min_size: int, max_size: int
+    ) -> tuple[bytes, bytes]:
+        """One whole frame of format ``fmt`` off the front of ``data``: (content, remaining bytes)."""
         try:
-            size = zstandard.frame_content_size(data)
+            params = zstandard.get_frame_parameters(data, format=fmt)
         except zstandard.ZstdError as e:
             raise CorruptClipError(f"not a zstd frame: {e}") from None
-        if size < 0 or not min_size <= size <= max_size:
+        size = params.content_size  # 0 or 2**64 - 1 where the frame does not say
+        if not min_size <= size <= max_size:
             raise CorruptClipError(f"zstd frame content size {size} outside {min_size}..{max_size}")
         obj = dctx.decompressobj()
         try:
@@ -284,6 +295,19 @@ class ZstdStreamCoder:
         if not obj.eof or len(raw) != size:
             raise CorruptClipError("truncated zstd frame")
         return raw, obj.unused_data
+
+
+class Zstd1StreamCoder(ZstdStreamCoder):
+    """``zstd`` as it was up to container version 4 (id 1): the same layout, each frame with its
+    4-byte magic. Decode only (encoding refuses), so archives of that time keep decoding."""
+
+    name = "zstd1"
+    frame_format = zstandard.FORMAT_ZSTD1
+    #: the coder that writes what this one no longer does
+    replaced_by = "zstd"
+
+    def _encode_flat(self, zz: np.ndarray, lengths: np.ndarray) -> bytes:
+        raise SettingsError(_read_only(self.name))
 
 
 def _small_values(main: np.ndarray) -> np.ndarray:
@@ -681,6 +705,7 @@ class Ctx1StreamCoder(LaneStreamCoder):
 
 _CODERS: dict[str, type] = {
     "zstd": ZstdStreamCoder, "rans": RansStreamCoder, "ctx1": Ctx1StreamCoder, "ctx": CtxStreamCoder,
+    "zstd1": Zstd1StreamCoder,
 }
 
 
@@ -705,7 +730,7 @@ def _read_only(name: str) -> str:
 
 
 def get_coder(name: str = DEFAULT_CODER, **opts: Any) -> StreamCoder:
-    """A coder by registry name ("zstd", "rans", "ctx", or the decode-only "ctx1"); ``opts`` go
+    """A coder by registry name ("zstd", "rans", "ctx", or the decode-only "ctx1", "zstd1"); ``opts`` go
     to its constructor."""
     try:
         cls = _CODERS[name]

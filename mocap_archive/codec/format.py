@@ -1,24 +1,31 @@
 """The coded-clip container: magic, version, header, payload, checksum.
 
-Byte layout (little endian)::
+Byte layout (little endian), version 4::
 
-    magic "MCAC" | u8 version | u8 coder id | u8 representation id | u8 reserved
-    u32 frames | u32 header bytes | u32 payload bytes
-    header  (zstd frame: modes, fixed values, steps, predictors, first values, extras)
+    magic "MCAC" | u8 version | u8 coder id | u8 representation id | u8 flags
+    varint frames | varint header bytes | varint payload bytes
+    header  (zstd frame without its magic: modes, fixed values, steps, predictors, first values, extras)
     payload (the entropy coder's bytes of the residual streams)
     8-byte blake2b of everything before it
+
+Versions 1-3 have the same first five bytes, then ``u8 reserved | u32 frames | u32 header
+bytes | u32 payload bytes`` and a header zstd frame with its 4-byte magic. A reader decodes
+every version up to its own and refuses newer ones (the version byte stays at offset 4).
 
 Untrusted bytes are checked (lengths, checksum) before anything is decoded, so a damaged clip
 raises :class:`CorruptClipError` instead of turning into wrong motion.
 
-Versions (the header body's layout; a reader decodes every version up to its own and refuses
-newer ones): 1 stored FIXED channel values as float64 and two-angle poles as 3 float32s; 2
-stores each FIXED value as its prediction, its shortest decimal or its float64
-(:func:`write_fixed`: the same values in fewer bytes) and each pole as a 2-byte octahedral
-code (:func:`encode_poles`); 3 (:data:`SEGMENTS_VERSION`, written only for clips cut into
-seekable segments, ``codec.segments``) writes every segment's predictor ids and first
+Versions (the header body's layout): 1 stored FIXED channel values as float64 and two-angle
+poles as 3 float32s; 2 stores each FIXED value as its prediction, its shortest decimal or its
+float64 (:func:`write_fixed`: the same values in fewer bytes) and each pole as a 2-byte
+octahedral code (:func:`encode_poles`); 3 (:data:`SEGMENTS_VERSION`, written only for clips cut
+into seekable segments, ``codec.segments``) writes every segment's predictor ids and first
 integers, with the segment length and payload lengths, where version 2 has the clip's
-(:func:`write_segments`), the payload then being the segments' payloads one after the other.
+(:func:`write_segments`), the payload then being the segments' payloads one after the other;
+4 (:data:`FORMAT_VERSION`) is version 2's body, or version 3's where flag :data:`SEGMENTED`
+is set, in the smaller framing above: varint lengths and a magicless header frame, 8-9 bytes a
+clip (0.15 % of the dev corpus; the zstd coder's payload frames dropped their magic at the same
+time, as coder id 5).
 """
 
 from __future__ import annotations
@@ -65,21 +72,29 @@ __all__ = [
 MAX_CLIP_VALUES = 1 << 26
 
 MAGIC = b"MCAC"
-FORMAT_VERSION = 3
-#: the version of clips cut into segments (others are written as version 2, byte for byte)
+FORMAT_VERSION = 4
+#: the first version whose clips may be cut into segments (version 3: always; 4: by its flag)
 SEGMENTS_VERSION = 3
-_FIXED = struct.Struct("<4sBBBBIII")
+#: version 4's flag bits: the header body holds segments (version 3's layout of that part)
+SEGMENTED = 1
+_FIXED = struct.Struct("<4sBBBBIII")  # versions 1-3
+_HEAD = struct.Struct("<4sBBBB")  # version 4, before its varint lengths
 _CHECK = 8
 _MAX_HEADER_BYTES = 1 << 28  # far above any real header (a few bytes per stream)
 
 
-_contexts = threading.local()  # zstd contexts are not thread-safe: one pair per thread
+_contexts = threading.local()  # zstd contexts are not thread-safe: one set per thread
 
 
-def _zstd() -> tuple[zstandard.ZstdCompressor, zstandard.ZstdDecompressor]:
-    if not hasattr(_contexts, "pair"):
-        _contexts.pair = (zstandard.ZstdCompressor(level=19, write_content_size=True), zstandard.ZstdDecompressor())
-    return _contexts.pair
+def _zstd(magicless: bool) -> tuple[zstandard.ZstdCompressor, zstandard.ZstdDecompressor]:
+    """This thread's header compressor and decompressor, for frames without (version 4) or with
+    their magic."""
+    pairs = _contexts.__dict__.setdefault("pairs", {})
+    if magicless not in pairs:
+        fmt = zstandard.FORMAT_ZSTD1_MAGICLESS if magicless else zstandard.FORMAT_ZSTD1
+        params = zstandard.ZstdCompressionParameters.from_level(19, format=fmt, write_content_size=True)
+        pairs[magicless] = (zstandard.ZstdCompressor(compression_params=params), zstandard.ZstdDecompressor(format=fmt))
+    return pairs[magicless]
 
 
 def _checksum(data: bytes | memoryview) -> bytes:
@@ -93,14 +108,24 @@ class Container:
     frames: int
     header: bytes  # uncompressed header body
     payload: bytes
-    version: int = FORMAT_VERSION  # of the header body's layout (a reader's: what it read)
+    version: int = FORMAT_VERSION  # of the layout (a reader's: what it read)
+    segmented: bool = False  # the header body holds segments (version 3 always, 4 by its flag)
 
 
 def pack_container(c: Container) -> bytes:
-    header = _zstd()[0].compress(c.header)
-    body = _FIXED.pack(
-        MAGIC, c.version, c.coder_id, c.representation_id, 0, c.frames, len(header), len(c.payload)
-    ) + header + c.payload
+    """The container's bytes; versions before :data:`FORMAT_VERSION` only for tests of old data."""
+    if c.version >= 4:
+        head = _HEAD.pack(MAGIC, c.version, c.coder_id, c.representation_id, SEGMENTED if c.segmented else 0)
+        header = _zstd(True)[0].compress(c.header)
+        lengths = b"".join(varint.encode_uint(v) for v in (c.frames, len(header), len(c.payload)))
+        body = head + lengths + header + c.payload
+    else:
+        if c.segmented != (c.version == SEGMENTS_VERSION):
+            raise ValueError(f"a version {c.version} container is {'' if c.version == 3 else 'never '}segmented")
+        header = _zstd(False)[0].compress(c.header)
+        body = _FIXED.pack(
+            MAGIC, c.version, c.coder_id, c.representation_id, 0, c.frames, len(header), len(c.payload)
+        ) + header + c.payload
     return body + _checksum(body)
 
 
@@ -108,28 +133,43 @@ def unpack_container(data: bytes, *, checked: bool = False) -> Container:
     """Check and split a container. ``checked``: the caller has verified these exact bytes
     against a stronger digest (an archive index's 16-byte blake2b), so the container's own
     8-byte one is not computed again (it is the most costly step of reading a header)."""
-    if len(data) < _FIXED.size + _CHECK:
+    if len(data) < _HEAD.size + 3 + _CHECK:
         raise CorruptClipError(f"coded clip too short ({len(data)} bytes)")
-    magic, version, coder_id, rep_id, _, frames, hlen, plen = _FIXED.unpack_from(data)
+    magic, version, coder_id, rep_id, flags = _HEAD.unpack_from(data)
     if magic != MAGIC:
         raise CorruptClipError("not a coded clip (bad magic)")
     if version > FORMAT_VERSION:
         raise FormatVersionError(f"clip format version {version} is newer than this reader ({FORMAT_VERSION})")
-    end = _FIXED.size + hlen + plen
+    if version >= 4:
+        if flags & ~SEGMENTED:
+            raise CorruptClipError(f"unknown container flags {flags:#x}")
+        pos = _HEAD.size
+        frames, pos = varint.read_uint(data, pos, "coded clip lengths")
+        hlen, pos = varint.read_uint(data, pos, "coded clip lengths")
+        plen, pos = varint.read_uint(data, pos, "coded clip lengths")
+        segmented = bool(flags & SEGMENTED)
+    elif len(data) < _FIXED.size + _CHECK:
+        raise CorruptClipError(f"coded clip too short ({len(data)} bytes)")
+    else:
+        _, _, _, _, _, frames, hlen, plen = _FIXED.unpack_from(data)
+        pos, segmented = _FIXED.size, version == SEGMENTS_VERSION
+    end = pos + hlen + plen
     if end + _CHECK != len(data):
         raise CorruptClipError(f"coded clip length {len(data)} does not match its header ({end + _CHECK})")
     view = memoryview(data)
     if not checked and _checksum(view[:end]) != bytes(view[end:]):
         raise CorruptClipError("coded clip checksum mismatch")
-    raw = bytes(view[_FIXED.size : _FIXED.size + hlen])
+    raw = bytes(view[pos : pos + hlen])
+    magicless = version >= 4
     try:
         # the frame declares its size: refuse an absurd one instead of trying to allocate it
-        if zstandard.frame_content_size(raw) > _MAX_HEADER_BYTES:
+        fmt = zstandard.FORMAT_ZSTD1_MAGICLESS if magicless else zstandard.FORMAT_ZSTD1
+        if zstandard.get_frame_parameters(raw, format=fmt).content_size > _MAX_HEADER_BYTES:
             raise CorruptClipError("coded clip header declares an impossible size")
-        header = _zstd()[1].decompress(raw, max_output_size=_MAX_HEADER_BYTES)
+        header = _zstd(magicless)[1].decompress(raw, max_output_size=_MAX_HEADER_BYTES)
     except (zstandard.ZstdError, MemoryError) as exc:
         raise CorruptClipError(f"coded clip header does not decompress: {exc}") from None
-    return Container(coder_id, rep_id, frames, header, bytes(view[_FIXED.size + hlen : end]), version)
+    return Container(coder_id, rep_id, frames, header, bytes(view[pos + hlen : end]), version, segmented)
 
 
 # ---- header body primitives -------------------------------------------------------------

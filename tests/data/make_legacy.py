@@ -1,17 +1,21 @@
-"""Write ``tests/data/formats/``: clips and a tiny archive coded by a *shipped* mocap-archive.
+"""Write a set of ``tests/data/formats/``: clips and a tiny archive coded by a *shipped* mocap-archive.
 
 Run it against the old code, never today's (it refuses to run from this checkout), e.g. for the
-ctx binary range coder (coder id 3) shipped at commit bc0a4c8::
+ctx binary range coder (coder id 3) shipped at commit bc0a4c8 (set "bc0a4c8", written to
+``tests/data/formats``)::
 
     git worktree add ../shipped bc0a4c8
-    PYTHONPATH=../shipped python tests/data/make_legacy.py ../shipped tests/data/formats
+    PYTHONPATH=../shipped python tests/data/make_legacy.py ../shipped tests/data/formats bc0a4c8
     git worktree remove ../shipped
 
-It writes, from the seeded synthetic clips of :data:`CLIPS` (``mocap_archive.synthetic``):
+and for containers of versions 2 and 3 with zstd frames that keep their magic (coder id 1),
+before container version 4, set "055dd7f" into ``tests/data/formats/v3``.
+
+It writes, from the seeded synthetic clips of the set's :data:`SETS` entry (``mocap_archive.synthetic``):
 
 - ``clips/<name>.mca``: each clip's container bytes from ``Encoder(CodecSettings(...)).encode``;
-- ``archive/``: ``pack`` of the :data:`ARCHIVE` clips (written as BVH first, exact floats) with
-  the ctx coder;
+- ``archive/``: ``pack`` of the set's archive clips (written as BVH first, exact floats) with
+  its settings;
 - ``legacy.json``: what every file holds (the clip recipes, settings, the writing commit and the
   coder ids it used), which ``tests/test_format_compat.py`` reads to regenerate the clips.
 """
@@ -42,8 +46,27 @@ ARCHIVE: dict[str, dict] = {
 }
 ARCHIVE_SETTINGS = {"coder": "ctx", "error_bound": 0.02}
 
+#: the last containers of version 2 and 3 (commit 055dd7f): zstd frames with their magic (coder
+#: id 1), and clips longer than two segments cut into seekable segments (short ones here)
+V3_CLIPS: dict[str, tuple[dict, dict, dict]] = {
+    "zstd_segmented": ({"seed": 31, "frames": 500, "fps": 60.0, "style": "walk"}, {},
+                       {"coder": "zstd", "segment_frames": 200}),
+    "ctx_segmented": ({"seed": 32, "frames": 450, "fps": 120.0, "style": "run"}, {"fingers": True},
+                      {"coder": "ctx", "metric": "shell", "representation": "two-angle", "segment_frames": 200}),
+    "zstd_idle": ({"seed": 33, "frames": 70, "fps": 30.0, "style": "idle"}, {}, {"coder": "zstd"}),
+}
+V3_ARCHIVE: dict[str, dict] = {
+    "long": {"seed": 41, "frames": 420, "fps": 60.0, "style": "run"},
+    "short": {"seed": 42, "frames": 80, "fps": 30.0, "style": "walk"},
+}
+#: set name (the writing commit) -> (clips, archive clips, archive settings)
+SETS = {
+    "bc0a4c8": (CLIPS, ARCHIVE, ARCHIVE_SETTINGS),
+    "055dd7f": (V3_CLIPS, V3_ARCHIVE, {"coder": "zstd", "segment_frames": 200}),
+}
 
-def main(shipped: Path, out: Path) -> None:
+
+def main(shipped: Path, out: Path, name: str) -> None:
     import mocap_archive
     from mocap_archive.archive import pack
     from mocap_archive.bvh import write_bvh
@@ -56,31 +79,34 @@ def main(shipped: Path, out: Path) -> None:
         sys.exit(f"mocap_archive imports from {here}, not {shipped}: set PYTHONPATH={shipped}")
     commit = subprocess.run(["git", "-C", str(shipped), "rev-parse", "HEAD"], capture_output=True, text=True,
                             check=True).stdout.strip()
+    if not commit.startswith(name):
+        sys.exit(f"{shipped} is at {commit}, not at set {name!r}'s commit")
+    clips, archive, archive_settings = SETS[name]
     (out / "clips").mkdir(parents=True, exist_ok=True)
     files = {}
-    for name, (args, skel, settings) in CLIPS.items():
+    for clip_name, (args, skel, settings) in clips.items():
         clip = synthetic_humanoid(**args, skeleton=humanoid_skeleton(**skel))
         encoded = Encoder(CodecSettings(**settings)).encode(clip)
-        (out / "clips" / f"{name}.mca").write_bytes(encoded.data)
-        files[name] = {"synthetic": args, "skeleton": skel, "settings": CodecSettings(**settings).to_dict(),
+        (out / "clips" / f"{clip_name}.mca").write_bytes(encoded.data)
+        files[clip_name] = {"synthetic": args, "skeleton": skel, "settings": CodecSettings(**settings).to_dict(),
                        "coder_id": CODER_IDS[settings["coder"]], "bytes": len(encoded.data)}
     shutil.rmtree(out / "archive", ignore_errors=True)
     with tempfile.TemporaryDirectory() as tmp:
-        for cid, args in ARCHIVE.items():
+        for cid, args in archive.items():
             write_bvh(synthetic_humanoid(**args), Path(tmp) / f"{cid}.bvh")
-        pack([tmp], out / "archive", settings=CodecSettings(**ARCHIVE_SETTINGS), shard_bytes=1 << 20)
+        pack([tmp], out / "archive", settings=CodecSettings(**archive_settings), shard_bytes=1 << 20)
     (out / "archive" / ".lock").unlink(missing_ok=True)  # the writers' lock file, no part of the data
     meta = {
         "written_by": commit,
         "coder_ids": CODER_IDS,
         "clips": files,
-        "archive": {"clips": ARCHIVE, "settings": CodecSettings(**ARCHIVE_SETTINGS).to_dict(),
-                    "coder_id": CODER_IDS[ARCHIVE_SETTINGS["coder"]]},
+        "archive": {"clips": archive, "settings": CodecSettings(**archive_settings).to_dict(),
+                    "coder_id": CODER_IDS[archive_settings["coder"]]},
     }
     (out / "legacy.json").write_text(json.dumps(meta, indent=1, sort_keys=True) + "\n")
 
 
 if __name__ == "__main__":
-    if len(sys.argv) != 3:
+    if len(sys.argv) != 4 or sys.argv[3] not in SETS:
         sys.exit(__doc__)
-    main(Path(sys.argv[1]), Path(sys.argv[2]))
+    main(Path(sys.argv[1]), Path(sys.argv[2]), sys.argv[3])

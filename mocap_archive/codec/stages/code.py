@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mocap_archive.codec.entropy import CODER_IDS, StreamCoder
-from mocap_archive.codec.format import SEGMENTS_VERSION, ByteWriter, Container, pack_container, write_fixed, write_segments
+from mocap_archive.codec.format import ByteWriter, Container, pack_container, write_fixed, write_segments
 from mocap_archive.codec.layout import RotMode
 from mocap_archive.codec.stages.predict import Predicted
 from mocap_archive.errors import MocapArchiveError
@@ -127,9 +127,8 @@ class _Candidate:
         w.array(plan.pole_codes[c][layout.rot_mode == RotMode.DIRECTION], "u1")
         header = w.getvalue() + (ik.header if ik is not None else b"")
         payload = b"".join(payloads)
-        version = SEGMENTS_VERSION if len(segments) > 1 else 2  # unsegmented clips keep version 2's bytes
         data = pack_container(Container(CODER_IDS[coder.name], self.representation, clip.num_frames, header, payload,
-                                        version))
+                                        segmented=len(segments) > 1))
         tally = np.bincount(np.concatenate(ids)).tolist()
         counts = {_PREDICTOR_NAMES[i]: n for i, n in enumerate(tally) if n}
         return EncodedClip(
