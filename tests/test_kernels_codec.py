@@ -446,6 +446,32 @@ def test_auto_representation_keeps_the_smaller(warp_cpu, clips):
         assert decoded_error(enc, clip, res.data) <= enc.settings.error_bound
 
 
+def test_device_coded_auto_assembles_a_form_only_where_it_may_win(warp_cpu, clips, monkeypatch):
+    """ctx on a device: each clip's form with the smaller payload is assembled first, the other
+    only where its payload alone is smaller than that whole clip; the bytes are those of the
+    smaller single-form coding (the local form on equal sizes), as when both were assembled."""
+    import importlib
+
+    code = importlib.import_module("mocap_archive.codec.stages.code")
+    settings = CodecSettings(coder="ctx", representation="auto")
+    counts: list[int] = []
+    real = code._Candidate.clip
+    monkeypatch.setattr(code._Candidate, "clip", lambda self, c, *a: counts.append(c) or real(self, c, *a))
+    # the fixture's short clips code their forms to near sizes; on these two the two-angle form wins by more
+    clips = clips + [synthetic_humanoid(seed=8, frames=400, fps=30.0, style="idle"),
+                     synthetic_humanoid(seed=9, frames=300, fps=120.0, style="walk", noise=0.0)]
+    got = Encoder(settings).encode_batch(clips, warp_cpu, threads=1)
+    monkeypatch.setattr(code._Candidate, "clip", real)
+    singles = [Encoder(settings.with_(representation=rep)).encode_batch(clips, warp_cpu, threads=1)
+               for rep in ("local", "two-angle")]
+    for c, res in enumerate(got):
+        local, two = singles[0][c], singles[1][c]
+        assert res.data == (local if local.size <= two.size else two).data
+        needed = 1 if max(local.payload_bytes, two.payload_bytes) >= min(local.size, two.size) else 2
+        assert counts.count(c) == needed
+    assert len(counts) < 2 * len(clips)  # some clips were assembled once
+
+
 def test_groups_bound_the_clips_encoded_at_once():
     """Clips are encoded a group at a time: consecutive, every clip once, at most max_frames
     frames a group unless one clip alone is longer, and no group closed early."""

@@ -88,6 +88,14 @@ class _Candidate:
             self.blocks = predicted.host_residuals()
         self.representation = REPRESENTATION_IDS[plan.representation]
 
+    def payload_bytes(self, c: int) -> int | None:
+        """Clip ``c``'s payload size where the device has coded it already (None: the host codes
+        it, as for IK-predicted clips)."""
+        if not self.on_device or c in self.predicted.ik:
+            return None
+        seg = self.predicted.segments
+        return sum(len(self.payloads[k]) for k in range(seg.clip_start[c], seg.clip_start[c + 1]))
+
     def segments(self, c: int, coder: StreamCoder) -> list[tuple[np.ndarray, np.ndarray, bytes]]:
         """Clip ``c``'s segments: (predictor ids, first integers, payload) each."""
         predicted = self.predicted
@@ -157,8 +165,11 @@ def code(
     own: zstd at level 3, about a seventh of level 19's time) first codes a clip's candidates
     with it, exact headers included, and codes for real only those within
     :data:`REPRESENTATION_MARGIN` of the smallest estimate (where all estimates are equal, the
-    same streams: no joint took the two-angle form, only the first). Other coders (ctx codes on
-    the device, fast) code every candidate. One task a clip on a thread pool (zstd releases the
+    same streams: no joint took the two-angle form, only the first). A device coder's payloads
+    are made already (ctx): the candidate with the smallest payload is assembled first, and
+    another only where its payload alone is smaller than that whole clip (about 0.5 ms of
+    header and container a clip on the host, which a GPU encode waits on). Other coders code
+    every candidate. One task a clip on a thread pool (zstd releases the
     GIL), so a batch waits once, for its slowest clip; device-coded clips are only assembled
     here (:data:`DEVICE_CODED_WORKERS`).
     """
@@ -168,18 +179,25 @@ def code(
     estimator = getattr(coder, "estimator", None) if len(cands) > 1 and not cands[0].on_device else None
 
     def one(c: int) -> EncodedClip | EncodeError:
-        todo = cands
+        order = list(range(len(cands)))
+        payload = [k.payload_bytes(c) for k in cands]
         if estimator is not None:
             sizes = np.array([_size(k.clip(c, estimator, error_bound)) for k in cands])
             keep = sizes <= sizes.min() * (1.0 + REPRESENTATION_MARGIN)
             if np.isfinite(sizes[0]) and np.all(sizes == sizes[0]):
                 keep[1:] = False
-            todo = [k for k, want in zip(cands, keep) if want]
+            order = [i for i in order if keep[i]]
+        elif None not in payload:  # device-coded: the smallest payload first
+            order.sort(key=lambda i: payload[i])
         best: EncodedClip | EncodeError | None = None
-        for k in todo:
-            r = k.clip(c, coder, error_bound)
-            if best is None or isinstance(best, EncodeError) or isinstance(r, EncodedClip) and r.size < best.size:
-                best = r
+        rank = 0
+        for i in order:
+            p = payload[i]
+            if isinstance(best, EncodedClip) and p is not None and p >= best.size:
+                continue  # its payload alone is no smaller than a whole coded clip: it cannot win
+            r = cands[i].clip(c, coder, error_bound)
+            if best is None or isinstance(best, EncodeError) or isinstance(r, EncodedClip) and (r.size, i) < (best.size, rank):
+                best, rank = r, i  # on equal sizes the first candidate wins, whatever the order
         assert best is not None
         return best
 
