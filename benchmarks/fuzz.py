@@ -40,7 +40,6 @@ from __future__ import annotations
 import argparse
 import base64
 import contextlib
-import hashlib
 import json
 import os
 import platform
@@ -212,8 +211,8 @@ class Corpus:
             raise WrongData("damaged coded bytes decoded without an error")
 
     def container_resealed(self, which: int, data: bytes) -> None:
-        if len(data) >= 8:
-            data = data[:-8] + hashlib.blake2b(data[:-8], digest_size=8).digest()
+        if len(data) >= 4:  # a version 4 container's CRC-32
+            data = data[:-4] + zlib.crc32(data[:-4]).to_bytes(4, "little")
         try:
             decode(data, self.coded_clip[which].skeleton)
         except MocapArchiveError:

@@ -81,7 +81,7 @@ def test_partial_decode_reads_only_its_segments(coded, clip):
     parsed = parse_clip(seg, clip.skeleton)
     lo, hi = int(parsed.segment_ends[0]), int(parsed.segment_ends[1])
     # the container's fixed part, its zstd header, then the payload: garble segment 0's bytes
-    start = len(seg) - 8 - len(c.payload)
+    start = len(seg) - 4 - len(c.payload)  # the payload, then the CRC-32
     bad = bytearray(seg)
     bad[start + lo : start + hi] = bytes(hi - lo)
     decoder = Decoder()

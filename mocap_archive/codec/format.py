@@ -6,10 +6,11 @@ Byte layout (little endian), version 4::
     varint frames | varint header bytes | varint payload bytes
     header  (zstd frame without its magic: modes, fixed values, steps, predictors, first values, extras)
     payload (the entropy coder's bytes of the residual streams)
-    8-byte blake2b of everything before it
+    u32 CRC-32 of everything before it
 
 Versions 1-3 have the same first five bytes, then ``u8 reserved | u32 frames | u32 header
-bytes | u32 payload bytes`` and a header zstd frame with its 4-byte magic. A reader decodes
+bytes | u32 payload bytes``, a header zstd frame with its 4-byte magic, and an 8-byte
+blake2b digest. (An archive's index keeps a 16-byte blake2b of every clip's bytes besides.) A reader decodes
 every version up to its own and refuses newer ones (the version byte stays at offset 4).
 
 Untrusted bytes are checked (lengths, checksum) before anything is decoded, so a damaged clip
@@ -23,9 +24,9 @@ into seekable segments, ``codec.segments``) writes every segment's predictor ids
 integers, with the segment length and payload lengths, where version 2 has the clip's
 (:func:`write_segments`), the payload then being the segments' payloads one after the other;
 4 (:data:`FORMAT_VERSION`) is version 2's body, or version 3's where flag :data:`SEGMENTED`
-is set, in the smaller framing above: varint lengths and a magicless header frame, 8-9 bytes a
-clip (0.15 % of the dev corpus; the zstd coder's payload frames dropped their magic at the same
-time, as coder id 5).
+is set, in the smaller framing above: varint lengths, a magicless header frame and a 4-byte
+digest, 12-13 bytes a clip (0.2 % of the dev corpus; the zstd coder's payload frames dropped
+their magic at the same time, as coder id 5).
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ from __future__ import annotations
 import hashlib
 import struct
 import threading
+import zlib
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -79,7 +81,9 @@ SEGMENTS_VERSION = 3
 SEGMENTED = 1
 _FIXED = struct.Struct("<4sBBBBIII")  # versions 1-3
 _HEAD = struct.Struct("<4sBBBB")  # version 4, before its varint lengths
-_CHECK = 8
+#: digest bytes: version 4's CRC-32 (a fourth of blake2b's time, which hashing every payload
+#: on the host made a tenth of a clip's header work), versions 1-3's 8-byte blake2b
+_CHECK, _OLD_CHECK = 4, 8
 _MAX_HEADER_BYTES = 1 << 28  # far above any real header (a few bytes per stream)
 
 
@@ -97,8 +101,10 @@ def _zstd(magicless: bool) -> tuple[zstandard.ZstdCompressor, zstandard.ZstdDeco
     return pairs[magicless]
 
 
-def _checksum(data: bytes | memoryview) -> bytes:
-    return hashlib.blake2b(data, digest_size=_CHECK).digest()
+def _checksum(data: bytes | memoryview, version: int) -> bytes:
+    if version >= 4:
+        return zlib.crc32(data).to_bytes(_CHECK, "little")
+    return hashlib.blake2b(data, digest_size=_OLD_CHECK).digest()
 
 
 @dataclass
@@ -126,13 +132,13 @@ def pack_container(c: Container) -> bytes:
         body = _FIXED.pack(
             MAGIC, c.version, c.coder_id, c.representation_id, 0, c.frames, len(header), len(c.payload)
         ) + header + c.payload
-    return body + _checksum(body)
+    return body + _checksum(body, c.version)
 
 
 def unpack_container(data: bytes, *, checked: bool = False) -> Container:
     """Check and split a container. ``checked``: the caller has verified these exact bytes
     against a stronger digest (an archive index's 16-byte blake2b), so the container's own
-    8-byte one is not computed again (it is the most costly step of reading a header)."""
+    digest is not computed again (it was the most costly step of reading a header)."""
     if len(data) < _HEAD.size + 3 + _CHECK:
         raise CorruptClipError(f"coded clip too short ({len(data)} bytes)")
     magic, version, coder_id, rep_id, flags = _HEAD.unpack_from(data)
@@ -148,16 +154,17 @@ def unpack_container(data: bytes, *, checked: bool = False) -> Container:
         hlen, pos = varint.read_uint(data, pos, "coded clip lengths")
         plen, pos = varint.read_uint(data, pos, "coded clip lengths")
         segmented = bool(flags & SEGMENTED)
-    elif len(data) < _FIXED.size + _CHECK:
+    elif len(data) < _FIXED.size + _OLD_CHECK:
         raise CorruptClipError(f"coded clip too short ({len(data)} bytes)")
     else:
         _, _, _, _, _, frames, hlen, plen = _FIXED.unpack_from(data)
         pos, segmented = _FIXED.size, version == SEGMENTS_VERSION
     end = pos + hlen + plen
-    if end + _CHECK != len(data):
-        raise CorruptClipError(f"coded clip length {len(data)} does not match its header ({end + _CHECK})")
+    check = _CHECK if version >= 4 else _OLD_CHECK
+    if end + check != len(data):
+        raise CorruptClipError(f"coded clip length {len(data)} does not match its header ({end + check})")
     view = memoryview(data)
-    if not checked and _checksum(view[:end]) != bytes(view[end:]):
+    if not checked and _checksum(view[:end], version) != bytes(view[end:]):
         raise CorruptClipError("coded clip checksum mismatch")
     raw = bytes(view[pos : pos + hlen])
     magicless = version >= 4
