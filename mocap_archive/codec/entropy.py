@@ -269,19 +269,18 @@ class ZstdStreamCoder:
             total = int(lens[idx].sum())
             if not total:
                 continue
-            raw, rest = self._decompress(dctx, self.frame_format, rest, total, total + varint.MAX_BYTES * total)
+            raw, rest = self._decompress(dctx, rest, total, total + varint.MAX_BYTES * total)
             out.append((idx, np.frombuffer(raw, np.uint8)))
         if rest:
             raise CorruptClipError("trailing bytes after the last zstd frame")
         return out
 
-    @staticmethod
     def _decompress(
-        dctx: zstandard.ZstdDecompressor, fmt: int, data: bytes, min_size: int, max_size: int
+        self, dctx: zstandard.ZstdDecompressor, data: bytes, min_size: int, max_size: int
     ) -> tuple[bytes, bytes]:
-        """One whole frame of format ``fmt`` off the front of ``data``: (content, remaining bytes)."""
+        """One whole frame off the front of ``data``: (content, remaining bytes)."""
         try:
-            params = zstandard.get_frame_parameters(data, format=fmt)
+            params = zstandard.get_frame_parameters(data, format=self.frame_format)
         except zstandard.ZstdError as e:
             raise CorruptClipError(f"not a zstd frame: {e}") from None
         size = params.content_size  # 0 or 2**64 - 1 where the frame does not say

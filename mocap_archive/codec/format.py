@@ -90,15 +90,18 @@ _MAX_HEADER_BYTES = 1 << 28  # far above any real header (a few bytes per stream
 _contexts = threading.local()  # zstd contexts are not thread-safe: one set per thread
 
 
-def _zstd(magicless: bool) -> tuple[zstandard.ZstdCompressor, zstandard.ZstdDecompressor]:
-    """This thread's header compressor and decompressor, for frames without (version 4) or with
-    their magic."""
+def _frame_format(version: int) -> int:
+    """The header's zstd frame format: without its magic from version 4, with it before."""
+    return zstandard.FORMAT_ZSTD1_MAGICLESS if version >= 4 else zstandard.FORMAT_ZSTD1
+
+
+def _zstd(fmt: int) -> tuple[zstandard.ZstdCompressor, zstandard.ZstdDecompressor]:
+    """This thread's header compressor and decompressor for frames of format ``fmt``."""
     pairs = _contexts.__dict__.setdefault("pairs", {})
-    if magicless not in pairs:
-        fmt = zstandard.FORMAT_ZSTD1_MAGICLESS if magicless else zstandard.FORMAT_ZSTD1
+    if fmt not in pairs:
         params = zstandard.ZstdCompressionParameters.from_level(19, format=fmt, write_content_size=True)
-        pairs[magicless] = (zstandard.ZstdCompressor(compression_params=params), zstandard.ZstdDecompressor(format=fmt))
-    return pairs[magicless]
+        pairs[fmt] = (zstandard.ZstdCompressor(compression_params=params), zstandard.ZstdDecompressor(format=fmt))
+    return pairs[fmt]
 
 
 def _checksum(data: bytes | memoryview, version: int) -> bytes:
@@ -122,13 +125,13 @@ def pack_container(c: Container) -> bytes:
     """The container's bytes; versions before :data:`FORMAT_VERSION` only for tests of old data."""
     if c.version >= 4:
         head = _HEAD.pack(MAGIC, c.version, c.coder_id, c.representation_id, SEGMENTED if c.segmented else 0)
-        header = _zstd(True)[0].compress(c.header)
+        header = _zstd(_frame_format(c.version))[0].compress(c.header)
         lengths = b"".join(varint.encode_uint(v) for v in (c.frames, len(header), len(c.payload)))
         body = head + lengths + header + c.payload
     else:
         if c.segmented != (c.version == SEGMENTS_VERSION):
             raise ValueError(f"a version {c.version} container is {'' if c.version == 3 else 'never '}segmented")
-        header = _zstd(False)[0].compress(c.header)
+        header = _zstd(_frame_format(c.version))[0].compress(c.header)
         body = _FIXED.pack(
             MAGIC, c.version, c.coder_id, c.representation_id, 0, c.frames, len(header), len(c.payload)
         ) + header + c.payload
@@ -167,13 +170,12 @@ def unpack_container(data: bytes, *, checked: bool = False) -> Container:
     if not checked and _checksum(view[:end], version) != bytes(view[end:]):
         raise CorruptClipError("coded clip checksum mismatch")
     raw = bytes(view[pos : pos + hlen])
-    magicless = version >= 4
+    fmt = _frame_format(version)
     try:
         # the frame declares its size: refuse an absurd one instead of trying to allocate it
-        fmt = zstandard.FORMAT_ZSTD1_MAGICLESS if magicless else zstandard.FORMAT_ZSTD1
         if zstandard.get_frame_parameters(raw, format=fmt).content_size > _MAX_HEADER_BYTES:
             raise CorruptClipError("coded clip header declares an impossible size")
-        header = _zstd(magicless)[1].decompress(raw, max_output_size=_MAX_HEADER_BYTES)
+        header = _zstd(fmt)[1].decompress(raw, max_output_size=_MAX_HEADER_BYTES)
     except (zstandard.ZstdError, MemoryError) as exc:
         raise CorruptClipError(f"coded clip header does not decompress: {exc}") from None
     return Container(coder_id, rep_id, frames, header, bytes(view[pos + hlen : end]), version, segmented)

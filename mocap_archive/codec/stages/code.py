@@ -190,14 +190,16 @@ def code(
         elif None not in payload:  # device-coded: the smallest payload first
             order.sort(key=lambda i: payload[i])
         best: EncodedClip | EncodeError | None = None
-        rank = 0
+        best_i = 0
         for i in order:
             p = payload[i]
             if isinstance(best, EncodedClip) and p is not None and p >= best.size:
                 continue  # its payload alone is no smaller than a whole coded clip: it cannot win
             r = cands[i].clip(c, coder, error_bound)
-            if best is None or isinstance(best, EncodeError) or isinstance(r, EncodedClip) and (r.size, i) < (best.size, rank):
-                best, rank = r, i  # on equal sizes the first candidate wins, whatever the order
+            # on equal sizes the first candidate wins, whatever the order
+            if (best is None or isinstance(best, EncodeError)
+                    or isinstance(r, EncodedClip) and (r.size, i) < (best.size, best_i)):
+                best, best_i = r, i
         assert best is not None
         return best
 
