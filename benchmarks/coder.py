@@ -26,17 +26,20 @@ import argparse
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Any
 
 from _common import ACL_SHELL_CM, acl_table, best_time, cpu_name, md_table, require_dev_files, write_results
 
 import numpy as np  # noqa: E402
 import warp as wp  # noqa: E402
+import zstandard  # noqa: E402
 
 from mocap_archive.bvh import read_bvh  # noqa: E402
 from mocap_archive.codec import CodecSettings, Decoder, EncodedClip, Encoder  # noqa: E402
 from mocap_archive.codec import varint  # noqa: E402
 from mocap_archive.codec.entropy import (  # noqa: E402
+    ZstdStreamCoder,
     coder_from_id,
     entropy_bits,
     get_coder,
@@ -120,13 +123,24 @@ SPEED_ITERATIONS = [
 
 @dataclass
 class ClipStreams:
-    """One coded clip's residual streams, as the encoder handed them to its coder."""
+    """One coded clip's residual streams, as the encoder handed them to its coder: a list of
+    streams a segment (a clip of up to ``--segment-frames`` frames has one)."""
 
     path: str
     frames: int
-    streams: list[np.ndarray]
+    segments: list[list[np.ndarray]]
     kinds: list[str]
     zstd_payload: int
+
+    @cached_property
+    def streams(self) -> list[np.ndarray]:
+        """Each stream over the whole clip, its segments' pieces end to end."""
+        return [np.concatenate(column) for column in zip(*self.segments)]
+
+    def payload_bytes(self, coder: str) -> int:
+        """The clip's payload with ``coder``: its segments coded one after the other."""
+        c = get_coder(coder)
+        return sum(len(c.encode(part)) for part in self.segments)
 
 
 def residual_streams(path: str, coded: EncodedClip, skeleton: Skeleton) -> ClipStreams:
@@ -136,8 +150,7 @@ def residual_streams(path: str, coded: EncodedClip, skeleton: Skeleton) -> ClipS
     clip = parse_clip(coded.data, skeleton)
     parts = [seg.coder.decode(seg.payload, [max(seg.frames - 1, 0)] * seg.num_streams)
              for seg in (clip.segment(j) for j in range(clip.num_segments))]
-    streams = [np.concatenate(column) for column in zip(*parts)]
-    return ClipStreams(path, clip.frames, streams, [s.kind.name for s in clip.layout.streams], coded.payload_bytes)
+    return ClipStreams(path, clip.frames, parts, [s.kind.name for s in clip.layout.streams], coded.payload_bytes)
 
 
 def acl_sets(limit: int) -> dict[str, list[ClipStreams]]:
@@ -199,7 +212,7 @@ def _lane_bytes(clips: list[ClipStreams], target: int) -> int:
 
 def measure_set(name: str, clips: list[ClipStreams]) -> dict:
     values = sum(s.size for c in clips for s in c.streams)
-    payload = {k: sum(len(get_coder(k).encode(c.streams)) for c in clips) for k in CODERS}
+    payload = {k: sum(c.payload_bytes(k) for c in clips) for k in CODERS}
     assert payload["zstd"] == sum(c.zstd_payload for c in clips), "zstd payloads differ from the encoder's"
     pooled = sum(entropy_bits(c.streams) for c in clips)
     per_stream = sum(per_stream_entropy_bits(c.streams) for c in clips)
@@ -269,6 +282,42 @@ def speeds(clips: list[ClipStreams], repeats: int) -> dict:
     dec = best_time(lambda: cc.decode(buf, off, nbw, lanes), repeats)
     out["ctx kernels, one launch"] = {"lanes": lanes.num_lanes, "encode_values_per_s": values / enc,
                                       "decode_values_per_s": values / dec, "encode_s": enc, "decode_s": dec}
+    return out
+
+
+class _StockZstd(ZstdStreamCoder):
+    """The zstd coder with zstd's own parameters for its level (what ``compression_parameters``
+    departs from)."""
+
+    @property
+    def _cctx(self):  # type: ignore[override]
+        if not hasattr(self._local, "cctx"):
+            params = zstandard.ZstdCompressionParameters.from_level(
+                self.level, format=self.frame_format, write_content_size=True)
+            self._local.cctx = zstandard.ZstdCompressor(compression_params=params)
+        return self._local.cctx
+
+
+def zstd_parameters(sets: dict[str, list[ClipStreams]], repeats: int) -> list[dict]:
+    """Payload bytes and encode time of each set at level 19, with zstd's parameters and with
+    the coder's (``entropy.compression_parameters``), the two taking turns."""
+    out = []
+    for name, clips in sets.items():
+        coders = {"stock": _StockZstd(19), "coder": ZstdStreamCoder(19)}
+        row = {"set": name}
+        for label, coder in coders.items():
+            row[f"{label} B"] = sum(len(coder.encode(part)) for c in clips for part in c.segments)
+        times = {label: [] for label in coders}
+        for _ in range(repeats):
+            for label, coder in coders.items():
+                t = time.perf_counter()
+                for c in clips:
+                    for part in c.segments:
+                        coder.encode(part)
+                times[label].append(time.perf_counter() - t)
+        for label in coders:
+            row[f"{label} s"] = min(times[label])
+        out.append(row)
     return out
 
 
@@ -346,7 +395,7 @@ def by_id(clips: list[ClipStreams], repeats: int) -> dict:
     return {"path": pick.path, "frames": clip.num_frames, "bytes": {k: c.size for k, c in coded.items()}, "times": out}
 
 
-def report(sets: dict[str, dict], speed: dict, clip: dict, ids: dict) -> tuple[str, bool]:
+def report(sets: dict[str, dict], speed: dict, clip: dict, ids: dict, zparams: list[dict]) -> tuple[str, bool]:
     rows = []
     for s in sets.values():
         b = s["bits_per_value"]
@@ -396,7 +445,13 @@ def report(sets: dict[str, dict], speed: dict, clip: dict, ids: dict) -> tuple[s
                  [[k, d["encode_values_per_s"], d["decode_values_per_s"], d["encode_s"], d["decode_s"]] for k, d in speed.items()]),
         "", "Coders through their `StreamCoder` wrappers, clip by clip over the dev set (best of the repeats); the last "
         "row runs the ctx kernels once over every dev clip's lanes (the device pipeline's call).", "",
-        f"## Decode of one clip's payload: {clip['path']} ({clip['frames']} frames, {clip['streams']} streams, {clip['values']} values)", "",
+        "## zstd's parameters (level 19: payload bytes and encode seconds, best of the repeats, taking turns)", "",
+        "`entropy.compression_parameters`: where a level looks for 3-byte matches (18-22), the coder's matches start "
+        "at 4 bytes and its search goes 4 deep at most.", "",
+        md_table(["set", "zstd's parameters B", "the coder's B", "change", "zstd's s", "the coder's s", "speed-up"],
+                 [[r["set"], r["stock B"], r["coder B"], f"{100 * (r['coder B'] / r['stock B'] - 1):+.2f} %",
+                   r["stock s"], r["coder s"], r["stock s"] / r["coder s"]] for r in zparams]),
+        "", f"## Decode of one clip's payload: {clip['path']} ({clip['frames']} frames, {clip['streams']} streams, {clip['values']} values)", "",
         "The calls take turns, run after run, on the shared machine; `decode` gives an array a stream, `decode_into` "
         "fills rows of the decoder's buffer (its entropy stage). CPU time is the process's (all threads).", "",
         md_table(["coder: call", "bytes", "wall p50 ms", "wall p99 ms", "wall min ms", "CPU p50 ms", "CPU min ms"],
@@ -453,12 +508,14 @@ def main() -> None:
         sets[name] = measure_set(name, cl)
         print(name, {k: round(v, 4) for k, v in sets[name]["bits_per_value"].items()}, flush=True)
     speed = speeds(clips["dev"], args.repeats)
+    zparams = zstd_parameters(clips, args.repeats)
     clip = clip_decode(clips["dev"], args.clip_repeats)
     ids = by_id(clips["dev"], args.clip_repeats)
-    md, default = report(sets, speed, clip, ids)
+    md, default = report(sets, speed, clip, ids, zparams)
     iterations = {name: [{"change": d, "acl_bits_per_value": a, "dev_bits_per_value": b} for d, a, b in table]
                   for name, table in (("rans", RANS_ITERATIONS), ("binary", BINARY_ITERATIONS))}
     write_results("coder", {"device": cpu_name(), "sets": sets, "speed": speed, "clip_decode": clip, "decode_by_id": ids,
+                            "zstd_parameters": zparams,
                             "ctx_becomes_default": default, "iterations": iterations,
                             "speed_iterations_ms": dict(SPEED_ITERATIONS), "seconds": time.perf_counter() - t0},
                   md, "Residual coders: ctx vs zstd-19 and rANS")

@@ -149,6 +149,21 @@ def test_zstd_size_near_h0() -> None:
     assert bits <= 1.25 * per_stream_entropy_bits(streams)
 
 
+@pytest.mark.parametrize("level", [3, 12, 17, 18, 19, 22])
+def test_zstd_parameters_depart_from_the_level_only_in_matches(level: int) -> None:
+    import zstandard
+
+    stock = zstandard.ZstdCompressionParameters.from_level(level)
+    ours = entropy.compression_parameters(level, zstandard.FORMAT_ZSTD1_MAGICLESS)
+    assert (ours.strategy, ours.window_log, ours.target_length) == (stock.strategy, stock.window_log, stock.target_length)
+    assert ours.min_match >= 4 and ours.min_match == max(4, stock.min_match)
+    assert ours.search_log == (min(4, stock.search_log) if stock.min_match < 4 else stock.search_log)
+    # its frames are plain (magicless) zstd: any zstd decompressor reads them
+    data = np.random.default_rng(level).laplace(0, 3, 20000).astype(np.int8).tobytes() * 2
+    frame = zstandard.ZstdCompressor(compression_params=ours).compress(data)
+    assert zstandard.ZstdDecompressor(format=zstandard.FORMAT_ZSTD1_MAGICLESS).decompress(frame) == data
+
+
 @pytest.mark.skipif("rans" not in CODERS, reason="constriction not installed")
 def test_rans_size_near_h0() -> None:
     streams = _laplace(np.random.default_rng(7), 20, 2000, 1.0, 1.0)

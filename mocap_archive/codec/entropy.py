@@ -129,6 +129,22 @@ def _split(flat: np.ndarray, lengths: list[int]) -> list[np.ndarray]:
 # ---------------------------------------------------------------------------- zstd
 
 
+def compression_parameters(level: int, frame_format: int) -> zstandard.ZstdCompressionParameters:
+    """zstd's parameters for ``level``, except that where the level looks for 3-byte matches
+    (levels 18-22) matches start at 4 bytes and the search goes 4 deep at most. On residual
+    bytes a 3-byte match seldom pays for itself: the dev corpus' payload frames at level 19
+    came out 0.09 % smaller and were compressed 1.2x faster (level 22: -0.09 %, 1.4x; levels up
+    to 17 gain nothing or lose); ``benchmarks/coder.py`` measures it."""
+    p = zstandard.ZstdCompressionParameters.from_level(level)
+    min_match, search_log = p.min_match, p.search_log
+    if min_match < 4:
+        min_match, search_log = 4, min(search_log, 4)
+    return zstandard.ZstdCompressionParameters(
+        window_log=p.window_log, chain_log=p.chain_log, hash_log=p.hash_log, search_log=search_log,
+        min_match=min_match, target_length=p.target_length, strategy=p.strategy, format=frame_format,
+        write_content_size=True)
+
+
 class ZstdStreamCoder:
     """zstd over zigzag bytes, streams grouped by magnitude. Layout::
 
@@ -173,8 +189,7 @@ class ZstdStreamCoder:
     @property
     def _cctx(self) -> zstandard.ZstdCompressor:
         if not hasattr(self._local, "cctx"):
-            params = zstandard.ZstdCompressionParameters.from_level(
-                self.level, format=self.frame_format, write_content_size=True)
+            params = compression_parameters(self.level, self.frame_format)
             self._local.cctx = zstandard.ZstdCompressor(compression_params=params)
         return self._local.cctx
 
