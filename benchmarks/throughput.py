@@ -41,7 +41,11 @@ from mocap_archive.kernels.batch import ClipBatch  # noqa: E402
 from mocap_archive.kernels.fk import fk, fk_numpy  # noqa: E402
 from mocap_archive.synthetic import synthetic_humanoid  # noqa: E402
 
-TARGET_GPU_ENCODE_X = 50.0
+#: issue 11: warp-cuda whole encode of >= 1,000 CMU clips; warp-cpu on the 2-core CPU machine: 10x
+#: the 3,114 frames/s it ran at when the issue was filed
+TARGET_CUDA_ENCODE_FPS = 1e6
+TARGET_CUDA_ENCODE_CLIPS = 1000
+TARGET_CPU_ENCODE_FPS = 31_140.0
 TARGET_DECODE_P50_MS = 2.0
 TARGET_DECODE_P99_MS = 4.0
 TARGET_GPU_DECODE_FPS = 20e6
@@ -443,10 +447,25 @@ def targets(res: dict, backends: list[str]) -> list[dict]:
     best = _best(res["encode"], dev)
     if ref and best and dev != "numpy":
         x = best["frames_per_s"] / ref["frames_per_s"]
-        out.append({"target": f"warp-{dev} encode >= {TARGET_GPU_ENCODE_X:.0f}x numpy reference (same run)",
-                    "measured": f"{x:.2f}x ({best['frames_per_s']:.0f} vs {ref['frames_per_s']:.0f} frames/s, {best['clips']} clips)",
-                    "met": x >= TARGET_GPU_ENCODE_X,
-                    "gap": None if x >= TARGET_GPU_ENCODE_X else f"{TARGET_GPU_ENCODE_X / x:.1f}x short"})
+        fps = best["frames_per_s"]
+        if dev == "cuda":  # the target is on the largest batch
+            best = max((r for r in res["encode"] if r["backend"] == dev and not r.get("extrapolated")),
+                       key=lambda r: r["clips"])
+            x, fps = best["frames_per_s"] / ref["frames_per_s"], best["frames_per_s"]
+            goal, enough = TARGET_CUDA_ENCODE_FPS, best["clips"] >= TARGET_CUDA_ENCODE_CLIPS
+            fk = [r for r in res["fk"] if r["backend"] == dev and r["clips"] == best["clips"]]
+            reach = f"; FK kernel of the same clips {fk[0]['frames_per_s'] / 1e6:.1f} M frames/s" if fk else ""
+            what = f"warp-cuda encode >= {goal / 1e6:.0f} M frames/s ({TARGET_CUDA_ENCODE_CLIPS:,} CMU clips)"
+        else:
+            goal, enough, reach = TARGET_CPU_ENCODE_FPS, True, ""
+            what = f"warp-{dev} encode >= {goal:,.0f} frames/s (2-core CPU machine)"
+        met = fps >= goal and enough
+        out.append({"target": what,
+                    "measured": f"{fps:,.0f} frames/s ({best['clips']} clips) = {x:.1f}x the numpy reference's "
+                                f"{ref['frames_per_s']:,.0f} frames/s in this run{reach}",
+                    "met": met,
+                    "gap": None if met else (f"{goal / fps:.2f}x short" if fps < goal
+                                             else f"fewer than {TARGET_CUDA_ENCODE_CLIPS:,} clips: raise --counts")})
     packs = [r for r in res["pack"] if r["backend"] == dev and not r.get("extrapolated")]
     if packs:
         r = max(packs, key=lambda r: r["clips"])
