@@ -118,6 +118,7 @@ SPEED_ITERATIONS = [
     ("+ all-zero streams skipped (44 % of this clip's values)", 1.39),
     ("+ raw bits by one 64-bit load from the lane's end instead of a byte refill loop", 1.33),
     ("+ a thread's lanes two slots at a time, a slot whose lane runs out taking the next (A/B in one run: 1.18 vs 1.25)", 1.26),
+    ("+ the rANS renormalisation as a select, not a branch (A/B in one run: best 1.14 vs 1.28, p50 1.35 vs 1.49)", 1.14),
 ]
 
 

@@ -477,9 +477,11 @@ struct Lane {
 #endif
         C[$COUNT] = (unsigned short)(u + (u < $COUNT_TOP));
         x = (hi - lo) * (x >> $PROB_BITS) + slot - lo;
-        if (x < $STATE_LOW) {
-            x = (x << 16) | (pos + 2 <= len ? (unsigned)d[pos] | (unsigned)d[pos + 1] << 8 : byte_at(pos) | byte_at(pos + 1) << 8);
-            pos += 2;
+        {  // renormalise without a branch: whether it reads is data, which a branch mispredicts
+            const unsigned w = pos + 2 <= len ? (unsigned)d[pos] | (unsigned)d[pos + 1] << 8 : byte_at(pos) | byte_at(pos + 1) << 8;
+            const bool more = x < $STATE_LOW;
+            x = more ? (x << 16) | w : x;
+            pos += more ? 2 : 0;
         }
         int cls = s;
         unsigned long long v;
