@@ -290,13 +290,9 @@ class _StockZstd(ZstdStreamCoder):
     """The zstd coder with zstd's own parameters for its level (what ``compression_parameters``
     departs from)."""
 
-    @property
-    def _cctx(self):  # type: ignore[override]
-        if not hasattr(self._local, "cctx"):
-            params = zstandard.ZstdCompressionParameters.from_level(
-                self.level, format=self.frame_format, write_content_size=True)
-            self._local.cctx = zstandard.ZstdCompressor(compression_params=params)
-        return self._local.cctx
+    def _parameters(self, small_values: bool) -> zstandard.ZstdCompressionParameters:
+        return zstandard.ZstdCompressionParameters.from_level(self.level, format=self.frame_format,
+                                                              write_content_size=True)
 
 
 def zstd_parameters(sets: dict[str, list[ClipStreams]], repeats: int) -> list[dict]:
@@ -447,8 +443,8 @@ def report(sets: dict[str, dict], speed: dict, clip: dict, ids: dict, zparams: l
         "", "Coders through their `StreamCoder` wrappers, clip by clip over the dev set (best of the repeats); the last "
         "row runs the ctx kernels once over every dev clip's lanes (the device pipeline's call).", "",
         "## zstd's parameters (level 19: payload bytes and encode seconds, best of the repeats, taking turns)", "",
-        "`entropy.compression_parameters`: where a level looks for 3-byte matches (18-22), the coder's matches start "
-        "at 4 bytes and its search goes 4 deep at most.", "",
+        "`entropy.compression_parameters`: in the frames of small values (stream groups 0-2), where a level looks "
+        "for 3-byte matches (18-22), the coder's matches start at 4 bytes and its search goes 4 deep at most.", "",
         md_table(["set", "zstd's parameters B", "the coder's B", "change", "zstd's s", "the coder's s", "speed-up"],
                  [[r["set"], r["stock B"], r["coder B"], f"{100 * (r['coder B'] / r['stock B'] - 1):+.2f} %",
                    r["stock s"], r["coder s"], r["stock s"] / r["coder s"]] for r in zparams]),

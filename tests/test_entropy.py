@@ -150,18 +150,22 @@ def test_zstd_size_near_h0() -> None:
 
 
 @pytest.mark.parametrize("level", [3, 12, 17, 18, 19, 22])
-def test_zstd_parameters_depart_from_the_level_only_in_matches(level: int) -> None:
+def test_zstd_parameters_depart_from_the_level_only_in_matches_of_small_values(level: int) -> None:
     import zstandard
 
     stock = zstandard.ZstdCompressionParameters.from_level(level)
-    ours = entropy.compression_parameters(level, zstandard.FORMAT_ZSTD1_MAGICLESS)
-    assert (ours.strategy, ours.window_log, ours.target_length) == (stock.strategy, stock.window_log, stock.target_length)
-    assert ours.min_match >= 4 and ours.min_match == max(4, stock.min_match)
-    assert ours.search_log == (min(4, stock.search_log) if stock.min_match < 4 else stock.search_log)
-    # its frames are plain (magicless) zstd: any zstd decompressor reads them
+    fmt = zstandard.FORMAT_ZSTD1_MAGICLESS
+    large = entropy.compression_parameters(level, fmt)
+    small = entropy.compression_parameters(level, fmt, small_values=True)
+    for p in (large, small):
+        assert (p.strategy, p.window_log, p.target_length) == (stock.strategy, stock.window_log, stock.target_length)
+    assert (large.min_match, large.search_log) == (stock.min_match, stock.search_log)
+    assert small.min_match == max(4, stock.min_match)
+    assert small.search_log == (min(4, stock.search_log) if stock.min_match < 4 else stock.search_log)
+    # the frames are plain (magicless) zstd: any zstd decompressor reads them
     data = np.random.default_rng(level).laplace(0, 3, 20000).astype(np.int8).tobytes() * 2
-    frame = zstandard.ZstdCompressor(compression_params=ours).compress(data)
-    assert zstandard.ZstdDecompressor(format=zstandard.FORMAT_ZSTD1_MAGICLESS).decompress(frame) == data
+    frame = zstandard.ZstdCompressor(compression_params=small).compress(data)
+    assert zstandard.ZstdDecompressor(format=fmt).decompress(frame) == data
 
 
 @pytest.mark.skipif("rans" not in CODERS, reason="constriction not installed")

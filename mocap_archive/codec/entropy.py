@@ -129,15 +129,17 @@ def _split(flat: np.ndarray, lengths: list[int]) -> list[np.ndarray]:
 # ---------------------------------------------------------------------------- zstd
 
 
-def compression_parameters(level: int, frame_format: int) -> zstandard.ZstdCompressionParameters:
-    """zstd's parameters for ``level``, except that where the level looks for 3-byte matches
-    (levels 18-22) matches start at 4 bytes and the search goes 4 deep at most. On residual
-    bytes a 3-byte match seldom pays for itself: the dev corpus' payload frames at level 19
-    came out 0.09 % smaller and were compressed 1.2x faster (level 22: -0.09 %, 1.4x; levels up
-    to 17 gain nothing or lose); ``benchmarks/coder.py`` measures it."""
+def compression_parameters(level: int, frame_format: int, small_values: bool = False) -> zstandard.ZstdCompressionParameters:
+    """zstd's parameters for ``level``; for a frame of small values (the stream groups of mean
+    byte below 16), where the level looks for 3-byte matches (levels 18-22), matches start at
+    4 bytes and the search goes 4 deep at most. There a 3-byte match seldom pays for itself:
+    level-19 payloads came out 0.08 % (dev corpus) and 0.13 % (ACL clips) smaller and 1.13-1.15x
+    faster to code (``benchmarks/coder.py``). Frames of large values keep 3-byte matches: with 4
+    in every frame, the paper's coding (last-frame prediction, no gain search: the first row of
+    ``benchmarks/levers.py``) grew 2.7 % on the ACL clips; with 4 in small-value frames only, 0.05 %."""
     p = zstandard.ZstdCompressionParameters.from_level(level)
     min_match, search_log = p.min_match, p.search_log
-    if min_match < 4:
+    if small_values and min_match < 4:
         min_match, search_log = 4, min(search_log, 4)
     return zstandard.ZstdCompressionParameters(
         window_log=p.window_log, chain_log=p.chain_log, hash_log=p.hash_log, search_log=search_log,
@@ -186,12 +188,15 @@ class ZstdStreamCoder:
             self._estimator = ZstdStreamCoder(self.ESTIMATOR_LEVEL)
         return self._estimator
 
-    @property
-    def _cctx(self) -> zstandard.ZstdCompressor:
+    def _compressor(self, group: int) -> zstandard.ZstdCompressor:
+        """This thread's compressor for a frame of stream group ``group`` (0-3)."""
         if not hasattr(self._local, "cctx"):
-            params = compression_parameters(self.level, self.frame_format)
-            self._local.cctx = zstandard.ZstdCompressor(compression_params=params)
-        return self._local.cctx
+            self._local.cctx = [zstandard.ZstdCompressor(compression_params=self._parameters(small))
+                                for small in (False, True)]
+        return self._local.cctx[group < 3]
+
+    def _parameters(self, small_values: bool) -> zstandard.ZstdCompressionParameters:
+        return compression_parameters(self.level, self.frame_format, small_values)
 
     @property
     def _dctx(self) -> zstandard.ZstdDecompressor:
@@ -237,7 +242,7 @@ class ZstdStreamCoder:
             if total:
                 at = np.repeat(starts[idx] - (np.cumsum(n) - n), n) + np.arange(total)  # the group's values in order
                 z = zz[at]
-                out.append(self._cctx.compress(mains[at].tobytes() + varint.encode(z[z >= _ESC] - np.uint64(_ESC))))
+                out.append(self._compressor(g).compress(mains[at].tobytes() + varint.encode(z[z >= _ESC] - np.uint64(_ESC))))
         return b"".join(out)
 
     def decode(self, data: bytes, lengths: Sequence[int]) -> list[np.ndarray]:
