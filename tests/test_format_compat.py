@@ -274,6 +274,8 @@ def test_zstd_now_writes_version_4_magicless_and_zstd1_only_decodes() -> None:
     assert (c.version, c.coder_id) == (4, 5)
     assert b"\x28\xb5\x2f\xfd" not in data  # no zstd frame keeps its magic
     assert "zstd1" not in coder_names() and "zstd" in coder_names()
-    for refuse in (lambda: get_coder("zstd1").encode([np.arange(5)]), lambda: CodecSettings(coder="zstd1")):
+    for refuse in (lambda: get_coder("zstd1").encode([np.arange(5)]),
+                   lambda: get_coder("zstd1").encode_columns(np.arange(6).reshape(3, 2)),
+                   lambda: CodecSettings(coder="zstd1")):
         with pytest.raises(SettingsError, match="read-only legacy format.*use 'zstd'"):
             refuse()

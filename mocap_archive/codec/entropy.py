@@ -222,19 +222,27 @@ class ZstdStreamCoder:
         if block.dtype == np.uint64 and block.size and int(block.max()) > np.iinfo(np.int64).max:
             raise SettingsError("residual values must fit in int64")
         length, count = block.shape
-        flat = block.astype(np.int64, copy=False).T.ravel()  # stream after stream
-        return self._encode_flat(varint.zigzag(flat), np.full(count, length, np.int64))
+        # frame-major as given: only the uint8 bytes of each group are transposed, not the int64s
+        zz = varint.zigzag(block.astype(np.int64, copy=False))
+        mains = np.minimum(zz, np.uint64(_ESC)).astype(np.uint8)
+        groups = self._groups(mains.sum(axis=0, dtype=np.int64), np.full(count, length, np.int64))
+        bodies = {}
+        for g in range(4):
+            cols = np.flatnonzero(groups == g)
+            if cols.size and length:
+                m = mains[:, cols].T  # stream after stream
+                stream, frame = np.nonzero(m == _ESC)
+                bodies[g] = m.tobytes() + varint.encode(zz[frame, cols[stream]] - np.uint64(_ESC))
+        return self._pack(groups, bodies)
 
     def _encode_flat(self, zz: np.ndarray, lengths: np.ndarray) -> bytes:
         """The layout above from every stream's zigzag values back to back (uint64) and the
-        streams' lengths. A stream's group comes from its mean byte, its exact integer sum over
-        its length (empty streams: group 0)."""
+        streams' lengths."""
         mains = np.minimum(zz, np.uint64(_ESC)).astype(np.uint8)
         starts = np.cumsum(lengths) - lengths
         sums = np.concatenate([[0], np.cumsum(mains, dtype=np.int64)])
-        means = (sums[starts + lengths] - sums[starts]) / np.maximum(lengths, 1)
-        groups = np.searchsorted(self._EDGES, means).astype(np.uint8)
-        out = [varint.pack2(groups)]
+        groups = self._groups(sums[starts + lengths] - sums[starts], lengths)
+        bodies = {}
         for g in range(4):
             idx = np.flatnonzero(groups == g)
             n = lengths[idx]
@@ -242,8 +250,17 @@ class ZstdStreamCoder:
             if total:
                 at = np.repeat(starts[idx] - (np.cumsum(n) - n), n) + np.arange(total)  # the group's values in order
                 z = zz[at]
-                out.append(self._compressor(g).compress(mains[at].tobytes() + varint.encode(z[z >= _ESC] - np.uint64(_ESC))))
-        return b"".join(out)
+                bodies[g] = mains[at].tobytes() + varint.encode(z[z >= _ESC] - np.uint64(_ESC))
+        return self._pack(groups, bodies)
+
+    def _groups(self, sums: np.ndarray, lengths: np.ndarray) -> np.ndarray:
+        """Each stream's group from its mean byte: its exact integer sum over its length (empty
+        streams: group 0)."""
+        return np.searchsorted(self._EDGES, sums / np.maximum(lengths, 1)).astype(np.uint8)
+
+    def _pack(self, groups: np.ndarray, bodies: dict[int, bytes]) -> bytes:
+        """The group table, then one frame per group holding values (``bodies``: their bytes)."""
+        return varint.pack2(groups) + b"".join(self._compressor(g).compress(bodies[g]) for g in sorted(bodies))
 
     def decode(self, data: bytes, lengths: Sequence[int]) -> list[np.ndarray]:
         ls = _check_lengths(lengths)
@@ -325,7 +342,7 @@ class Zstd1StreamCoder(ZstdStreamCoder):
     #: the coder that writes what this one no longer does
     replaced_by = "zstd"
 
-    def _encode_flat(self, zz: np.ndarray, lengths: np.ndarray) -> bytes:
+    def _pack(self, groups: np.ndarray, bodies: dict[int, bytes]) -> bytes:
         raise SettingsError(_read_only(self.name))
 
 
