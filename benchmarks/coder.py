@@ -39,6 +39,7 @@ from mocap_archive.bvh import read_bvh  # noqa: E402
 from mocap_archive.codec import CodecSettings, Decoder, EncodedClip, Encoder  # noqa: E402
 from mocap_archive.codec import varint  # noqa: E402
 from mocap_archive.codec.entropy import (  # noqa: E402
+    StreamCoder,
     ZstdStreamCoder,
     coder_from_id,
     entropy_bits,
@@ -138,10 +139,9 @@ class ClipStreams:
         """Each stream over the whole clip, its segments' pieces end to end."""
         return [np.concatenate(column) for column in zip(*self.segments)]
 
-    def payload_bytes(self, coder: str) -> int:
+    def payload_bytes(self, coder: StreamCoder) -> int:
         """The clip's payload with ``coder``: its segments coded one after the other."""
-        c = get_coder(coder)
-        return sum(len(c.encode(part)) for part in self.segments)
+        return sum(len(coder.encode(part)) for part in self.segments)
 
 
 def residual_streams(path: str, coded: EncodedClip, skeleton: Skeleton) -> ClipStreams:
@@ -213,7 +213,7 @@ def _lane_bytes(clips: list[ClipStreams], target: int) -> int:
 
 def measure_set(name: str, clips: list[ClipStreams]) -> dict:
     values = sum(s.size for c in clips for s in c.streams)
-    payload = {k: sum(c.payload_bytes(k) for c in clips) for k in CODERS}
+    payload = {k: sum(c.payload_bytes(get_coder(k)) for c in clips) for k in CODERS}
     assert payload["zstd"] == sum(c.zstd_payload for c in clips), "zstd payloads differ from the encoder's"
     pooled = sum(entropy_bits(c.streams) for c in clips)
     per_stream = sum(per_stream_entropy_bits(c.streams) for c in clips)
@@ -302,15 +302,11 @@ def zstd_parameters(sets: dict[str, list[ClipStreams]], repeats: int) -> list[di
     for name, clips in sets.items():
         coders = {"stock": _StockZstd(19), "coder": ZstdStreamCoder(19)}
         row = {"set": name}
-        for label, coder in coders.items():
-            row[f"{label} B"] = sum(len(coder.encode(part)) for c in clips for part in c.segments)
-        times = {label: [] for label in coders}
+        times: dict[str, list[float]] = {label: [] for label in coders}
         for _ in range(repeats):
             for label, coder in coders.items():
                 t = time.perf_counter()
-                for c in clips:
-                    for part in c.segments:
-                        coder.encode(part)
+                row[f"{label} B"] = sum(c.payload_bytes(coder) for c in clips)
                 times[label].append(time.perf_counter() - t)
         for label in coders:
             row[f"{label} s"] = min(times[label])

@@ -444,14 +444,13 @@ def targets(res: dict, backends: list[str]) -> list[dict]:
     out = []
     ref = _best(res["encode"], "numpy")
     dev = backends[-1]
-    best = _best(res["encode"], dev)
+    measured = [r for r in res["encode"] if r["backend"] == dev and not r.get("extrapolated")]
+    # CUDA's target is on the largest batch; the CPU's on its best rate
+    best = max(measured, key=lambda r: r["clips"] if dev == "cuda" else r["frames_per_s"], default=None)
     if ref and best and dev != "numpy":
-        x = best["frames_per_s"] / ref["frames_per_s"]
         fps = best["frames_per_s"]
-        if dev == "cuda":  # the target is on the largest batch
-            best = max((r for r in res["encode"] if r["backend"] == dev and not r.get("extrapolated")),
-                       key=lambda r: r["clips"])
-            x, fps = best["frames_per_s"] / ref["frames_per_s"], best["frames_per_s"]
+        x = fps / ref["frames_per_s"]
+        if dev == "cuda":
             goal, enough = TARGET_CUDA_ENCODE_FPS, best["clips"] >= TARGET_CUDA_ENCODE_CLIPS
             fk = [r for r in res["fk"] if r["backend"] == dev and r["clips"] == best["clips"]]
             reach = f"; FK kernel of the same clips {fk[0]['frames_per_s'] / 1e6:.1f} M frames/s" if fk else ""

@@ -193,7 +193,7 @@ class ZstdStreamCoder:
         if not hasattr(self._local, "cctx"):
             self._local.cctx = [zstandard.ZstdCompressor(compression_params=self._parameters(small))
                                 for small in (False, True)]
-        return self._local.cctx[group < 3]
+        return self._local.cctx[group < len(self._EDGES)]  # the last group holds the large values
 
     def _parameters(self, small_values: bool) -> zstandard.ZstdCompressionParameters:
         return compression_parameters(self.level, self.frame_format, small_values)
