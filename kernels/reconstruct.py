@@ -61,7 +61,7 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
-from mocap_archive.kernels.launch import Launcher
+from mocap_archive.kernels.launch import Launcher, cpu_parts, launch as plain_launch
 from mocap_archive.kernels.quantize import (
     DIRECTION,
     FIXED,
@@ -98,6 +98,9 @@ ClipInfo = wp.types.vector(length=len(CLIP_FIELDS), dtype=wp.int32)
 JointCode = wp.types.vector(length=6, dtype=wp.int32)
 #: task sizes on the CPU: streams an integration task takes, frames a reconstruction task takes
 CPU_WIDTH, CPU_BLOCK = 8, 64
+#: work (stream values; output samples) worth a core of its own on the CPU, about 2 ms: waking a
+#: pool thread and waiting for it cost 0.4-0.5 ms on a 2-core VM (so one 1,950-frame clip stays on one)
+INTEGRATE_GRAIN, RECONSTRUCT_GRAIN = 600_000, 200_000
 
 # ---- native snippets -------------------------------------------------------------------------
 
@@ -258,7 +261,8 @@ class DecodeArrays:
     """The inputs of both launches on one device (see the module docstring for the layout).
 
     Arrays may be longer than the batch needs (the CPU decoder reuses them across calls); only
-    ``num_clips`` clips, ``num_streams`` streams and ``num_frames`` output frames are read.
+    ``num_clips`` clips, ``num_streams`` streams (``num_values`` values integrated) and
+    ``num_frames`` output frames are read.
     """
 
     clip_frame_start: wp.array  # int32 (C + 1,)
@@ -273,6 +277,7 @@ class DecodeArrays:
     rest_axis: wp.array  # vec3d (joints,)
     num_clips: int
     num_streams: int
+    num_values: int
     num_frames: int
 
     @property
@@ -285,6 +290,7 @@ class DecodeArrays:
 
 @wp.kernel(enable_backward=False)
 def integrate_clips_kernel(
+    task0: int,
     clip: wp.array(dtype=ClipInfo),
     stream_clip: wp.array(dtype=wp.int32),
     predictor: wp.array(dtype=wp.int32),
@@ -301,8 +307,8 @@ def integrate_clips_kernel(
     # outputs
     vals: wp.array(dtype=wp.float64),
 ):
-    """Task ``t`` integrates global streams ``[t * width, (t + 1) * width)`` (split by clip)."""
-    s = wp.tid() * width
+    """Task ``t = task0 + tid`` integrates global streams ``[t * width, (t + 1) * width)`` (split by clip)."""
+    s = (task0 + wp.tid()) * width
     end = wp.min(s + width, num_streams)
     while s < end:
         c = stream_clip[s]
@@ -362,6 +368,7 @@ def _world_frame(
 
 @wp.kernel(enable_backward=False)
 def reconstruct_kernel(
+    task0: int,
     clip_frame_start: wp.array(dtype=wp.int32),
     clip: wp.array(dtype=ClipInfo),
     num_clips: int,
@@ -379,8 +386,8 @@ def reconstruct_kernel(
     grot: wp.array(dtype=wp.quatd),
     gpos: wp.array(dtype=wp.vec3d),
 ):
-    """Task ``t`` rebuilds global output frames ``[t * block, (t + 1) * block)`` (split by clip)."""
-    g = wp.tid() * block
+    """Task ``t = task0 + tid`` rebuilds global output frames ``[t * block, (t + 1) * block)`` (split by clip)."""
+    g = (task0 + wp.tid()) * block
     end = wp.min(g + block, num_frames)
     while g < end:
         c = _clip_of(clip_frame_start, num_clips, g)
@@ -415,32 +422,34 @@ def _check(name: str, arr: wp.array, dtype, device: wp.Device) -> None:
 
 def integrate_clips(
     arrays: DecodeArrays, res: wp.array, rank: wp.array, first: wp.array, symbols: SymbolArrays, vals: wp.array,
-    width: int | None = None, launch: Launcher = wp.launch,
+    width: int | None = None, launch: Launcher = plain_launch,
 ) -> None:
     """Integrate every stream of the batch into ``vals`` (stage 1). Stream ``s`` reads its
     residuals from ``res`` when ``rank[s] < 0``, else from zstd symbols ``rank[s]`` of
     ``symbols`` (``kernels.symbols``), its first value then ``first[s]``. ``width``: streams a
-    task (default: :data:`CPU_WIDTH` on the CPU, 1 on a GPU); ``launch``: ``wp.launch`` or a
-    ``kernels.launch.LaunchCache``'s."""
+    task (default: :data:`CPU_WIDTH` on the CPU, 1 on a GPU); ``launch``: ``kernels.launch.launch`` or
+    a ``kernels.launch.LaunchCache``'s (either splits the CPU's tasks over cores, :func:`~mocap_archive.kernels.launch.cpu_parts`)."""
     dev = arrays.device
     for name, arr, dtype in (("res", res, wp.int64), ("rank", rank, wp.int32), ("first", first, wp.int64),
                              ("vals", vals, wp.float64)):
         _check(name, arr, dtype, dev)
     width = width or (CPU_WIDTH if dev.is_cpu else 1)
     if arrays.num_streams:
+        tasks = -(-arrays.num_streams // width)
         launch(
             integrate_clips_kernel,
-            dim=-(-arrays.num_streams // width),
-            inputs=[arrays.clip, arrays.stream_clip, arrays.predictor, arrays.step, arrays.num_streams, width, res,
+            dim=tasks,
+            inputs=[0, arrays.clip, arrays.stream_clip, arrays.predictor, arrays.step, arrays.num_streams, width, res,
                     rank, first, symbols.content, symbols.sym_start, symbols.esc_start, symbols.esc_value],
             outputs=[vals],
             device=dev,
+            parts=cpu_parts(dev, arrays.num_values, INTEGRATE_GRAIN, tasks),
         )
 
 
 def reconstruct(
     arrays: DecodeArrays, vals: wp.array, lrot: wp.array, ltrans: wp.array, grot: wp.array, gpos: wp.array,
-    block: int | None = None, launch: Launcher = wp.launch,
+    block: int | None = None, launch: Launcher = plain_launch,
 ) -> None:
     """Local transforms (and world ones for clips with ``WORLD``) of every output frame, stage 2.
 
@@ -455,11 +464,13 @@ def reconstruct(
         _check(name, arr, dtype, dev)
     block = block or (CPU_BLOCK if dev.is_cpu else 1)
     if arrays.num_frames:
+        tasks = -(-arrays.num_frames // block)
         launch(
             reconstruct_kernel,
-            dim=-(-arrays.num_frames // block),
-            inputs=[arrays.clip_frame_start, arrays.clip, arrays.num_clips, arrays.num_frames, block, vals,
+            dim=tasks,
+            inputs=[0, arrays.clip_frame_start, arrays.clip, arrays.num_clips, arrays.num_frames, block, vals,
                     arrays.joint_code, arrays.fixed_rot, arrays.base_trans, arrays.pole_frame, arrays.rest_axis],
             outputs=[lrot, ltrans, grot, gpos],
             device=dev,
+            parts=cpu_parts(dev, lrot.size, RECONSTRUCT_GRAIN, tasks),
         )

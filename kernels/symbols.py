@@ -33,7 +33,7 @@ import numpy as np
 import warp as wp
 
 from mocap_archive.ids import ZSTD_ESCAPE
-from mocap_archive.kernels.launch import Launcher
+from mocap_archive.kernels.launch import Launcher, launch as plain_launch
 
 __all__ = [
     "ESC",
@@ -178,13 +178,13 @@ def decode_escapes(
     content: wp.array, sym_start: wp.array, sym_len: wp.array, group_escapes: wp.array, group_end: wp.array,
     group_stream: wp.array, group_streams: wp.array, streams: int, groups: int, symbols: int,
     alloc: Callable[[str, type, int], wp.array] | None = None, serial: bool | None = None,
-    launch: Launcher = wp.launch,
+    launch: Launcher = plain_launch,
 ) -> SymbolArrays:
     """Count, number and decode every escape of a batch of ``streams`` streams (``symbols``
     bytes in all) in ``groups`` groups; arrays may be longer. On a GPU three launches and a
     scan, on the CPU :data:`serial_escapes_kernel` (``serial`` chooses; the two give the same
     slots). ``alloc(name, dtype, rows)`` gives scratch arrays (default: new ones); ``launch``:
-    ``wp.launch`` or a ``kernels.launch.LaunchCache``'s."""
+    ``kernels.launch.launch`` or a ``kernels.launch.LaunchCache``'s."""
     dev = content.device
     alloc = alloc or (lambda name, dtype, rows: wp.empty(rows, dtype=dtype, device=dev))
     esc_start, group_bad = alloc("esc_start", wp.int32, streams), alloc("group_bad", wp.int32, groups)

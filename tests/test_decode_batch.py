@@ -114,7 +114,7 @@ def _integration_batch(device: str, rng: np.random.Generator):
         stream_clip=up(np.repeat(np.arange(len(blocks), dtype=np.int32), [q.shape[1] for q in blocks]), wp.int32),
         predictor=up(np.concatenate(preds), wp.int32), step=up(np.ones(sb), wp.float64),
         joint_code=empty, fixed_rot=empty, base_trans=empty, pole_frame=empty, rest_axis=empty,
-        num_clips=len(blocks), num_streams=sb, num_frames=0,
+        num_clips=len(blocks), num_streams=sb, num_values=base, num_frames=0,
     )
     return blocks, preds, info, up(np.concatenate(res), wp.int64), arrays
 
@@ -220,6 +220,31 @@ def test_devices_and_task_sizes_agree(coded_items, monkeypatch):
         cuda = decode_coded(coded, sels, "cuda", world=True, workspace=None)
         for name in ("rotations", "translations", "positions", "world_rotations"):
             np.testing.assert_allclose(cuda.host(name), cpu.host(name), rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("reuse", [False, True], ids=["new-arrays", "workspace"])
+def test_cpu_launches_split_over_cores_agree(coded_items, reuse, monkeypatch):
+    """Integration and reconstruction split into three concurrent launches over consecutive
+    task ranges (``kernels.launch``; recorded ones with a workspace) give the bits of one launch."""
+    from mocap_archive.codec.decode_batch import Workspace
+    from mocap_archive.kernels import reconstruct as K
+
+    dec = Decoder()
+    coded = [dec.parse(*item) for item in coded_items]
+    sels = [None] * len(coded)
+    kept = []  # every output stays alive: a freed one's memory could come back holding the answer
+
+    def run(parts: int):
+        monkeypatch.setattr(K, "cpu_parts", lambda dev, work, grain, tasks: min(parts, tasks))
+        ws = Workspace.for_device("cpu") if reuse else None
+        out = [decode_coded(coded, sels, "cpu", world=True, workspace=ws) for _ in range(2)]  # recorded, then reused
+        kept.append((ws, out))
+        return {name: out[1].host(name) for name in ("rotations", "translations", "positions", "world_rotations")}
+
+    one, three = run(1), run(3)
+    for name, want in one.items():
+        assert want.size
+        np.testing.assert_array_equal(three[name], want)
 
 
 # ---- kernels.symbols -------------------------------------------------------------------------

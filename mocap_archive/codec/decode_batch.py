@@ -26,7 +26,7 @@ from mocap_archive.codec.reconstruct import joint_tables
 from mocap_archive.errors import CorruptClipError, MocapArchiveError, SettingsError
 from mocap_archive.kernels import reconstruct as K
 from mocap_archive.kernels.fk import fk_numpy
-from mocap_archive.kernels.launch import LaunchCache, Launcher
+from mocap_archive.kernels.launch import LaunchCache, Launcher, launch
 from mocap_archive.skeleton import Skeleton
 
 if TYPE_CHECKING:
@@ -171,7 +171,7 @@ class Buffers:
         self.device = device
         self.ws = workspace
         self.reuse = workspace is not None and device.is_cpu
-        self.launch: Launcher = workspace.launches.launch if self.reuse else wp.launch
+        self.launch: Launcher = workspace.launches.launch if self.reuse else launch
         self._staged: wp.array | None = None
 
     def put(self, name: str, data: np.ndarray, dtype) -> wp.array:
@@ -354,7 +354,7 @@ def integrate_coded(
         base_trans=put("base_trans", _cat([t.base_trans for t in tables], (3,)), wp.vec3d),
         pole_frame=put("pole_frame", _cat([t.pole_frame for t in tables], (3, 3)), wp.mat33d),
         rest_axis=put("rest_axis", _cat([t.rest_axis for t in tables], (3,)), wp.vec3d),
-        num_clips=len(coded), num_streams=int(stream_start[-1]), num_frames=0,
+        num_clips=len(coded), num_streams=int(stream_start[-1]), num_values=int(q_start[-1]), num_frames=0,
     )
     vals = buf.alloc("vals", wp.float64, int(q_start[-1]))
     K.integrate_clips(arrays, residuals.res, residuals.rank, residuals.first, residuals.symbols, vals, launch=buf.launch)
