@@ -154,6 +154,16 @@ def acl_table() -> list[dict[str, Any]]:
     return rows
 
 
+def acl_clips(limit: int = 0) -> list[dict[str, Any]] | None:
+    """The first ``limit`` (0: all) rows of :func:`acl_table` whose clips are at hand, or None
+    after printing why the benchmark skips (no dev data, no table)."""
+    table = acl_table()
+    if not table or dev_bvh_root() is None:
+        print(f"SKIPPED: {DEV_DATA_MISSING if dev_bvh_root() is None else 'acl-on-dev-clips.csv not found'}")
+        return None
+    return table[:limit] if limit else table
+
+
 def scale_to_cm(rel_path: str, table: list[dict[str, Any]] | None = None) -> float:
     """cm per file unit: the ACL table's value for this clip, else for its set, else 1."""
     table = acl_table() if table is None else table

@@ -16,12 +16,12 @@ from __future__ import annotations
 import argparse
 import time
 
-from _common import ACL_SHELL_CM, acl_table, cpu_name, md_table, measured_errors, write_results
+from _common import ACL_SHELL_CM, acl_clips, cpu_name, md_table, measured_errors, write_results
 
 from mocap_archive.bvh import read_bvh  # noqa: E402
 from mocap_archive.codec import CodecSettings, Encoder  # noqa: E402
 from mocap_archive.codec.entropy import DEFAULT_CODER, coder_names  # noqa: E402
-from mocap_archive.devdata import DEV_DATA_MISSING, dev_bvh_root  # noqa: E402
+from mocap_archive.devdata import dev_bvh_root  # noqa: E402
 from mocap_archive.metrics import acl_raw_bytes  # noqa: E402
 
 TARGET_CM = 0.01
@@ -71,11 +71,9 @@ def main() -> None:
     parser.add_argument("--coder", choices=coder_names(), default=DEFAULT_CODER,
                         help="entropy coder; a non-default one writes acl-CODER.{json,md}")
     args = parser.parse_args()
-    table = acl_table()
-    if not table or dev_bvh_root() is None:
-        print(f"SKIPPED: {DEV_DATA_MISSING if dev_bvh_root() is None else 'acl-on-dev-clips.csv not found'}")
+    table = acl_clips(args.limit)
+    if table is None:
         return
-    table = table[: args.limit] if args.limit else table
     t0 = time.perf_counter()
     clips = []
     for row in table:

@@ -31,7 +31,7 @@ import dataclasses
 import time
 
 import numpy as np
-from _common import ACL_SHELL_CM, acl_table, cpu_name, md_table, measured_errors, write_results
+from _common import ACL_SHELL_CM, acl_clips, cpu_name, md_table, measured_errors, write_results
 
 from mocap_archive.bvh import read_bvh  # noqa: E402
 from mocap_archive.codec import CodecSettings  # noqa: E402
@@ -39,7 +39,7 @@ from mocap_archive.codec.entropy import DEFAULT_CODER, coder_names, get_coder  #
 from mocap_archive.codec.reconstruct import reconstruct  # noqa: E402
 from mocap_archive.codec.stages import analyse, code, plan, predict, search_gains  # noqa: E402
 from mocap_archive.codec.stages.search import MARGIN  # noqa: E402
-from mocap_archive.devdata import DEV_DATA_MISSING, dev_bvh_root  # noqa: E402
+from mocap_archive.devdata import dev_bvh_root  # noqa: E402
 from mocap_archive.ids import DAMPED, LINEAR  # noqa: E402
 from mocap_archive.kernels.fk import fk_numpy  # noqa: E402
 from mocap_archive.kernels.predict import choose_predictors_numpy, residual_units  # noqa: E402
@@ -170,11 +170,9 @@ def main() -> None:
     ap.add_argument("--coder", default=DEFAULT_CODER, choices=coder_names(),
                     help="entropy coder; a non-default one writes rdoq-CODER.{json,md}")
     args = ap.parse_args()
-    table = acl_table()
-    if not table or dev_bvh_root() is None:
-        print(f"SKIPPED: {DEV_DATA_MISSING if dev_bvh_root() is None else 'acl-on-dev-clips.csv not found'}")
+    rows = acl_clips(args.limit)
+    if rows is None:
         return
-    rows = table[: args.limit] if args.limit else table
     t0 = time.perf_counter()
     clips = []
     for row in rows:
