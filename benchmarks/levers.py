@@ -107,7 +107,8 @@ def main() -> int:
         f"{len(sets['dev'])} dev clips, shell metric at 1e-4 of each clip's extent. Each row adds one "
         f"lever to the row above; the change is against that row. Run time {time.perf_counter() - started:.0f} s.",
         "", md_table(headers, [[r[h] for h in headers] for r in rows]), "",
-        "Not built, so not in the table: rate-optimal step allocation, RDO quantisation (issue 12). "
+        "Not built, so not in the table: rate-optimal step allocation, RDO quantisation (issue 12; what a host "
+        "prototype of it buys on the acl clips: `rdoq.md`, `rdoq-ctx.md`). "
         "Segments cost bytes only on clips of at least 2,048 frames (seek times: `segments.md`).",
     ])
     write_results("levers", {"device": f"encoder: Warp {args.device}; {cpu_name()}", "rows": rows}, body,
