@@ -7,19 +7,23 @@ integers (prediction only changes how they are coded), so each frame may take ch
 wherever its own exact error stays within the bound. Here, after the verified gain search:
 
 1. per frame and stream, the integer within one of the current one that minimises the
-   estimated bits of the residuals it touches (its own and the next two frames', under the
-   predictor the predict stage picks on the search's integers; the cost estimate of
-   ``kernels.predict``);
+   estimated bits of the residuals it touches (its own and the next two frames', and the
+   contexts of the two after, under the predictor the predict stage picks on the search's
+   integers). Two estimates (``--costs``): ``units``, the predictor choice's ``log2(1 + 2|r|)``
+   (``kernels.predict``: zstd's kind of cost), and ``context``, ctx's magnitude classes in
+   context (:class:`ContextCost`);
 2. the frame takes all of them if its decoded error (``codec.reconstruct`` + FK, the decoder's
    numpy maths) stays within the bound; else each change alone is measured, the changes are
    ranked by bits saved per error, and the longest passing prefix is kept (bisection);
 3. frames of one parity at a time, all at once (the other parity fixed: a schedule a kernel
    can run one thread a frame), for ``--rounds`` rounds.
 
-Every clip is then decoded from its bytes by the decoder and re-measured (``max shell cm``).
+Every coding is then decoded from its bytes by the decoder and re-measured (``max shell cm``),
+and each clip keeps the smallest of its codings (without RDOQ and with each estimate), as the
+code stage keeps the smaller of two representations.
 Clips and settings as ``benchmarks/acl.py`` at 0.01 cm (shell, auto representation).
 
-    python benchmarks/rdoq.py [--limit N] [--rounds R] [--coder NAME]
+    python benchmarks/rdoq.py [--limit N] [--rounds R] [--coder NAME] [--costs units,context]
 
 Writes benchmarks/results/rdoq.json and rdoq.md (rdoq-CODER.* for another coder).
 """
@@ -42,7 +46,7 @@ from mocap_archive.codec.stages.search import MARGIN  # noqa: E402
 from mocap_archive.devdata import dev_bvh_root  # noqa: E402
 from mocap_archive.ids import DAMPED, LINEAR  # noqa: E402
 from mocap_archive.kernels.fk import fk_numpy  # noqa: E402
-from mocap_archive.kernels.predict import choose_predictors_numpy, residual_units  # noqa: E402
+from mocap_archive.kernels.predict import COST_UNIT, choose_predictors_numpy, residual_units  # noqa: E402
 from mocap_archive.metrics import shell_vertices  # noqa: E402
 
 TARGET_CM = 0.01
@@ -75,8 +79,40 @@ def _predicted(prev: np.ndarray, prev2: np.ndarray, lin: np.ndarray, dam: np.nda
     return prev + np.where(lin, d, np.where(dam, np.floor_divide(d, 2), 0))
 
 
+class UnitCost:
+    """The predictor choice's estimate, ``log2(1 + 2|r|)`` a residual: zstd's kind of cost."""
+
+    def __call__(self, r: np.ndarray, r1: np.ndarray, r2: np.ndarray) -> np.ndarray:
+        return residual_units(r)
+
+
+def _bit_length(r: np.ndarray) -> np.ndarray:
+    return np.frexp(np.abs(r).astype(np.float64))[1].astype(np.int64)  # 0 for 0, exact below 2**53
+
+
+class ContextCost:
+    """ctx's kind of cost: its magnitude class ``min(bitlen |r|, 15)`` priced in the context of
+    the larger class of the two previous residuals (capped at 7), from the class statistics of
+    the clip's frame-to-frame differences (all streams pooled), plus the sign and the bits below
+    the leading one. It leaves out ctx's LMS step and its adaptation."""
+
+    def __init__(self, q: np.ndarray) -> None:
+        c = np.minimum(_bit_length(np.diff(q, axis=0)), 15)
+        ctx = np.zeros_like(c)
+        ctx[1:] = c[:-1]
+        ctx[2:] = np.maximum(ctx[2:], c[:-2])
+        counts = np.ones((8, 16))
+        np.add.at(counts, (np.minimum(ctx, 7).ravel(), c.ravel()), 1)
+        self.table = np.rint(-np.log2(counts / counts.sum(axis=1, keepdims=True)) * COST_UNIT).astype(np.int64)
+
+    def __call__(self, r: np.ndarray, r1: np.ndarray, r2: np.ndarray) -> np.ndarray:
+        c = np.minimum(_bit_length(r), 15)
+        ctx = np.minimum(np.maximum(np.minimum(_bit_length(r1), 15), np.minimum(_bit_length(r2), 15)), 7)
+        return self.table[ctx, c] + c * COST_UNIT
+
+
 def refine(q0: np.ndarray, predictors: np.ndarray, error: FrameError, limit: float, segment: int,
-           rounds: int) -> np.ndarray:
+           rounds: int, cost: UnitCost | ContextCost) -> np.ndarray:
     """Clip integers ``q0 (F, S)`` (verified: every frame within ``limit``) -> cheaper ones,
     every frame still within ``limit`` (see the module docstring)."""
     frames, streams = q0.shape
@@ -87,16 +123,20 @@ def refine(q0: np.ndarray, predictors: np.ndarray, error: FrameError, limit: flo
         f = f[(f % 2 == parity) & (f % segment != 0)]
         if not len(f):
             continue
-        seg_first = ((f - 1) % segment) == 0  # frame f - 1 starts a segment: predicted by "last"
-        pred = np.where(seg_first[:, None], q[f - 1], _predicted(q[f - 1], q[np.maximum(f - 2, 0)], lin, dam))
-        n1 = (f + 1 < frames) & ((f + 1) % segment != 0)
-        n2 = n1 & (f + 2 < frames) & ((f + 2) % segment != 0)
-        f1, f2 = np.minimum(f + 1, frames - 1), np.minimum(f + 2, frames - 1)
+
+        def residual(k: int, v: np.ndarray) -> np.ndarray:
+            """Residuals of frames ``f + k`` with rows ``f`` set to ``v`` (0 outside the clip
+            and on a segment's first frame, whose integers are sent as they are)."""
+            row = lambda j: v if j == 0 else q[np.clip(f + j, 0, frames - 1)]  # noqa: E731
+            fk = f + k
+            after_start = ((fk - 1) % segment == 0)[:, None]  # predicted by "last"
+            r = row(k) - np.where(after_start, row(k - 1), _predicted(row(k - 1), row(k - 2), lin, dam))
+            return np.where(((fk >= 1) & (fk < frames) & (fk % segment != 0))[:, None], r, 0)
 
         def bits(v: np.ndarray) -> np.ndarray:
-            c = residual_units(v - pred)
-            c = c + np.where(n1[:, None], residual_units(q[f1] - _predicted(v, q[f - 1], lin, dam)), 0)
-            return c + np.where(n2[:, None], residual_units(q[f2] - _predicted(q[f1], v, lin, dam)), 0)
+            """Estimated cost of the residuals (and contexts) that row ``f`` touches."""
+            r = {k: residual(k, v) for k in range(-2, 5)}
+            return sum(cost(r[k], r[k - 1], r[k - 2]) for k in range(5))
 
         base = q[f].copy()
         base_bits = bits(base)
@@ -136,7 +176,12 @@ def refine(q0: np.ndarray, predictors: np.ndarray, error: FrameError, limit: flo
     return q
 
 
-def run_clip(row: dict, coder_name: str, rounds: int) -> dict:
+COSTS = {"units": lambda q: UnitCost(), "context": ContextCost}
+
+
+def run_clip(row: dict, coder_name: str, rounds: int, costs: list[str]) -> dict:
+    """One ACL clip: its bytes, and with RDOQ under each bit estimate of ``costs`` (each
+    re-measured on its decoded bytes)."""
     clip = read_bvh(dev_bvh_root() / row["path"])
     scale = row["scale_to_cm"]
     s = CodecSettings(error_bound=TARGET_CM / scale, metric="shell", shell_distance=ACL_SHELL_CM / scale,
@@ -144,23 +189,30 @@ def run_clip(row: dict, coder_name: str, rounds: int) -> dict:
     coder = get_coder(coder_name)
     t0 = time.perf_counter()
     a = analyse([clip], None)
-    before, after = [], []
+    before, after = [], {name: [] for name in costs}
     for rep in ("local", "two-angle"):
         p = plan(a, s, rep)
         quantized = search_gains(p, s)
         before.append(predict(quantized, s))
-        b, q = p.batch, quantized.q.copy()
+        b = p.batch
         steps = quantized.steps()[p.stream_group]
         s0, s1 = b.stream_start[0], b.stream_start[1]
-        block = q[b.value_start[0] : b.value_start[1]].reshape(-1, s1 - s0)
         error = FrameError(p, 0, steps[s0:s1], s.shell_distance)
-        block[:] = refine(block, choose_predictors_numpy(block)[0], error, s.error_bound * MARGIN, s.segment_frames, rounds)
-        after.append(predict(dataclasses.replace(quantized, q=q), s))
-    old, new = code(before, coder, s.error_bound)[0], code(after, coder, s.error_bound)[0]
-    err = measured_errors(clip, new.data, ACL_SHELL_CM / scale)
-    return {"path": row["path"], "frames": clip.num_frames, "acl_bytes": row["compressed_bytes"], "bytes": old.size,
-            "rdoq_bytes": new.size, "max_shell_cm": err["max_shell"] * scale,
-            "within_bound": err["max_shell"] * scale <= TARGET_CM * (1 + 1e-9), "seconds": time.perf_counter() - t0}
+        for name in costs:
+            q = quantized.q.copy()
+            block = q[b.value_start[0] : b.value_start[1]].reshape(-1, s1 - s0)
+            block[:] = refine(block, choose_predictors_numpy(block)[0], error, s.error_bound * MARGIN,
+                              s.segment_frames, rounds, COSTS[name](block))
+            after[name].append(predict(dataclasses.replace(quantized, q=q), s))
+    out = {"path": row["path"], "frames": clip.num_frames, "acl_bytes": row["compressed_bytes"],
+           "bytes": code(before, coder, s.error_bound)[0].size, "rdoq": {}}
+    for name, cands in after.items():
+        enc = code(cands, coder, s.error_bound)[0]
+        shell_cm = measured_errors(clip, enc.data, ACL_SHELL_CM / scale)["max_shell"] * scale
+        out["rdoq"][name] = {"bytes": enc.size, "max_shell_cm": shell_cm, "within_bound": shell_cm <= TARGET_CM * (1 + 1e-9)}
+    out["smallest"] = min([out["bytes"], *(r["bytes"] for r in out["rdoq"].values())])
+    out["seconds"] = time.perf_counter() - t0
+    return out
 
 
 def main() -> None:
@@ -169,35 +221,49 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=3, help="rounds of the two parities")
     ap.add_argument("--coder", default=DEFAULT_CODER, choices=coder_names(),
                     help="entropy coder; a non-default one writes rdoq-CODER.{json,md}")
+    ap.add_argument("--costs", default=None, help=f"bit estimates to try, of {sorted(COSTS)} "
+                    "(default: units for zstd, units,context for ctx)")
     args = ap.parse_args()
+    costs = (args.costs or ("units,context" if args.coder == "ctx" else "units")).split(",")
+    if not set(costs) <= set(COSTS):
+        ap.error(f"--costs: choose from {sorted(COSTS)}")
     rows = acl_clips(args.limit)
     if rows is None:
         return
     t0 = time.perf_counter()
     clips = []
     for row in rows:
-        clips.append(run_clip(row, args.coder, args.rounds))
+        clips.append(run_clip(row, args.coder, args.rounds, costs))
         c = clips[-1]
-        print(f"{c['path'][-48:]:48s} {c['bytes']:8d} -> {c['rdoq_bytes']:8d} B  {c['max_shell_cm']:.4f} cm", flush=True)
+        print(f"{c['path'][-48:]:48s} {c['bytes']:8d} -> " + ", ".join(
+            f"{n} {r['bytes']} B ({r['max_shell_cm']:.4f} cm)" for n, r in c["rdoq"].items()), flush=True)
     acl = sum(c["acl_bytes"] for c in clips)
-    old, new = sum(c["bytes"] for c in clips), sum(c["rdoq_bytes"] for c in clips)
-    kept = sum(min(c["bytes"], c["rdoq_bytes"]) for c in clips)  # an encoder coding both and keeping the smaller
-    totals = {"acl_bytes": acl, "bytes": old, "rdoq_bytes": new, "smaller_bytes": kept, "change": new / old - 1.0,
-              "vs_acl": old / acl, "rdoq_vs_acl": new / acl, "smaller_vs_acl": kept / acl,
-              "within": sum(c["within_bound"] for c in clips), "clips": len(clips)}
-    record = {"coder": args.coder, "rounds": args.rounds, "clips": clips, "totals": totals,
+    old, smallest = sum(c["bytes"] for c in clips), sum(c["smallest"] for c in clips)
+    totals = {"acl_bytes": acl, "bytes": old, "vs_acl": old / acl, "smallest_bytes": smallest,
+              "smallest_vs_acl": smallest / acl, "clips": len(clips), "rdoq": {}}
+    lines = []
+    for name in costs:
+        new = sum(c["rdoq"][name]["bytes"] for c in clips)
+        within = sum(c["rdoq"][name]["within_bound"] for c in clips)
+        totals["rdoq"][name] = {"bytes": new, "change": new / old - 1.0, "vs_acl": new / acl, "within": within}
+        lines.append(f"- bit estimate `{name}`: {old} -> {new} B ({100 * (new / old - 1):+.2f} %), {old / acl:.4f}x -> "
+                     f"{new / acl:.4f}x ACL's bytes; {within}/{len(clips)} clips within {TARGET_CM} cm re-measured on "
+                     "the decoded bytes")
+    record = {"coder": args.coder, "rounds": args.rounds, "costs": costs, "clips": clips, "totals": totals,
               "seconds": time.perf_counter() - t0}
-    table = md_table(["clip", "frames", "bytes", "with RDOQ", "change", "max shell cm", "within", "s"],
-                     [[c["path"], c["frames"], c["bytes"], c["rdoq_bytes"], f"{100 * (c['rdoq_bytes'] / c['bytes'] - 1):+.1f} %",
-                       f"{c['max_shell_cm']:.4f}", c["within_bound"], f"{c['seconds']:.1f}"] for c in clips])
-    body = (f"Coder {args.coder}, {args.rounds} rounds; numpy on {cpu_name()}; run {record['seconds']:.0f} s.\n\n"
-            f"**Total: {old} -> {new} B ({100 * totals['change']:+.2f} %), {totals['vs_acl']:.4f}x -> "
-            f"{totals['rdoq_vs_acl']:.4f}x ACL's bytes; {totals['within']}/{totals['clips']} clips within "
-            f"{TARGET_CM} cm re-measured on the decoded bytes.** Keeping per clip the smaller of the two (as the "
-            f"code stage keeps the smaller representation): {kept} B = {totals['smaller_vs_acl']:.4f}x ACL.\n\n"
-            "The bit estimate of step 1 is the predictor choice's (log2(1 + 2|r|)); it is zstd's kind of cost. ctx's "
-            "adaptive contexts price a residual by its neighbours', which this estimate does not see.\n\n" + table)
-    write_results("rdoq" if args.coder == DEFAULT_CODER else f"rdoq-{args.coder}", record, body, "RDO quantisation: what it would buy (host prototype)")
+    headers = ["clip", "frames", "bytes", *(f"RDOQ {n}" for n in costs), *(f"max shell cm ({n})" for n in costs),
+               "smallest", "s"]
+    table = md_table(headers, [[c["path"], c["frames"], c["bytes"], *(c["rdoq"][n]["bytes"] for n in costs),
+                                *(f"{c['rdoq'][n]['max_shell_cm']:.4f}" for n in costs), c["smallest"],
+                                f"{c['seconds']:.1f}"] for c in clips])
+    body = "\n".join([
+        f"Coder {args.coder}, {args.rounds} rounds; numpy on {cpu_name()}; run {record['seconds']:.0f} s. Bit "
+        "estimates: `units` = the predictor choice's log2(1 + 2|r|) (zstd's kind of cost), `context` = "
+        "`ContextCost` (ctx's magnitude classes in context).", "", *lines, "",
+        f"**Keeping per clip the smallest of these codings (as the code stage keeps the smaller representation): "
+        f"{smallest} B = {smallest / acl:.4f}x ACL's bytes (a third: {acl / 3:.0f} B).**", "", table])
+    write_results("rdoq" if args.coder == DEFAULT_CODER else f"rdoq-{args.coder}", record, body,
+                  "RDO quantisation: what it would buy (host prototype)")
 
 
 if __name__ == "__main__":
