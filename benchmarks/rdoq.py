@@ -23,7 +23,10 @@ and each clip keeps the smallest of its codings (without RDOQ and with each esti
 code stage keeps the smaller of two representations.
 Clips and settings as ``benchmarks/acl.py`` at 0.01 cm (shell, auto representation).
 
-    python benchmarks/rdoq.py [--limit N] [--rounds R] [--coder NAME] [--costs units,context]
+    python benchmarks/rdoq.py [--limit N] [--rounds R] [--coder NAME] [--costs units,context] [--dev N]
+
+``--dev N`` adds N dev clips (of at most ``--dev-max-frames``), evenly spread over the corpus,
+at ``levers.py``'s dev bound.
 
 Writes benchmarks/results/rdoq.json and rdoq.md (rdoq-CODER.* for another coder).
 """
@@ -33,9 +36,10 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import time
+from pathlib import Path
 
 import numpy as np
-from _common import ACL_SHELL_CM, acl_clips, cpu_name, md_table, measured_errors, write_results
+from _common import ACL_SHELL_CM, acl_clips, clip_extent, cpu_name, md_table, measured_errors, relative_path, write_results
 
 from mocap_archive.bvh import read_bvh  # noqa: E402
 from mocap_archive.codec import CodecSettings  # noqa: E402
@@ -43,7 +47,8 @@ from mocap_archive.codec.entropy import DEFAULT_CODER, coder_names, get_coder  #
 from mocap_archive.codec.reconstruct import reconstruct  # noqa: E402
 from mocap_archive.codec.stages import analyse, code, plan, predict, search_gains  # noqa: E402
 from mocap_archive.codec.stages.search import MARGIN  # noqa: E402
-from mocap_archive.devdata import dev_bvh_root  # noqa: E402
+from mocap_archive.devdata import dev_bvh_files, dev_bvh_root  # noqa: E402
+from mocap_archive.errors import MocapArchiveError  # noqa: E402
 from mocap_archive.ids import DAMPED, LINEAR  # noqa: E402
 from mocap_archive.kernels.fk import fk_numpy  # noqa: E402
 from mocap_archive.kernels.predict import COST_UNIT, choose_predictors_numpy, residual_units  # noqa: E402
@@ -179,14 +184,10 @@ def refine(q0: np.ndarray, predictors: np.ndarray, error: FrameError, limit: flo
 COSTS = {"units": lambda q: UnitCost(), "context": ContextCost}
 
 
-def run_clip(row: dict, coder_name: str, rounds: int, costs: list[str]) -> dict:
-    """One ACL clip: its bytes, and with RDOQ under each bit estimate of ``costs`` (each
-    re-measured on its decoded bytes)."""
-    clip = read_bvh(dev_bvh_root() / row["path"])
-    scale = row["scale_to_cm"]
-    s = CodecSettings(error_bound=TARGET_CM / scale, metric="shell", shell_distance=ACL_SHELL_CM / scale,
-                      coder=coder_name)
-    coder = get_coder(coder_name)
+def run_clip(clip, s: CodecSettings, rounds: int, costs: list[str]) -> dict:
+    """One clip at ``s``: its bytes, and with RDOQ under each bit estimate of ``costs``, each
+    coding's largest shell error (file units) re-measured on its decoded bytes."""
+    coder = get_coder(s.coder)
     t0 = time.perf_counter()
     a = analyse([clip], None)
     before, after = [], {name: [] for name in costs}
@@ -204,15 +205,49 @@ def run_clip(row: dict, coder_name: str, rounds: int, costs: list[str]) -> dict:
             block[:] = refine(block, choose_predictors_numpy(block)[0], error, s.error_bound * MARGIN,
                               s.segment_frames, rounds, COSTS[name](block))
             after[name].append(predict(dataclasses.replace(quantized, q=q), s))
-    out = {"path": row["path"], "frames": clip.num_frames, "acl_bytes": row["compressed_bytes"],
-           "bytes": code(before, coder, s.error_bound)[0].size, "rdoq": {}}
+    out = {"frames": clip.num_frames, "bytes": code(before, coder, s.error_bound)[0].size, "rdoq": {}}
     for name, cands in after.items():
         enc = code(cands, coder, s.error_bound)[0]
-        shell_cm = measured_errors(clip, enc.data, ACL_SHELL_CM / scale)["max_shell"] * scale
-        out["rdoq"][name] = {"bytes": enc.size, "max_shell_cm": shell_cm, "within_bound": shell_cm <= TARGET_CM * (1 + 1e-9)}
+        err = measured_errors(clip, enc.data, s.shell_distance)["max_shell"]
+        out["rdoq"][name] = {"bytes": enc.size, "max_error": err, "within_bound": err <= s.error_bound * (1 + 1e-9)}
     out["smallest"] = min([out["bytes"], *(r["bytes"] for r in out["rdoq"].values())])
     out["seconds"] = time.perf_counter() - t0
     return out
+
+
+def acl_clip(row: dict, coder: str, rounds: int, costs: list[str]) -> dict:
+    """An ACL clip at 0.01 cm of its 3 cm shell, errors in cm."""
+    scale = row["scale_to_cm"]
+    s = CodecSettings(error_bound=TARGET_CM / scale, metric="shell", shell_distance=ACL_SHELL_CM / scale, coder=coder)
+    out = run_clip(read_bvh(dev_bvh_root() / row["path"]), s, rounds, costs)
+    for r in out["rdoq"].values():
+        r["max_shell_cm"] = r.pop("max_error") * scale
+    return {"path": row["path"], "acl_bytes": row["compressed_bytes"], **out}
+
+
+def dev_sample(count: int, max_frames: int) -> list[Path]:
+    """``count`` dev clips of at most ``max_frames`` frames, evenly spread over the sorted corpus."""
+    files = [f for f in dev_bvh_files() if _frames(f) <= max_frames]
+    return [files[i] for i in np.linspace(0, len(files) - 1, count).round().astype(int)] if files and count else []
+
+
+def _frames(path: Path) -> int:
+    try:
+        return read_bvh(path).num_frames
+    except MocapArchiveError:
+        return 1 << 62
+
+
+def dev_clip(path: Path, coder: str, rounds: int, costs: list[str]) -> dict:
+    """A dev clip at ``levers.py``'s dev bound: shell error 1e-4 of the clip's extent, vertices
+    at 0.03 of it; errors as a share of the bound."""
+    clip = read_bvh(path)
+    extent = clip_extent(clip)
+    s = CodecSettings(error_bound=1e-4 * extent, metric="shell", shell_distance=0.03 * extent, coder=coder)
+    out = run_clip(clip, s, rounds, costs)
+    for r in out["rdoq"].values():
+        r["error_share"] = r.pop("max_error") / s.error_bound
+    return {"path": relative_path(path), **out}
 
 
 def main() -> None:
@@ -221,6 +256,8 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=3, help="rounds of the two parities")
     ap.add_argument("--coder", default=DEFAULT_CODER, choices=coder_names(),
                     help="entropy coder; a non-default one writes rdoq-CODER.{json,md}")
+    ap.add_argument("--dev", type=int, default=0, help="also N dev clips, evenly spread (levers.py's dev bound)")
+    ap.add_argument("--dev-max-frames", type=int, default=1500, help="dev clips of at most this many frames")
     ap.add_argument("--costs", default=None, help=f"bit estimates to try, of {sorted(COSTS)} "
                     "(default: units for zstd, units,context for ctx)")
     args = ap.parse_args()
@@ -233,7 +270,7 @@ def main() -> None:
     t0 = time.perf_counter()
     clips = []
     for row in rows:
-        clips.append(run_clip(row, args.coder, args.rounds, costs))
+        clips.append(acl_clip(row, args.coder, args.rounds, costs))
         c = clips[-1]
         print(f"{c['path'][-48:]:48s} {c['bytes']:8d} -> " + ", ".join(
             f"{n} {r['bytes']} B ({r['max_shell_cm']:.4f} cm)" for n, r in c["rdoq"].items()), flush=True)
@@ -249,8 +286,13 @@ def main() -> None:
         lines.append(f"- bit estimate `{name}`: {old} -> {new} B ({100 * (new / old - 1):+.2f} %), {old / acl:.4f}x -> "
                      f"{new / acl:.4f}x ACL's bytes; {within}/{len(clips)} clips within {TARGET_CM} cm re-measured on "
                      "the decoded bytes")
+    dev = []
+    for path in dev_sample(args.dev, args.dev_max_frames):
+        dev.append(dev_clip(path, args.coder, args.rounds, costs))
+        print(f"{dev[-1]['path'][-48:]:48s} {dev[-1]['bytes']:8d} -> " + ", ".join(
+            f"{n} {r['bytes']} B ({r['error_share']:.4f} of eps)" for n, r in dev[-1]["rdoq"].items()), flush=True)
     record = {"coder": args.coder, "rounds": args.rounds, "costs": costs, "clips": clips, "totals": totals,
-              "seconds": time.perf_counter() - t0}
+              "dev": dev, "seconds": time.perf_counter() - t0}
     headers = ["clip", "frames", "bytes", *(f"RDOQ {n}" for n in costs), *(f"max shell cm ({n})" for n in costs),
                "smallest", "s"]
     table = md_table(headers, [[c["path"], c["frames"], c["bytes"], *(c["rdoq"][n]["bytes"] for n in costs),
@@ -262,6 +304,21 @@ def main() -> None:
         "`ContextCost` (ctx's magnitude classes in context).", "", *lines, "",
         f"**Keeping per clip the smallest of these codings (as the code stage keeps the smaller representation): "
         f"{smallest} B = {smallest / acl:.4f}x ACL's bytes (a third: {acl / 3:.0f} B).**", "", table])
+    if dev:
+        d_old, d_small = sum(c["bytes"] for c in dev), sum(c["smallest"] for c in dev)
+        body += "\n\n" + "\n".join([
+            f"## {len(dev)} dev clips of at most {args.dev_max_frames} frames, evenly spread over the corpus",
+            "", "Bound as `levers.py`'s dev set: shell error 1e-4 of each clip's extent (vertices at 0.03 of it); "
+            "errors as a share of it, re-measured on the decoded bytes.", "",
+            *(f"- bit estimate `{n}`: {d_old} -> {sum(c['rdoq'][n]['bytes'] for c in dev)} B "
+              f"({100 * (sum(c['rdoq'][n]['bytes'] for c in dev) / d_old - 1):+.2f} %); "
+              f"{sum(c['rdoq'][n]['within_bound'] for c in dev)}/{len(dev)} within" for n in costs),
+            f"- smallest coding per clip: {d_small} B ({100 * (d_small / d_old - 1):+.2f} %)", "",
+            md_table(["clip", "frames", "bytes", *(f"RDOQ {n}" for n in costs), *(f"error / eps ({n})" for n in costs),
+                      "smallest", "s"],
+                     [[c["path"], c["frames"], c["bytes"], *(c["rdoq"][n]["bytes"] for n in costs),
+                       *(f"{c['rdoq'][n]['error_share']:.4f}" for n in costs), c["smallest"], f"{c['seconds']:.1f}"]
+                      for c in dev])])
     write_results("rdoq" if args.coder == DEFAULT_CODER else f"rdoq-{args.coder}", record, body,
                   "RDO quantisation: what it would buy (host prototype)")
 
