@@ -54,6 +54,8 @@ def cpu_parts(device: wp.Device, work: int, grain: int, tasks: int) -> int:
 
 
 def _ranges(dim: int, parts: int) -> list[tuple[int, int]]:
+    """``parts`` consecutive task ranges of ``dim`` tasks (fewer when there are fewer tasks)."""
+    parts = max(1, min(parts, dim))
     return [(dim * p // parts, dim * (p + 1) // parts) for p in range(parts)]
 
 
@@ -113,14 +115,11 @@ class LaunchCache:
         return cmd
 
     def launch(self, kernel, *, dim: int, inputs: Sequence, outputs: Sequence, device: wp.Device, parts: int = 1) -> None:
-        parts = max(1, min(parts, dim))
+        ranges = _ranges(dim, parts)
         cmds = []
-        for p, (a, b) in enumerate(_ranges(dim, parts)):
+        for p, (a, b) in enumerate(ranges):
             args = [*inputs, *outputs]
-            if parts > 1:
+            if len(ranges) > 1:
                 args[0] = a
-            cmds.append(self._command((kernel.key, str(device), p, parts), kernel, b - a, args, len(inputs), device))
-        if parts == 1:
-            cmds[0].launch()
-        else:
-            _run_parts([c.launch for c in cmds])
+            cmds.append(self._command((kernel.key, str(device), p, len(ranges)), kernel, b - a, args, len(inputs), device))
+        _run_parts([c.launch for c in cmds])

@@ -227,7 +227,7 @@ class ZstdStreamCoder:
         mains = np.minimum(zz, np.uint64(_ESC)).astype(np.uint8)
         groups = self._groups(mains.sum(axis=0, dtype=np.int64), np.full(count, length, np.int64))
         bodies = {}
-        for g in range(4):
+        for g in range(len(self._EDGES) + 1):
             cols = np.flatnonzero(groups == g)
             if cols.size and length:
                 m = mains[:, cols].T  # stream after stream
@@ -243,7 +243,7 @@ class ZstdStreamCoder:
         sums = np.concatenate([[0], np.cumsum(mains, dtype=np.int64)])
         groups = self._groups(sums[starts + lengths] - sums[starts], lengths)
         bodies = {}
-        for g in range(4):
+        for g in range(len(self._EDGES) + 1):
             idx = np.flatnonzero(groups == g)
             n = lengths[idx]
             total = int(n.sum())
@@ -301,7 +301,7 @@ class ZstdStreamCoder:
         rest = rest[nhead:]
         dctx = self._dctx
         out = []
-        for g in range(4):
+        for g in range(len(self._EDGES) + 1):
             idx = np.flatnonzero(groups == g)
             total = int(lens[idx].sum())
             if not total:
