@@ -6,7 +6,7 @@ it overshoots on most clips). Representations local, two-angle and auto (the sma
 as ``representation="auto"`` picks), predictor auto. Ratio = ACL raw (bones x frames x 40) / our
 coded clip bytes; the max shell error is re-measured in cm on the decoded clip.
 
-    python benchmarks/acl.py [--limit N]
+    python benchmarks/acl.py [--limit N] [--coder NAME] [--rdoq off|units|context|both] [--device numpy|cpu|cuda]
 
 Writes benchmarks/results/acl.json and acl.md.
 """
@@ -20,6 +20,7 @@ from _common import ACL_SHELL_CM, acl_clips, cpu_name, md_table, measured_errors
 
 from mocap_archive.bvh import read_bvh  # noqa: E402
 from mocap_archive.codec import CodecSettings, Encoder  # noqa: E402
+from mocap_archive.codec.settings import RDOQ  # noqa: E402
 from mocap_archive.codec.entropy import DEFAULT_CODER, coder_names  # noqa: E402
 from mocap_archive.devdata import dev_bvh_root  # noqa: E402
 from mocap_archive.metrics import acl_raw_bytes  # noqa: E402
@@ -28,7 +29,7 @@ TARGET_CM = 0.01
 REPS = ("local", "two-angle")
 
 
-def run_clip(row: dict, coder: str = DEFAULT_CODER) -> dict:
+def run_clip(row: dict, coder: str = DEFAULT_CODER, rdoq: str = "off", device: str | None = None) -> dict:
     clip = read_bvh(dev_bvh_root() / row["path"])
     scale = row["scale_to_cm"]
     ours_raw = acl_raw_bytes(clip.skeleton.num_joints, clip.num_frames)
@@ -39,9 +40,11 @@ def run_clip(row: dict, coder: str = DEFAULT_CODER) -> dict:
         res = {}
         for rep in REPS:
             s = CodecSettings(error_bound=bound_cm / scale, metric="shell", shell_distance=ACL_SHELL_CM / scale,
-                              representation=rep, predictor="auto", coder=coder)
+                              representation=rep, predictor="auto", coder=coder, rdoq=rdoq)
             t0 = time.perf_counter()
-            enc = Encoder(s).encode(clip)
+            enc = Encoder(s).encode_batch([clip], device)[0]
+            if isinstance(enc, Exception):
+                raise enc
             seconds = time.perf_counter() - t0
             err = measured_errors(clip, enc.data, ACL_SHELL_CM / scale)
             res[rep] = {"bytes": enc.size, "ratio": row["raw_bytes"] / enc.size, "vs_acl": enc.size / row["compressed_bytes"],
@@ -70,14 +73,18 @@ def main() -> None:
     parser.add_argument("--limit", type=int, default=0, help="only the first N clips of the table")
     parser.add_argument("--coder", choices=coder_names(), default=DEFAULT_CODER,
                         help="entropy coder; a non-default one writes acl-CODER.{json,md}")
+    parser.add_argument("--rdoq", choices=RDOQ, default="off",
+                        help="RDO quantisation (CodecSettings.rdoq); other than off writes acl[-CODER]-rdoq.{json,md}")
+    parser.add_argument("--device", default="numpy", help="Warp device of the encoder, or numpy (the reference)")
     args = parser.parse_args()
+    device = None if args.device == "numpy" else args.device
     table = acl_clips(args.limit)
     if table is None:
         return
     t0 = time.perf_counter()
     clips = []
     for row in table:
-        clips.append(run_clip(row, args.coder))
+        clips.append(run_clip(row, args.coder, args.rdoq, device))
         b = clips[-1]["bounds"]["0.01cm"]["auto"]
         print(f"{row['path']}: 0.01 cm auto {b['bytes']} B ({b['vs_acl']:.2f}x ACL), max {b['max_shell_cm']:.4f} cm", flush=True)
     tot = {b: totals(clips, b) for b in ("acl", "0.01cm")}
@@ -104,7 +111,7 @@ def main() -> None:
                      rb["local"]["bytes"], rb["two-angle"]["bytes"], rb["auto"]["ratio"], rb["auto"]["vs_acl"], rb["auto"]["max_shell_cm"]])
     md = [
         f"{len(clips)} clips of acl-on-dev-clips.csv; ACL v2.1 default figures from that table; ours: metric shell "
-        f"at 3 cm, predictor auto, coder {args.coder}{'-19' if args.coder == 'zstd' else ''}, gain search on. Run time {time.perf_counter() - t0:.0f} s.",
+        f"at 3 cm, predictor auto, coder {args.coder}{'-19' if args.coder == 'zstd' else ''}, gain search on, RDO quantisation {args.rdoq}; encoder {args.device}. Run time {time.perf_counter() - t0:.0f} s.",
         "", verdict, "",
         f"(a) at ACL's own max error per clip: auto total {a['bytes']} B = {a['vs_acl']:.3f}x ACL "
         f"(ratio {a['ratio']:.1f}:1 vs {tot['acl']['acl_ratio']:.1f}:1), measured max within its bound on "
@@ -121,8 +128,8 @@ def main() -> None:
         "", ("Raw sizes: our bones x frames x 40 equals the table's raw_bytes on every clip."
              if not mismatch else f"Raw size differs from the table on: {', '.join(mismatch)} (the table's is used)."),
     ]
-    name = "acl" if args.coder == DEFAULT_CODER else f"acl-{args.coder}"
-    write_results(name, {"device": cpu_name(), "coder": args.coder, "verdict": verdict, "totals": tot, "clips": clips},
+    name = ("acl" if args.coder == DEFAULT_CODER else f"acl-{args.coder}") + ("" if args.rdoq == "off" else "-rdoq")
+    write_results(name, {"device": cpu_name(), "encoder": args.device, "coder": args.coder, "rdoq": args.rdoq, "verdict": verdict, "totals": tot, "clips": clips},
                   "\n".join(md), "Against ACL on its 18 dev clips")
     print("\n".join(md[:6]))
 

@@ -13,7 +13,10 @@ Rows, each adding one lever to the row above:
 3. + the verified gain search (one gain per clip loosens every step while the bound holds);
 4. + the representation per clip (local rotation vectors or two-angle, the smaller);
 5. + seekable segments (``codec.segments``: a cost in bytes, bought for partial decodes);
-6. + the ctx coder (context-modelled adaptive rANS) in place of zstd-19.
+6. + RDO quantisation (``CodecSettings(rdoq="both")``: each frame's integers moved by one where
+   that saves estimated bits and the frame stays within the bound; two estimates, the smaller
+   coding kept);
+7. + the ctx coder (context-modelled adaptive rANS) in place of zstd-19.
 
 Rows 1-5 end at the default settings; the off-axis twist lever (``codec.steps``) is on in every
 row. Only sizes are measured (``bounds.py`` checks the bound). Writes ``results/levers.{json,md}``.
@@ -43,7 +46,8 @@ LEVERS = [
     ("+ verified gain search", dict(representation="two-angle", segment_frames=0)),
     ("+ representation per clip (auto)", dict(segment_frames=0)),
     ("+ seekable segments (K = 1024 frames; a cost, for seeks): the default", dict()),
-    ("+ ctx coder", dict(coder="ctx")),
+    ("+ RDO quantisation (rdoq=both)", dict(rdoq="both")),
+    ("+ ctx coder", dict(coder="ctx", rdoq="both")),
 ]
 
 
@@ -107,9 +111,9 @@ def main() -> int:
         f"{len(sets['dev'])} dev clips, shell metric at 1e-4 of each clip's extent. Each row adds one "
         f"lever to the row above; the change is against that row. Run time {time.perf_counter() - started:.0f} s.",
         "", md_table(headers, [[r[h] for h in headers] for r in rows]), "",
-        "Not built, so not in the table: rate-optimal step allocation, RDO quantisation (issue 12; what a host "
-        "prototype of it buys on the acl clips: `rdoq.md`, `rdoq-ctx.md`). "
-        "Segments cost bytes only on clips of at least 2,048 frames (seek times: `segments.md`).",
+        "Not built, so not in the table: rate-optimal step allocation (issue 12). RDO quantisation's encode "
+        "time and its two estimates apart: `rdoq.md`. Segments cost bytes only on clips of at least 2,048 frames "
+        "(seek times: `segments.md`).",
     ])
     write_results("levers", {"device": f"encoder: Warp {args.device}; {cpu_name()}", "rows": rows}, body,
                   "What each size lever buys")

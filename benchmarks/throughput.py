@@ -35,6 +35,7 @@ from mocap_archive.archive.report import LANES  # noqa: E402
 from mocap_archive.archive.shards import ShardWriter  # noqa: E402
 from mocap_archive.bvh import parse_bvh_text, write_bvh  # noqa: E402
 from mocap_archive.codec import CodecSettings, Decoder, Encoder  # noqa: E402
+from mocap_archive.codec.settings import RDOQ  # noqa: E402
 from mocap_archive.codec.entropy import DEFAULT_CODER, coder_names, get_coder  # noqa: E402
 from mocap_archive.devdata import dev_bvh_files  # noqa: E402
 from mocap_archive.kernels.batch import ClipBatch  # noqa: E402
@@ -382,6 +383,8 @@ def main() -> None:
     parser.add_argument("--decodes", type=int, default=200)
     parser.add_argument("--coder", choices=coder_names(), default=DEFAULT_CODER,
                         help="entropy coder; a non-default one writes throughput-DEVICE-CODER.*")
+    parser.add_argument("--rdoq", choices=RDOQ, default="off",
+                        help="RDO quantisation (CodecSettings.rdoq); other than off adds -rdoq to the name")
     args = parser.parse_args()
     counts = sorted(int(x) for x in args.counts.split(","))
     clock = Clock(args.deadline, args.stage_budget)
@@ -395,7 +398,7 @@ def main() -> None:
             backends.append("cuda")
         else:
             cuda_note = "CUDA requested but not available: numpy and warp-cpu only"
-    settings = CodecSettings(coder=args.coder)
+    settings = CodecSettings(coder=args.coder, rdoq=args.rdoq)
     inputs, source = base_inputs()
     clips = [parse_bvh_text(d, n) for n, d in inputs]
     print(f"inputs: {source}, {len(clips)} base clips; backends {backends}", flush=True)
@@ -429,7 +432,8 @@ def main() -> None:
     devices = {b: ("numpy reference on " + device_name("cpu") if b == "numpy" else f"warp-{b}: {device_name(b)}")
                for b in backends}
     res["devices"] = devices
-    name = f"throughput-{args.device}" + ("" if args.coder == DEFAULT_CODER else f"-{args.coder}")
+    name = (f"throughput-{args.device}" + ("" if args.coder == DEFAULT_CODER else f"-{args.coder}")
+            + ("" if args.rdoq == "off" else "-rdoq"))
     write_results(name, {"device": "; ".join(devices.values()), **res}, render(res, cuda_note),
                   f"Throughput ({', '.join(backends)})", args.out)
     print((args.out / f"{name}.md").read_text())

@@ -30,7 +30,7 @@ from typing import IO, TYPE_CHECKING, Any
 
 from mocap_archive import __version__
 from mocap_archive.codec.entropy import CODER_IDS, check_encoder, coder_names
-from mocap_archive.codec.settings import METRICS, PREDICTORS, REPRESENTATIONS, CodecSettings
+from mocap_archive.codec.settings import METRICS, PREDICTORS, RDOQ, REPRESENTATIONS, CodecSettings
 from mocap_archive.errors import ArchiveExistsError, ClipNotFoundError, MocapArchiveError, SettingsError
 
 if TYPE_CHECKING:
@@ -331,6 +331,12 @@ def _codec_args(p: argparse.ArgumentParser, *, defaults: bool = True) -> None:
                    help=f"seekable segments: clips of at least 2K frames are cut into segments of about K "
                         f"frames that decode on their own, so 'get --frames' reads only what it needs "
                         f"(default {d.segment_frames}; 0: one segment a clip)")
+    p.add_argument("--rdoq", choices=RDOQ, default=default(d.rdoq),
+                   help="rate-distortion-optimised quantisation: move each frame's integers by one where "
+                        "that saves bits and the frame stays within the bound; priced as 'units' (zstd's "
+                        "kind of estimate), 'context' (ctx's) or 'both' (two codings, the smaller kept). "
+                        "Smaller archives (about 7 %% with zstd, 8 %% with ctx on the ACL clips), slower "
+                        f"encodes (default {d.rdoq})")
 
 
 def _codec_values(args: argparse.Namespace) -> dict[str, Any]:
@@ -342,7 +348,7 @@ def _codec_values(args: argparse.Namespace) -> dict[str, Any]:
         values["shell_distance"] = _in_file_units(args.shell_distance, args.units, "--shell-distance")
     elif args.units is not None and (args.metric == "shell"):
         values["shell_distance"] = ACL_SHELL_DISTANCE_M / UNITS[args.units]
-    for name in ("metric", "representation", "predictor", "coder", "segment_frames"):
+    for name in ("metric", "representation", "predictor", "coder", "segment_frames", "rdoq"):
         if getattr(args, name) is not None:
             values[name] = getattr(args, name)
     return values
@@ -361,6 +367,7 @@ def _settings_line(codec: dict[str, Any]) -> str:
     return (
         f"error bound {codec['error_bound']:g} file units, metric {codec['metric']}{shell}, "
         f"representation {codec['representation']}, predictor {codec['predictor']}, coder {codec['coder']}"
+        + (f", rdoq {codec['rdoq']}" if codec.get("rdoq", "off") != "off" else "")
     )
 
 
@@ -446,7 +453,7 @@ def _append(args: argparse.Namespace) -> int:
     from mocap_archive.archive import append
     from mocap_archive.archive.layout import read_manifest
 
-    codec = read_manifest(Path(args.archive)).codec
+    codec = CodecSettings.from_dict(read_manifest(Path(args.archive)).codec).to_dict()  # older: defaults filled in
     typed = _codec_values(args)
     differ = [k for k, v in typed.items() if codec.get(k) != v]
     if differ:

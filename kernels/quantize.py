@@ -93,6 +93,11 @@ __all__ = [
     "hemisphere_sign_numpy",
     "keep",
     "device_bytes",
+    "clip_tables",
+    "depth_levels",
+    "level_start",
+    "level_positions",
+    "point_errors",
 ]
 
 #: rotation modes as plain ints, for kernel code (:class:`~mocap_archive.ids.RotMode`)
@@ -255,14 +260,17 @@ class QuantizeBatch:
         )
 
 
-def device_bytes(frames: int, joints: int, channels: int, streams: int) -> int:
+def device_bytes(frames: int, joints: int, channels: int, streams: int, refinements: int = 0) -> int:
     """Device memory one clip takes through the encoder's stages: its channel values, true and
     decoded transforms (analysis and trial), its streams' values, integers (trial and best) and
     residuals, those of the other representation's candidate (``auto`` keeps both until it
     chooses what to code: 24 bytes a value), a device coder's reserved and compacted bytes (4 a
     value), and the per-frame errors; per stream its steps (a trial's step and reciprocal among
-    them), per clip a trial's flag and limit."""
-    return frames * (joints * 168 + channels * 8 + streams * 60 + 40) + joints * 256 + streams * 40 + 16
+    them), per clip a trial's flag and limit. Each of ``refinements`` RDO-quantised candidates
+    (``kernels.rdoq``) of each representation keeps its integers and residuals (32 bytes a
+    value for two representations); refining takes 44 bytes a value and 176 a sample besides."""
+    extra = frames * (streams * (44 + 32 * refinements) + joints * 176) if refinements else 0
+    return frames * (joints * 168 + channels * 8 + streams * 60 + 40) + joints * 256 + streams * 40 + 16 + extra
 
 
 @wp.struct
@@ -645,24 +653,14 @@ def _quantize_clip_numpy(batch: QuantizeBatch, c: int, step: np.ndarray, shell_d
     cont = batch.split_values(batch.cont)[c]
     true_pos = batch.true_pos[s0:s1].reshape(frames, joints, 3)
     true_rot = batch.true_rot[s0:s1].reshape(frames, joints, 4)
-    t = {name: getattr(batch, name)[j0:j1] for name in _TABLE_FIELDS}
+    t = clip_tables(batch, c)
     inv = 1.0 / step
     x = cont * inv[None, :]
     too_large = ~(np.abs(x) < MAX_INDEX)  # as snap: index 0, the frame fails
     q[:] = np.where(too_large, 0.0, np.rint(np.where(too_large, 0.0, x)))
-    parents = t["parents"]
-    depth = np.zeros(joints, np.int64)
-    for j in range(joints):
-        depth[j] = depth[parents[j]] + 1 if parents[j] >= 0 else 0
-    for level in range(int(depth.max(initial=-1)) + 1):
-        at = np.flatnonzero(depth == level)
-        p = parents[at]
-        root = p < 0
-        parent_rot = np.where(root[:, None], quat_identity((len(at),)), grot[:, np.maximum(p, 0)])
-        parent_pos = np.where(root[:, None], 0.0, gpos[:, np.maximum(p, 0)])
-        mode, col = t["rot_mode"][at], t["rot_col"][at]
-        lrot = np.broadcast_to(np.where((mode == FIXED)[:, None], t["fixed_rot"][at], quat_identity((len(at),))),
-                               (frames, len(at), 4)).copy()
+    for at in depth_levels(t.parents):
+        root, parent_rot, parent_pos, lrot = level_start(t, at, gpos, grot)
+        mode, col = t.rot_mode[at], t.rot_col[at]
         local = np.flatnonzero(mode == LOCAL)
         if len(local):
             cols = col[local, None] + np.arange(3)
@@ -674,31 +672,77 @@ def _quantize_clip_numpy(batch: QuantizeBatch, c: int, step: np.ndarray, shell_d
         direction = np.flatnonzero(mode == DIRECTION)
         if len(direction):
             d = col[direction]
-            frame = t["pole_frame"][at[direction]]
+            frame = t.pole_frame[at[direction]]
             u = spherical_to_unit_numpy(q[:, d] * step[d], q[:, d + 1] * step[d + 1], frame[:, 0], frame[:, 1], frame[:, 2])
-            rest = t["rest_axis"][at[direction]]
+            rest = t.rest_axis[at[direction]]
             prot = parent_rot[:, direction]
             tw = wrapped_twist_numpy(prot, rest, u, true_rot[:, at[direction]])
             tw = tw + 2.0 * math.pi * np.rint((cont[:, d + 2] - tw) * (1.0 / (2.0 * math.pi)))
             q[:, d + 2] = np.rint(tw * inv[d + 2])
             world[:, direction] = direction_rotation_numpy(prot, rest, u, q[:, d + 2] * step[d + 2])
-        lpos = np.broadcast_to(t["base_trans"][at], (frames, len(at), 3)).copy()
-        jj, axes = np.nonzero(t["trans_col"][at] >= 0)
-        lpos[:, jj, axes] = q[:, t["trans_col"][at][jj, axes]] * step[t["trans_col"][at][jj, axes]]
-        pos = np.where(root[None, :, None], lpos, parent_pos + quat_rotate_numpy(parent_rot, lpos))
-        grot[:, at], gpos[:, at] = world, pos
-    d = _not_nan(np.linalg.norm(gpos - true_pos, axis=-1))
-    if shell_distance > 0:
-        axes = np.eye(3) * shell_distance
-        dv = (gpos[..., None, :] + quat_rotate_numpy(grot[..., None, :], axes)) - (
-            true_pos[..., None, :] + quat_rotate_numpy(true_rot[..., None, :], axes))
-        err = _not_nan(np.linalg.norm(dv, axis=-1)).max(axis=(1, 2), initial=0.0)
-    else:
-        err = d.max(axis=1, initial=0.0)
+        grot[:, at], gpos[:, at] = world, level_positions(t, at, q * step[None, :], root, parent_pos, parent_rot)
+    err, d = point_errors(gpos, grot, true_pos, true_rot, shell_distance)
+    err = err.max(axis=1, initial=0.0)
     bad = too_large.any(axis=1)
     err[bad] = np.inf
     d[bad] = np.inf
     return err, d.max(axis=1, initial=0.0), d.sum(axis=1)
+
+
+# ---- pieces of the numpy twins' walk (this one and ``kernels.rdoq``'s) ----------------------
+
+
+def clip_tables(batch: QuantizeBatch, c: int) -> JointTables:
+    """Clip ``c``'s rows of the batch's joint tables."""
+    j0, j1 = batch.joint_start[c], batch.joint_start[c + 1]
+    return JointTables(**{name: getattr(batch, name)[j0:j1] for name in _TABLE_FIELDS})
+
+
+def depth_levels(parents: np.ndarray) -> list[np.ndarray]:
+    """The joints of each depth (roots first) of a topological ``parents``: a level's parents
+    are all in the levels before it, so a twin walks a clip one level at a time."""
+    depth = np.zeros(len(parents), np.int64)
+    for j, p in enumerate(parents):
+        depth[j] = depth[p] + 1 if p >= 0 else 0
+    return [np.flatnonzero(depth == k) for k in range(int(depth.max(initial=-1)) + 1)]
+
+
+def level_start(t: JointTables, at: np.ndarray, gpos: np.ndarray, grot: np.ndarray) -> tuple[np.ndarray, ...]:
+    """For the joints ``at`` of one level over frames ``(n, J, ...)``: which are roots, their
+    parents' world rotations and positions (identity and 0 for roots), and their local
+    rotations where fixed (FIXED joints' table rotation, identity elsewhere) to be filled in."""
+    p = t.parents[at]
+    root = p < 0
+    n = gpos.shape[0]
+    parent_rot = np.where(root[None, :, None], quat_identity((n, len(at))), grot[:, np.maximum(p, 0)])
+    parent_pos = np.where(root[None, :, None], 0.0, gpos[:, np.maximum(p, 0)])
+    lrot = np.broadcast_to(np.where((t.rot_mode[at] == FIXED)[:, None], t.fixed_rot[at], quat_identity((len(at),))),
+                           (n, len(at), 4)).copy()
+    return root, parent_rot, parent_pos, lrot
+
+
+def level_positions(t: JointTables, at: np.ndarray, values: np.ndarray, root: np.ndarray, parent_pos: np.ndarray,
+                    parent_rot: np.ndarray) -> np.ndarray:
+    """World positions of the joints ``at`` of one level: their base translations with the
+    coded axes taken from stream ``values (n, S)``, placed by their parents."""
+    lpos = np.broadcast_to(t.base_trans[at], (len(values), len(at), 3)).copy()
+    jj, axes = np.nonzero(t.trans_col[at] >= 0)
+    lpos[:, jj, axes] = values[:, t.trans_col[at][jj, axes]]
+    return np.where(root[None, :, None], lpos, parent_pos + quat_rotate_numpy(parent_rot, lpos))
+
+
+def point_errors(gpos: np.ndarray, grot: np.ndarray, true_pos: np.ndarray, true_rot: np.ndarray,
+                 shell_distance: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per frame and joint ``(n, J)``: the bounded error (the shell vertices' largest distance
+    when ``shell_distance > 0``, else the position's) and the position error; NaN counts as
+    infinite."""
+    d = _not_nan(np.linalg.norm(gpos - true_pos, axis=-1))
+    if shell_distance <= 0:
+        return d, d
+    axes = np.eye(3) * shell_distance
+    dv = (gpos[..., None, :] + quat_rotate_numpy(grot[..., None, :], axes)) - (
+        true_pos[..., None, :] + quat_rotate_numpy(true_rot[..., None, :], axes))
+    return _not_nan(np.linalg.norm(dv, axis=-1)).max(axis=-1), d
 
 
 def _not_nan(e: np.ndarray) -> np.ndarray:

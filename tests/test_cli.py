@@ -135,3 +135,19 @@ def test_demo(tmp_path: Path, capsys) -> None:
     assert "TOTAL" in out and "vs_acl_raw" in out
     assert (tmp_path / "archive" / "manifest.json").is_file()
     assert len(list((tmp_path / "roundtrip").rglob("*.bvh"))) == 1
+
+
+def test_pack_with_rdoq_is_smaller_and_appends_alike(archive: Path, src: Path, tmp_path: Path, capsys) -> None:
+    out = tmp_path / "r"
+    code, report = _json(capsys, ["pack", str(src), "-o", str(out), "--rdoq", "both", "--json"])
+    assert code == 0 and len(report["packed"]) == 4
+    assert all(c["max_error"] <= EPS for c in report["packed"])
+    size = lambda a: sum(p.stat().st_size for p in (Path(a) / "shards").rglob("*") if p.is_file())  # noqa: E731
+    assert size(out) < size(archive)
+    code, verified = _json(capsys, ["verify", str(out), "--json"])
+    assert code == 0 and verified["ok"]
+    extra = tmp_path / "new.bvh"
+    write_bvh(synthetic_library(1, seed=98, seconds=(1.0, 1.5))[0], extra)
+    assert main(["append", str(out), str(extra), "--rdoq", "off"]) == 2  # the archive's own settings only
+    plain = Path(shutil.copytree(archive, tmp_path / "plain"))
+    assert main(["append", str(plain), str(extra), "--rdoq", "off"]) == 0  # an archive packed without it

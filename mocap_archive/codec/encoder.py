@@ -24,7 +24,9 @@ from mocap_archive.clip import Clip
 from mocap_archive.codec.entropy import get_coder
 from mocap_archive.codec.format import MAX_CLIP_VALUES
 from mocap_archive.codec.settings import CodecSettings
-from mocap_archive.codec.stages import EncodedClip, EncodeError, analyse, code, load_kernels, plan, predict, search_gains
+from mocap_archive.codec.stages import (
+    EncodedClip, EncodeError, analyse, code, estimates, load_kernels, plan, predict, refine, search_gains,
+)
 from mocap_archive.errors import MocapArchiveError
 from mocap_archive.kernels.quantize import device_bytes
 
@@ -70,7 +72,7 @@ class Encoder:
             max_bytes: memory of the groups in flight; default half the free memory of a
                 CUDA device, else 2 GiB.
             timings: when given, seconds per stage are added to it (keys "analyse", "plan",
-                "search", "predict", "code"; the device is synchronised after each stage, and
+                "search", "rdoq", "predict", "code"; the device is synchronised after each stage, and
                 CPU groups on several threads add up their threads' times).
             threads: groups in flight, each on a thread of its own. Warp CPU devices: default
                 the cores this process may run on (a Ray CPU actor given one core passes 1).
@@ -94,7 +96,8 @@ class Encoder:
         workers = 1 if dev is None else max(1, min(int(threads), len(todo)))
         frames = sum(clips[i].num_frames for i in todo)
         per_group = min(max(1, int(max_frames)), -(-frames // workers) if frames else 1)
-        groups = _groups([clips[i] for i in todo], per_group, _budget(dev, max_bytes) // workers)
+        groups = _groups([clips[i] for i in todo], per_group, _budget(dev, max_bytes) // workers,
+                         len(estimates(self.settings)))
 
         def run(group: list[int]) -> None:
             # values near the float64 limit overflow on their way to the clip's EncodeError (a
@@ -123,7 +126,10 @@ class Encoder:
         for rep in ("local", "two-angle") if s.representation == "auto" else (s.representation,):
             p = clock("plan", plan, a, s, rep)
             quantized = clock("search", search_gains, p, s)
-            candidates.append(clock("predict", predict, quantized, s))
+            predicted = clock("predict", predict, quantized, s)
+            candidates.append(predicted)
+            for estimate in estimates(s):  # RDO quantisation: more candidates, the smallest kept
+                candidates.append(clock("predict", predict, clock("rdoq", refine, predicted, s, estimate), s))
         return clock("code", code, candidates, self.coder, s.error_bound)
 
 
@@ -153,7 +159,7 @@ def _budget(device: wp.Device | None, max_bytes: int | None) -> int:
     return _CPU_BYTES
 
 
-def _groups(clips: list[Clip], max_frames: int, max_bytes: int) -> list[list[int]]:
+def _groups(clips: list[Clip], max_frames: int, max_bytes: int, refinements: int = 0) -> list[list[int]]:
     """Indices of consecutive clips packed until the frame or memory budget is reached (a clip
     above the budget alone gets a group of its own)."""
     groups: list[list[int]] = []
@@ -161,7 +167,7 @@ def _groups(clips: list[Clip], max_frames: int, max_bytes: int) -> list[list[int
     for i, clip in enumerate(clips):
         sk = clip.skeleton
         f = clip.num_frames
-        b = device_bytes(f, sk.num_joints, sk.num_channels, sk.num_channels + 2 * sk.num_joints)
+        b = device_bytes(f, sk.num_joints, sk.num_channels, sk.num_channels + 2 * sk.num_joints, refinements)
         if not groups or frames + f > max_frames or nbytes + b > max_bytes:
             groups.append([])
             frames = nbytes = 0

@@ -10,13 +10,15 @@ from mocap_archive.codec.entropy import check_encoder
 from mocap_archive.codec.segments import DEFAULT_SEGMENT_FRAMES
 from mocap_archive.errors import SettingsError
 
-__all__ = ["CodecSettings", "REPRESENTATIONS", "PREDICTORS", "METRICS"]
+__all__ = ["CodecSettings", "REPRESENTATIONS", "PREDICTORS", "METRICS", "RDOQ"]
 
 #: "auto" codes both forms and keeps the smaller (twice the encode time).
 REPRESENTATIONS = ("local", "two-angle", "auto")
 #: "auto" picks per stream among last / linear / damped; the IK predictors are opt-in.
 PREDICTORS = ("auto", "last", "linear", "damped", "ik", "ik-velocity")
 METRICS = ("position", "shell")
+#: RDO quantisation (``stages.rdoq``): off, one bit estimate, or both (the smaller coding kept)
+RDOQ = ("off", "units", "context", "both")
 _TYPE_WORDS = {"bool": "true or false", "int": "an integer", "float": "a finite number", "str": "a string"}
 
 
@@ -43,6 +45,11 @@ class CodecSettings:
         segment_frames: target frames of a seekable segment (``codec.segments``: clips of at
             least twice as many frames are cut into segments that decode on their own); 0
             keeps every clip one segment. IK-predicted clips are always one segment.
+        rdoq: rate-distortion-optimised quantisation after the gain search (``stages.rdoq``):
+            "off", or each frame's integers moved by one where that saves estimated bits and
+            the frame stays within the bound, priced by "units" (zstd's kind of estimate),
+            "context" (ctx's) or "both" (two codings, the smaller kept). Needs a temporal
+            predictor; off by default while it costs encode time (benchmarks/results/rdoq.md).
     """
 
     error_bound: float = 0.01
@@ -55,6 +62,7 @@ class CodecSettings:
     gain_search: bool = True
     ik_ee_step: float = 1.0
     segment_frames: int = DEFAULT_SEGMENT_FRAMES
+    rdoq: str = "off"
 
     def __post_init__(self) -> None:
         self._check_types()
@@ -64,12 +72,15 @@ class CodecSettings:
             ("metric", METRICS),
             ("representation", REPRESENTATIONS),
             ("predictor", PREDICTORS),
+            ("rdoq", RDOQ),
         ):
             if getattr(self, name) not in allowed:
                 raise SettingsError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
         check_encoder(self.coder)
         if self.predictor.startswith("ik") and self.representation == "local":
             raise SettingsError("the IK predictors work on the two-angle representation")
+        if self.predictor.startswith("ik") and self.rdoq != "off":
+            raise SettingsError("rdoq prices changes with the temporal predictors; it does not combine with IK")
         if not self.shell_distance > 0:
             raise SettingsError("shell_distance must be positive")
         if not 1 <= self.zstd_level <= 22:

@@ -12,10 +12,12 @@ from mocap_archive.codec.stages.analyse import Analysis, analyse
 from mocap_archive.codec.stages.code import EncodedClip, EncodeError, code
 from mocap_archive.codec.stages.plan import Plan, plan
 from mocap_archive.codec.stages.predict import Predicted, predict
+from mocap_archive.codec.stages.rdoq import estimates, refine
 from mocap_archive.codec.stages.search import Quantized, search_gains
 
 __all__ = [
-    "load_kernels", "Analysis", "analyse", "Plan", "plan", "Quantized", "search_gains", "Predicted", "predict",
+    "load_kernels", "Analysis", "analyse", "Plan", "plan", "Quantized", "search_gains", "refine", "estimates",
+    "Predicted", "predict",
     "EncodedClip", "EncodeError", "code",
 ]
 
@@ -24,9 +26,9 @@ def load_kernels(device: wp.DeviceLike, coder: str = "zstd") -> None:
     """Compile (or load from the cache) every kernel module the stages launch on ``device``
     with ``coder`` (ctx codes there too), before threads launch them: loading is not
     thread-safe."""
-    from mocap_archive.kernels import analyse as ka, batch as kb, fk, predict as kp, quantize as kq
+    from mocap_archive.kernels import analyse as ka, batch as kb, fk, predict as kp, quantize as kq, rdoq as kr
 
-    modules = [ka, kb, fk, kp, kq]
+    modules = [ka, kb, fk, kp, kq, kr]
     if coder == "ctx":
         from mocap_archive.kernels import ctxcoder
 

@@ -43,7 +43,7 @@ from mocap_archive.codec.settings import CodecSettings
 from mocap_archive.codec.stages.plan import Plan
 from mocap_archive.kernels.quantize import QuantizeOutputs, keep, quantize, quantize_numpy
 
-__all__ = ["Quantized", "search_gains", "MARGIN", "GAIN_MAX", "GRID", "TRIALS"]
+__all__ = ["Quantized", "search_gains", "position_stats", "MARGIN", "GAIN_MAX", "GRID", "TRIALS"]
 
 GAIN_MAX = 16.0  # the coarsest gain tried
 GRID = 64  # candidate gains are 2 ** (k / GRID)
@@ -234,16 +234,23 @@ def search_gains(plan: Plan, settings: CodecSettings) -> Quantized:
         search.climb(trials, *search.candidates(shrunk & searching & ~failed))
     gain = np.where(failed, gain, search.best_gain)
     best = trials.best
-    frames = np.diff(plan.batch.frame_start)
     pos_max_f = best.frame_pos_max if plan.device is None else best.frame_pos_max.numpy()
     pos_sum_f = best.frame_pos_sum if plan.device is None else best.frame_pos_sum.numpy()
+    pos_max, pos_mean = position_stats(plan, pos_max_f, pos_sum_f)
+    return Quantized(plan, trials.codes, gain, failed, best.q, trials.clip_err, pos_max, pos_mean, trials.count)
+
+
+def position_stats(plan: Plan, frame_pos_max: np.ndarray, frame_pos_sum: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per clip, the largest and the mean joint position error, from per-frame largest and
+    summed ones (host arrays ``(total_frames,)``)."""
+    n = plan.num_clips
+    frames = np.diff(plan.batch.frame_start)
     starts = plan.batch.frame_start[:-1]
     nonempty = frames > 0
     pos_max = np.zeros(n)
     pos_sum = np.zeros(n)
     if nonempty.any():
-        pos_max[nonempty] = np.maximum.reduceat(pos_max_f, starts[nonempty])
-        pos_sum[nonempty] = np.add.reduceat(pos_sum_f, starts[nonempty])
+        pos_max[nonempty] = np.maximum.reduceat(frame_pos_max, starts[nonempty])
+        pos_sum[nonempty] = np.add.reduceat(frame_pos_sum, starts[nonempty])
     joints = np.diff(plan.batch.joint_start)
-    pos_mean = pos_sum / np.maximum(frames * joints, 1)
-    return Quantized(plan, trials.codes, gain, failed, best.q, trials.clip_err, pos_max, pos_mean, trials.count)
+    return pos_max, pos_sum / np.maximum(frames * joints, 1)
