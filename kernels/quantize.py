@@ -268,8 +268,8 @@ def device_bytes(frames: int, joints: int, channels: int, streams: int, refineme
     value), and the per-frame errors; per stream its steps (a trial's step and reciprocal among
     them), per clip a trial's flag and limit. Each of ``refinements`` RDO-quantised candidates
     (``kernels.rdoq``) of each representation keeps its integers and residuals (32 bytes a
-    value for two representations); refining takes 44 bytes a value and 176 a sample besides."""
-    extra = frames * (streams * (44 + 32 * refinements) + joints * 176) if refinements else 0
+    value for two representations); refining takes 44 bytes a value and 184 a sample besides."""
+    extra = frames * (streams * (44 + 32 * refinements) + joints * 184) if refinements else 0
     return frames * (joints * 168 + channels * 8 + streams * 60 + 40) + joints * 256 + streams * 40 + 16 + extra
 
 

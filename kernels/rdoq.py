@@ -146,11 +146,24 @@ def rdoq_tables(batch: QuantizeBatch, clip: np.ndarray, frame0: np.ndarray, fram
 
 @wp.func
 def magnitude_class(r: wp.int64) -> int:
-    """``min(bitlen |r|, 15)``: ctx's magnitude class of a residual."""
+    """``min(bitlen |r|, 15)``: ctx's magnitude class of a residual (a binary search)."""
     v = wp.abs(r)
+    if v >= wp.int64(32768):
+        return 15
     k = int(0)
-    while v > wp.int64(0) and k < 15:
+    if v >= wp.int64(256):
+        v = v >> wp.int64(8)
+        k += 8
+    if v >= wp.int64(16):
+        v = v >> wp.int64(4)
+        k += 4
+    if v >= wp.int64(4):
+        v = v >> wp.int64(2)
+        k += 2
+    if v >= wp.int64(2):
         v = v >> wp.int64(1)
+        k += 1
+    if v >= wp.int64(1):
         k += 1
     return k
 
@@ -221,50 +234,65 @@ def context_costs(counts: np.ndarray) -> np.ndarray:
 # ---- the pass -----------------------------------------------------------------------------
 
 
+#: a stream's integers at frames ``f - 4 .. f + 4``: all that the residuals frame ``f`` touches read
+window9 = wp.types.vector(length=9, dtype=wp.int64)
+
+
 @wp.func
-def residual_at(q: wp.array(dtype=wp.int64), row0: int, streams: int, s: int, f: int, v: wp.int64,
-                g: int, a: int, e: int, predictor: int) -> wp.int64:
-    """Residual of clip-local frame ``g`` of stream ``s`` with frame ``f``'s integer set to ``v``
-    (0 outside the segment ``[a, e)`` and at its first frame, whose integers are stored)."""
+def stream_window(q: wp.array(dtype=wp.int64), row0: int, streams: int, s: int, f: int, a: int, e: int) -> window9:
+    """Stream ``s``'s integers at frames ``f - 4 .. f + 4`` (0 outside the segment ``[a, e)``)."""
+    x = window9()
+    for k in range(9):
+        g = f - 4 + k
+        if g >= a and g < e:
+            x[k] = q[row0 + g * streams + s]
+    return x
+
+
+@wp.func
+def window_at(x: window9, v: wp.int64, i: int) -> wp.int64:
+    """Entry ``i`` of the window, frame ``f`` (entry 4) taking ``v``."""
+    if i == 4:
+        return v
+    return x[i]
+
+
+@wp.func
+def residual_at(x: window9, v: wp.int64, f: int, g: int, a: int, e: int, predictor: int) -> wp.int64:
+    """Residual of clip-local frame ``g`` (``f - 2 .. f + 4``) from the window ``x`` around
+    frame ``f``, with frame ``f`` at ``v`` (0 outside the segment ``[a, e)`` and at its first
+    frame, stored as it is)."""
     if g <= a or g >= e:
         return wp.int64(0)
-    x0 = v
-    if g != f:
-        x0 = q[row0 + g * streams + s]
-    x1 = v
-    if g - 1 != f:
-        x1 = q[row0 + (g - 1) * streams + s]
-    d = x0 - x1
+    i = g - f + 4
+    x1 = window_at(x, v, i - 1)
+    d = window_at(x, v, i) - x1
     if g == a + 1 or predictor == LAST:
         return d
-    x2 = v
-    if g - 2 != f:
-        x2 = q[row0 + (g - 2) * streams + s]
-    prev_d = x1 - x2
+    prev_d = x1 - window_at(x, v, i - 2)
     if predictor == LINEAR:
         return d - prev_d
     return d - floor_half(prev_d)
 
 
 @wp.func
-def window_bits(q: wp.array(dtype=wp.int64), row0: int, streams: int, s: int, f: int, v: wp.int64, a: int, e: int,
-                predictor: int, kind: int, costs: wp.array(dtype=wp.int64), cost_base: int,
-                unit_table: wp.array(dtype=wp.int64)) -> wp.int64:
+def window_bits(x: window9, f: int, v: wp.int64, a: int, e: int, predictor: int, kind: int,
+                costs: wp.array(dtype=wp.int64), cost_base: int, unit_table: wp.array(dtype=wp.int64)) -> wp.int64:
     """Estimated bits (``COST_UNIT`` units) of the residuals of frames ``f .. f + 4`` with frame
     ``f`` at ``v``: all that its integer changes."""
-    r2 = residual_at(q, row0, streams, s, f, v, f - 2, a, e, predictor)
-    r1 = residual_at(q, row0, streams, s, f, v, f - 1, a, e, predictor)
+    c2 = magnitude_class(residual_at(x, v, f, f - 2, a, e, predictor))
+    c1 = magnitude_class(residual_at(x, v, f, f - 1, a, e, predictor))
     total = wp.int64(0)
     for k in range(5):
-        r = residual_at(q, row0, streams, s, f, v, f + k, a, e, predictor)
+        r = residual_at(x, v, f, f + k, a, e, predictor)
+        c = magnitude_class(r)
         if f + k < e:
             if kind == UNITS:
                 total += cost_units(r, unit_table)
             else:
-                ctx = wp.min(wp.max(magnitude_class(r1), magnitude_class(r2)), CONTEXTS - 1)
-                total += costs[cost_base + ctx * CLASSES + magnitude_class(r)]
-        r2 = r1
-        r1 = r
+                total += costs[cost_base + wp.min(wp.max(c1, c2), CONTEXTS - 1) * CLASSES + c]
+        c2 = c1
+        c1 = c
     return total
 
 
@@ -373,7 +401,8 @@ def rdoq_pass_kernel(
     saved: wp.array(dtype=wp.int64),
     err_units: wp.array(dtype=wp.int64),
     rank: wp.array(dtype=wp.int32),
-    joint_err: wp.array(dtype=wp.float64),
+    err_before: wp.array(dtype=wp.float64),
+    err_after: wp.array(dtype=wp.float64),
     base_pos: wp.array(dtype=wp.vec3d),
     base_rot: wp.array(dtype=wp.quatd),
     trial_pos: wp.array(dtype=wp.vec3d),
@@ -402,13 +431,14 @@ def rdoq_pass_kernel(
     changed = int(0)
     for s in range(streams):
         pred = predictors[pred_base[t] + s]
-        v0 = q_in[vb + s]
-        bits0 = window_bits(q_in, row0, streams, s, f, v0, a, e, pred, kind, costs, cost_base, unit_table)
+        x = stream_window(q_in, row0, streams, s, f, a, e)
+        v0 = x[4]
+        bits0 = window_bits(x, f, v0, a, e, pred, kind, costs, cost_base, unit_table)
         best = v0
         best_bits = bits0
         for k in range(2):
             v = v0 + wp.int64(2 * k - 1)
-            bits = window_bits(q_in, row0, streams, s, f, v, a, e, pred, kind, costs, cost_base, unit_table)
+            bits = window_bits(x, f, v, a, e, pred, kind, costs, cost_base, unit_table)
             if bits < best_bits:
                 best = v
                 best_bits = bits
@@ -423,19 +453,27 @@ def rdoq_pass_kernel(
             q_out[vb + s] = cand[vb + s]
         return
     # each change alone, on its joint's subtree over the frame as it was
+    before = wp.float64(0.0)  # the frame as it was: each joint's error, prefix and suffix maxima
     for j in range(joints):
-        joint_err[sample_base + j] = rebuild_joint(b, step, q_in, vb, sb, -1, wp.int64(0), joint_base, sample_base,
-                                                   j, 0, base_pos, base_rot, base_pos, base_rot, shell)
+        e_j = rebuild_joint(b, step, q_in, vb, sb, -1, wp.int64(0), joint_base, sample_base, j, 0,
+                            base_pos, base_rot, base_pos, base_rot, shell)
+        err_before[sample_base + j] = before
+        err_after[sample_base + j] = e_j
+        before = wp.max(before, e_j)
+    after = wp.float64(0.0)
+    for jr in range(joints):
+        j = joints - 1 - jr
+        after = wp.max(after, err_after[sample_base + j])
+        err_after[sample_base + j] = after
     passing = int(0)
     for s in range(streams):
         units = wp.int64(0)  # 0: unchanged, or fails alone
         if cand[vb + s] != q_in[vb + s]:
             j0 = stream_joint[sb + s]
             j1 = sub_end[joint_base + j0]
-            err = wp.float64(0.0)
-            for j in range(joints):
-                if j < j0 or j >= j1:
-                    err = wp.max(err, joint_err[sample_base + j])
+            err = err_before[sample_base + j0]  # the joints outside the subtree are as they were
+            if j1 < joints:
+                err = wp.max(err, err_after[sample_base + j1])
             for j in range(j0, j1):
                 if err <= limit:
                     err = wp.max(err, rebuild_joint(b, step, q_in, vb, sb, s, cand[vb + s], joint_base, sample_base,
@@ -486,7 +524,8 @@ class _Scratch:
         self.saved = wp.empty(batch.num_values, dtype=wp.int64, device=d)
         self.err_units = wp.empty(batch.num_values, dtype=wp.int64, device=d)
         self.rank = wp.empty(batch.num_values, dtype=wp.int32, device=d)
-        self.joint_err = wp.empty(batch.num_samples, dtype=wp.float64, device=d)
+        self.err_before = wp.empty(batch.num_samples, dtype=wp.float64, device=d)
+        self.err_after = wp.empty(batch.num_samples, dtype=wp.float64, device=d)
         self.pos = [wp.empty(batch.num_samples, dtype=wp.vec3d, device=d) for _ in range(2)]
         self.rot = [wp.empty(batch.num_samples, dtype=wp.quatd, device=d) for _ in range(2)]
 
@@ -510,7 +549,7 @@ def rdoq_pass(batch: DeviceQuantizeBatch, step: wp.array, parity: int, limit: fl
         rdoq_pass_kernel,
         dim=batch.num_frames,
         inputs=[batch.arrays, step, int(parity), wp.float64(limit), wp.float64(shell), int(kind), unit_table,
-                *tables, q_in, s.cand, s.saved, s.err_units, s.rank, s.joint_err, s.pos[0], s.rot[0], s.pos[1],
+                *tables, q_in, s.cand, s.saved, s.err_units, s.rank, s.err_before, s.err_after, s.pos[0], s.rot[0], s.pos[1],
                 s.rot[1]],
         outputs=[q_out],
         device=dev,

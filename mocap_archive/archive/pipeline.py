@@ -280,7 +280,8 @@ def run_pipeline(
         if device is not None:
             from mocap_archive.codec.stages import load_kernels
 
-            load_kernels(device, encoder.settings.coder)  # ... while this loads, before the encode lane and readers launch any
+            # ... while this loads, before the encode lane and readers launch any
+            load_kernels(device, encoder.settings.coder, encoder.settings.rdoq != "off")
         with ShardWriter(txn.root, txn.generation, shard_bytes=shard_bytes) as shards:
             _Lanes(txn, encoder, device, shards).run(reads, batcher, started)
             t0 = perf_counter()

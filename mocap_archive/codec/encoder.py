@@ -111,7 +111,8 @@ class Encoder:
             for group in groups:
                 run(group)
         else:
-            load_kernels(dev, self.settings.coder)  # compile or load once, before the threads launch
+            # compile or load once, before the threads launch
+            load_kernels(dev, self.settings.coder, self.settings.rdoq != "off")
             with ThreadPoolExecutor(min(workers, len(groups))) as pool:
                 list(pool.map(run, groups))
         return results  # type: ignore[return-value]

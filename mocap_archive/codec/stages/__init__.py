@@ -22,16 +22,20 @@ __all__ = [
 ]
 
 
-def load_kernels(device: wp.DeviceLike, coder: str = "zstd") -> None:
+def load_kernels(device: wp.DeviceLike, coder: str = "zstd", rdoq: bool = False) -> None:
     """Compile (or load from the cache) every kernel module the stages launch on ``device``
-    with ``coder`` (ctx codes there too), before threads launch them: loading is not
-    thread-safe."""
-    from mocap_archive.kernels import analyse as ka, batch as kb, fk, predict as kp, quantize as kq, rdoq as kr
+    with ``coder`` (ctx codes there too) and, with ``rdoq``, RDO quantisation's, before threads
+    launch them: loading is not thread-safe."""
+    from mocap_archive.kernels import analyse as ka, batch as kb, fk, predict as kp, quantize as kq
 
-    modules = [ka, kb, fk, kp, kq, kr]
+    modules = [ka, kb, fk, kp, kq]
     if coder == "ctx":
         from mocap_archive.kernels import ctxcoder
 
         modules.append(ctxcoder)
+    if rdoq:
+        from mocap_archive.kernels import rdoq as kr
+
+        modules.append(kr)
     for module in modules:
         wp.load_module(module, device=device)
