@@ -16,7 +16,8 @@ only integers, not the format: decode time should not grow).
 
     python benchmarks/rdoq.py [--coder NAME] [--device cpu|cuda|numpy] [--dev N] [--limit N]
 
-Writes benchmarks/results/rdoq.json and rdoq.md (rdoq-CODER.* for another coder).
+Writes benchmarks/results/rdoq.json and rdoq.md (rdoq[-CODER][-DEVICE].* for another coder or
+an encoder other than the CPU's).
 """
 
 from __future__ import annotations
@@ -116,6 +117,7 @@ def main() -> None:
     ap.add_argument("--device", default="cpu", help="Warp device of the encoder, or numpy")
     ap.add_argument("--limit", type=int, default=0, help="only the first N clips of the ACL table")
     ap.add_argument("--dev", type=int, default=0, help="also N dev clips, evenly spread (-1: all)")
+    ap.add_argument("--out", type=Path, default=None, help="results folder (default benchmarks/results)")
     args = ap.parse_args()
     device = None if args.device == "numpy" else args.device
     sets = {"acl": acl_set(args.limit), "dev": dev_set(args.dev)}
@@ -149,13 +151,15 @@ def main() -> None:
                            per_clip), "", "</details>", ""]
     record["seconds"] = time.perf_counter() - t0
     where = cpu_name() if device in (None, "cpu") else device_name(device)
+    record["device"] = where
     body = "\n".join([
         f"Coder {args.coder}, representation auto, encoder {args.device} ({where}); every mode of a clip in turn, "
         f"so the encode times are side by side; errors re-measured on the decoded bytes; decode: the CPU decoder, "
         f"best of 5 a coding, the modes taking turns. Run {record['seconds']:.0f} s.",
         "", *parts])
-    write_results("rdoq" if args.coder == DEFAULT_CODER else f"rdoq-{args.coder}", record, body,
-                  "RDO quantisation: bytes, bound and encode time of each mode")
+    name = ("rdoq" + ("" if args.coder == DEFAULT_CODER else f"-{args.coder}")
+            + ("" if args.device == "cpu" else f"-{args.device}"))
+    write_results(name, record, body, "RDO quantisation: bytes, bound and encode time of each mode", args.out)
     print(body)
 
 

@@ -335,7 +335,7 @@ def _codec_args(p: argparse.ArgumentParser, *, defaults: bool = True) -> None:
                    help="rate-distortion-optimised quantisation: move each frame's integers by one where "
                         "that saves bits and the frame stays within the bound; priced as 'units' (zstd's "
                         "kind of estimate), 'context' (ctx's) or 'both' (two codings, the smaller kept). "
-                        "With both, 8 %% smaller on the ACL clips and 8-10 %% on dev clips, at 6-8x the "
+                        "With both, 8 %% smaller on the ACL clips and 8-10 %% on dev clips, at 5-6x the "
                         f"encode time on a CPU (default {d.rdoq})")
 
 

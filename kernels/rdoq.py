@@ -7,8 +7,8 @@ within one of its own that the entropy coder codes in fewer bits, as long as the
 from all of its integers stays within the bound: checked exactly, with the decoder's maths.
 
 One thread per frame; frames of one parity at a time (:func:`rdoq_pass`), the other parity
-fixed, for :data:`ROUNDS` rounds. A thread reads its neighbours from ``q_in`` and writes only
-its own row of ``q_out``:
+fixed, for :data:`ROUNDS` rounds (on the CPU a pass is split over cores by frame range). A
+thread reads its neighbours from ``q_in`` and writes only its own row of ``q_out``:
 
 1. per stream, the integer in ``{q - 1, q, q + 1}`` whose estimated bits are fewest (the first
    of equals in that order): the residuals it touches (its frame's and the next two frames',
@@ -48,6 +48,7 @@ from mocap_archive.kernels.geometry import (
     spherical_to_unit,
     spherical_to_unit_numpy,
 )
+from mocap_archive.kernels.launch import cpu_parts, launch
 from mocap_archive.kernels.predict import COST_TABLE, COST_UNIT, cost_units, floor_half, residual_units
 from mocap_archive.kernels.quantize import (
     DIRECTION,
@@ -79,6 +80,8 @@ ROUNDS = 3
 #: magnitude classes ``min(bitlen |r|, 15)`` and contexts ``min(max of the two previous, 7)``
 CLASSES, CONTEXTS = 16, 8
 _TABLE = CLASSES * CONTEXTS
+#: a pass's values per CPU launch part (``kernels.launch.cpu_parts``): a few milliseconds of work
+PASS_GRAIN = 20_000
 #: a passing error is ranked in units of limit / ERROR_UNITS (:func:`error_units`)
 ERROR_UNITS = 1 << 20
 _W_ERROR_UNITS = wp.constant(wp.float64(ERROR_UNITS))
@@ -380,6 +383,7 @@ def error_units(err: wp.float64, limit: wp.float64) -> wp.int64:
 
 @wp.kernel
 def rdoq_pass_kernel(
+    task0: int,
     b: QuantizeArrays,
     step: wp.array(dtype=wp.float64),
     parity: int,
@@ -410,8 +414,8 @@ def rdoq_pass_kernel(
     # output: rows of this parity (the others must hold q_in's)
     q_out: wp.array(dtype=wp.int64),
 ):
-    """One thread per frame; see the module docstring."""
-    t = wp.tid()
+    """One thread per frame (from frame ``task0``); see the module docstring."""
+    t = task0 + wp.tid()
     c = b.frame_clip[t]
     if active[c] == 0:
         return
@@ -545,12 +549,13 @@ def rdoq_pass(batch: DeviceQuantizeBatch, step: wp.array, parity: int, limit: fl
     if unit_table is None:
         unit_table = _UNIT_TABLES[dev.alias] = wp.array(COST_TABLE, dtype=wp.int64, device=dev)
     s = scratch
-    wp.launch(
+    launch(
         rdoq_pass_kernel,
         dim=batch.num_frames,
-        inputs=[batch.arrays, step, int(parity), wp.float64(limit), wp.float64(shell), int(kind), unit_table,
-                *tables, q_in, s.cand, s.saved, s.err_units, s.rank, s.err_before, s.err_after, s.pos[0], s.rot[0], s.pos[1],
-                s.rot[1]],
+        parts=cpu_parts(dev, batch.num_values, PASS_GRAIN, batch.num_frames),
+        inputs=[0, batch.arrays, step, int(parity), wp.float64(limit), wp.float64(shell), int(kind), unit_table,
+                *tables, q_in, s.cand, s.saved, s.err_units, s.rank, s.err_before, s.err_after, s.pos[0], s.rot[0],
+                s.pos[1], s.rot[1]],
         outputs=[q_out],
         device=dev,
     )

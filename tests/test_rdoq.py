@@ -92,6 +92,20 @@ def test_rdoq_kernel_matches_numpy_and_holds_the_bound(device, clips, representa
         np.testing.assert_allclose(got.pos_mean, ref.pos_mean, rtol=0, atol=1e-12)
 
 
+def test_cpu_passes_split_over_cores_agree(warp_cpu, clips, monkeypatch):
+    """A pass split into three concurrent launches over frame ranges gives one launch's integers."""
+    from mocap_archive.kernels import rdoq as K
+
+    s = settings("shell")
+    _, predicted = stages(clips, "cpu", s, "two-angle")
+    got = {}
+    for parts in (1, 3):
+        monkeypatch.setattr(K, "cpu_parts", lambda dev, work, grain, tasks, n=parts: min(n, tasks))
+        got[parts] = host(refine(predicted, s, "context").q)
+    assert np.array_equal(got[3], got[1])
+    assert not np.array_equal(got[1], host(predicted.quantized.q))
+
+
 def before_key_rows(predicted, c: int) -> np.ndarray:
     seg = predicted.segments
     return seg.frame0[seg.clip_start[c] : seg.clip_start[c + 1]]
