@@ -119,26 +119,27 @@ def rdoq_tables(batch: QuantizeBatch, clip: np.ndarray, frame0: np.ndarray, fram
     """Tables of a batch whose segments are ``clip``, ``frame0`` and ``frames`` (flat, clip-major,
     in frame order, as ``codec.segments.SegmentTable``) with their streams' predictor ids at
     ``predictors[stream_start[g]:]``; ``costs`` from :func:`context_costs` (None: UNITS)."""
-    seg_first = np.zeros(batch.num_frames, np.int32)
-    seg_end = np.zeros(batch.num_frames, np.int32)
-    pred_base = np.zeros(batch.num_frames, np.int32)
-    for g, (c, a, n) in enumerate(zip(clip, frame0, frames)):
-        rows = slice(batch.frame_start[c] + a, batch.frame_start[c] + a + n)
-        seg_first[rows], seg_end[rows], pred_base[rows] = a, a + n, stream_start[g]
+    frames = np.asarray(frames, np.int64)  # segments lie in global frame order: one repeat each
+    seg_first = np.repeat(frame0, frames).astype(np.int32)
+    seg_end = np.repeat(np.asarray(frame0) + frames, frames).astype(np.int32)
+    pred_base = np.repeat(np.asarray(stream_start)[: len(frames)], frames).astype(np.int32)
+    joint_clip = np.repeat(np.arange(batch.num_clips), np.diff(batch.joint_start))
+    local = np.arange(len(batch.parents)) - batch.joint_start[joint_clip]
     stream_joint = np.zeros(batch.num_streams, np.int32)
-    sub_end = np.zeros(len(batch.parents), np.int32)
-    for c in range(batch.num_clips):
-        j0, j1, s0 = batch.joint_start[c], batch.joint_start[c + 1], batch.stream_start[c]
-        end = np.arange(1, j1 - j0 + 1)
-        for j in range(j1 - j0 - 1, -1, -1):  # parents come first: children close their subtrees
-            p = batch.parents[j0 + j]
-            if p >= 0:
-                end[p] = max(end[p], end[j])
-            if batch.rot_mode[j0 + j] in (LOCAL, DIRECTION):
-                stream_joint[s0 + batch.rot_col[j0 + j] + np.arange(3)] = j
-            cols = batch.trans_col[j0 + j]
-            stream_joint[s0 + cols[cols >= 0]] = j
-        sub_end[j0:j1] = end
+    first = batch.stream_start[joint_clip]
+    rot = np.flatnonzero(np.isin(batch.rot_mode, (LOCAL, DIRECTION)))
+    for k in range(3):
+        stream_joint[first[rot] + batch.rot_col[rot] + k] = local[rot]
+    jj, axes = np.nonzero(batch.trans_col >= 0)
+    stream_joint[first[jj] + batch.trans_col[jj, axes]] = local[jj]
+    sub_end = (local + 1).astype(np.int32)  # children close their parents' subtrees, a level a sweep
+    child = np.flatnonzero(batch.parents >= 0)
+    parent = batch.joint_start[joint_clip[child]] + batch.parents[child]
+    while len(child):
+        grown = sub_end[child] > sub_end[parent]
+        if not grown.any():
+            break
+        np.maximum.at(sub_end, parent, sub_end[child])
     costs = np.zeros(batch.num_clips * _TABLE, np.int64) if costs is None else np.asarray(costs, np.int64).ravel()
     return RdoqTables(seg_first, seg_end, pred_base, np.asarray(predictors, np.int32), stream_joint, sub_end,
                       np.asarray(active, np.int32), costs)
