@@ -589,12 +589,12 @@ def measure_kernel(
     shell: wp.float64,
     gpos: wp.array(dtype=wp.vec3d),
     grot: wp.array(dtype=wp.quatd),
-    frame_err: wp.array(dtype=wp.float64),
     frame_pos_max: wp.array(dtype=wp.float64),
     frame_pos_sum: wp.array(dtype=wp.float64),
     clip_err: wp.array(dtype=wp.float64),
 ):
-    """One thread per frame: its bounded error and joint position errors from its integers."""
+    """One thread per frame: its clip's largest bounded error (atomic) and the frame's joint
+    position errors, from its integers."""
     t = wp.tid()
     c = b.frame_clip[t]
     f = t - b.frame_start[c]
@@ -612,7 +612,6 @@ def measure_kernel(
         d = not_nan(wp.length(gpos[sample_base + j] - b.true_pos[sample_base + j]))
         pos_max = wp.max(pos_max, d)
         pos_sum += d
-    frame_err[t] = err
     frame_pos_max[t] = pos_max
     frame_pos_sum[t] = pos_sum
     wp.atomic_max(clip_err, c, err)
@@ -624,13 +623,13 @@ def measure(batch: DeviceQuantizeBatch, step: np.ndarray, q: wp.array, shell: fl
     dev = batch.device
     outs = [wp.empty(batch.num_samples, dtype=wp.vec3d, device=dev),
             wp.empty(batch.num_samples, dtype=wp.quatd, device=dev)]
-    frame = [wp.zeros(batch.num_frames, dtype=wp.float64, device=dev) for _ in range(3)]
+    frame = [wp.zeros(batch.num_frames, dtype=wp.float64, device=dev) for _ in range(2)]
     clip_err = wp.zeros(batch.num_clips, dtype=wp.float64, device=dev)
     if batch.num_frames:
         wp.launch(measure_kernel, dim=batch.num_frames,
                   inputs=[batch.arrays, wp.array(np.asarray(step, np.float64), dtype=wp.float64, device=dev), q,
                           wp.float64(shell)], outputs=[*outs, *frame, clip_err], device=dev)
-    return clip_err.numpy(), frame[1].numpy(), frame[2].numpy()
+    return clip_err.numpy(), frame[0].numpy(), frame[1].numpy()
 
 
 # ---- the numpy twin -----------------------------------------------------------------------
