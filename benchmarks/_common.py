@@ -263,6 +263,14 @@ def _jsonable(obj: Any) -> Any:
     return obj
 
 
+def results_name(base: str, coder: str, *tags: str) -> str:
+    """A results file's name: ``base``, then ``-CODER`` for a coder other than the default, then
+    each non-empty tag (``-rdoq``, a device)."""
+    from mocap_archive.codec.entropy import DEFAULT_CODER
+
+    return "-".join([base, *([] if coder == DEFAULT_CODER else [coder]), *(t for t in tags if t)])
+
+
 def write_results(name: str, record: dict[str, Any], body_md: str, title: str, out_dir: Path | None = None) -> Path:
     """Write ``<name>.json`` (record + command + device + versions) and ``<name>.md``."""
     out = Path(out_dir) if out_dir else RESULTS

@@ -16,7 +16,7 @@ from __future__ import annotations
 import argparse
 import time
 
-from _common import ACL_SHELL_CM, acl_clips, cpu_name, md_table, measured_errors, write_results
+from _common import ACL_SHELL_CM, acl_clips, cpu_name, md_table, measured_errors, results_name, write_results
 
 from mocap_archive.bvh import read_bvh  # noqa: E402
 from mocap_archive.codec import CodecSettings, Encoder  # noqa: E402
@@ -128,8 +128,10 @@ def main() -> None:
         "", ("Raw sizes: our bones x frames x 40 equals the table's raw_bytes on every clip."
              if not mismatch else f"Raw size differs from the table on: {', '.join(mismatch)} (the table's is used)."),
     ]
-    name = ("acl" if args.coder == DEFAULT_CODER else f"acl-{args.coder}") + ("" if args.rdoq == "off" else "-rdoq")
-    write_results(name, {"device": cpu_name(), "encoder": args.device, "coder": args.coder, "rdoq": args.rdoq, "verdict": verdict, "totals": tot, "clips": clips},
+    name = results_name("acl", args.coder, "" if args.rdoq == "off" else "rdoq")
+    record = {"device": cpu_name(), "encoder": args.device, "coder": args.coder, "rdoq": args.rdoq,
+              "verdict": verdict, "totals": tot, "clips": clips}
+    write_results(name, record,
                   "\n".join(md), "Against ACL on its 18 dev clips")
     print("\n".join(md[:6]))
 

@@ -15,7 +15,7 @@ import sys
 import time
 
 import numpy as np
-from _common import clip_extent, cpu_name, md_table, write_results
+from _common import clip_extent, cpu_name, md_table, results_name, write_results
 
 from mocap_archive.bvh import read_bvh
 from mocap_archive.codec import CodecSettings, Encoder, decode
@@ -84,7 +84,7 @@ def main() -> int:
         "vertices at 3 % of the extent; errors measured on the numpy decoder's output against the original file.", "",
         md_table(headers, [[r[h] for h in headers] for r in rows]),
     ])
-    name = "bounds" + ("" if args.coder == DEFAULT_CODER else f"-{args.coder}") + ("" if args.rdoq == "off" else "-rdoq")
+    name = results_name("bounds", args.coder, "" if args.rdoq == "off" else "rdoq")
     record = {"device": f"encoder: Warp {args.device}; {cpu_name()}", "coder": args.coder, "rdoq": args.rdoq,
               "rows": rows, "summary": summary}
     write_results(name, record, body, "The error bound on every dev clip")

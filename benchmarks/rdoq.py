@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 from _common import ACL_SHELL_CM, acl_clips, clip_extent, cpu_name, device_name, md_table, measured_errors, \
-    relative_path, write_results
+    relative_path, results_name, write_results
 
 from mocap_archive.bvh import read_bvh  # noqa: E402
 from mocap_archive.clip import Clip  # noqa: E402
@@ -157,8 +157,7 @@ def main() -> None:
         f"so the encode times are side by side; errors re-measured on the decoded bytes; decode: the CPU decoder, "
         f"best of 5 a coding, the modes taking turns. Run {record['seconds']:.0f} s.",
         "", *parts])
-    name = ("rdoq" + ("" if args.coder == DEFAULT_CODER else f"-{args.coder}")
-            + ("" if args.device == "cpu" else f"-{args.device}"))
+    name = results_name("rdoq", args.coder, "" if args.device == "cpu" else args.device)
     write_results(name, record, body, "RDO quantisation: bytes, bound and encode time of each mode", args.out)
     print(body)
 

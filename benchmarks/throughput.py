@@ -25,7 +25,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from _common import RESULTS, cuda_available, device_name, md_table, peak_rss_mb, relative_path, write_results
+from _common import (RESULTS, cuda_available, device_name, md_table, peak_rss_mb, relative_path, results_name,
+                     write_results)
 
 import numpy as np  # noqa: E402
 import warp as wp  # noqa: E402
@@ -432,8 +433,7 @@ def main() -> None:
     devices = {b: ("numpy reference on " + device_name("cpu") if b == "numpy" else f"warp-{b}: {device_name(b)}")
                for b in backends}
     res["devices"] = devices
-    name = (f"throughput-{args.device}" + ("" if args.coder == DEFAULT_CODER else f"-{args.coder}")
-            + ("" if args.rdoq == "off" else "-rdoq"))
+    name = results_name(f"throughput-{args.device}", args.coder, "" if args.rdoq == "off" else "rdoq")
     write_results(name, {"device": "; ".join(devices.values()), **res}, render(res, cuda_note),
                   f"Throughput ({', '.join(backends)})", args.out)
     print((args.out / f"{name}.md").read_text())

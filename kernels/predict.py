@@ -41,6 +41,7 @@ __all__ = [
     "residual_cost",
     "choose_predictors_numpy",
     "choose_predictors_kernel",
+    "cost_table",
     "StreamLayout",
     "check_array",
     "choose_predictors",
@@ -213,6 +214,14 @@ def choose_predictors_kernel(
         prev_d = d
 
 
+def cost_table(device: wp.Device) -> wp.array:
+    """:data:`COST_TABLE` on ``device``, uploaded once per device."""
+    table = _COST_TABLES.get(device.alias)
+    if table is None:
+        table = _COST_TABLES[device.alias] = wp.array(COST_TABLE, dtype=wp.int64, device=device)
+    return table
+
+
 class StreamLayout:
     """Per-stream ``start``, ``length`` and ``stride`` (int32 ``(N,)`` Warp arrays on one device)."""
 
@@ -265,9 +274,7 @@ def choose_predictors(
         raise ValueError(f"unknown temporal predictor {predictor}")
     ids = wp.empty(layout.num_streams, dtype=wp.int32, device=dev)
     cost = wp.empty((layout.num_streams, 3), dtype=wp.float64, device=dev)
-    table = _COST_TABLES.get(dev.alias)
-    if table is None:
-        table = _COST_TABLES[dev.alias] = wp.array(COST_TABLE, dtype=wp.int64, device=dev)
+    table = cost_table(dev)
     wp.launch(
         choose_predictors_kernel,
         dim=layout.num_streams,

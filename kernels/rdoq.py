@@ -49,7 +49,7 @@ from mocap_archive.kernels.geometry import (
     spherical_to_unit_numpy,
 )
 from mocap_archive.kernels.launch import cpu_parts, launch
-from mocap_archive.kernels.predict import COST_TABLE, COST_UNIT, cost_units, floor_half, residual_units
+from mocap_archive.kernels.predict import COST_UNIT, cost_table, cost_units, floor_half, residual_units
 from mocap_archive.kernels.quantize import (
     DIRECTION,
     FIXED,
@@ -135,10 +135,7 @@ def rdoq_tables(batch: QuantizeBatch, clip: np.ndarray, frame0: np.ndarray, fram
     sub_end = (local + 1).astype(np.int32)  # children close their parents' subtrees, a level a sweep
     child = np.flatnonzero(batch.parents >= 0)
     parent = batch.joint_start[joint_clip[child]] + batch.parents[child]
-    while len(child):
-        grown = sub_end[child] > sub_end[parent]
-        if not grown.any():
-            break
+    while (sub_end[child] > sub_end[parent]).any():
         np.maximum.at(sub_end, parent, sub_end[child])
     costs = np.zeros(batch.num_clips * _TABLE, np.int64) if costs is None else np.asarray(costs, np.int64).ravel()
     return RdoqTables(seg_first, seg_end, pred_base, np.asarray(predictors, np.int32), stream_joint, sub_end,
@@ -199,6 +196,7 @@ def class_counts_kernel(
 
 
 def _classes(r: np.ndarray) -> np.ndarray:
+    """:func:`magnitude_class` of int64 residuals."""
     return np.minimum(np.frexp(np.abs(r).astype(np.float64))[1], 15).astype(np.int64)  # exact below 2**53
 
 
@@ -517,9 +515,6 @@ def rdoq_pass_kernel(
             q_out[vb + s] = cand[vb + s]
 
 
-_UNIT_TABLES: dict[str, wp.array] = {}
-
-
 class _Scratch:
     """A pass's per-value and per-sample work arrays, allocated once for all passes."""
 
@@ -546,15 +541,12 @@ def rdoq_pass(batch: DeviceQuantizeBatch, step: wp.array, parity: int, limit: fl
               tables: list[wp.array], q_in: wp.array, q_out: wp.array, scratch: _Scratch) -> None:
     """One pass over the frames of ``parity``: ``q_out`` (a copy of ``q_in``) gets their rows."""
     dev = batch.device
-    unit_table = _UNIT_TABLES.get(dev.alias)
-    if unit_table is None:
-        unit_table = _UNIT_TABLES[dev.alias] = wp.array(COST_TABLE, dtype=wp.int64, device=dev)
     s = scratch
     launch(
         rdoq_pass_kernel,
         dim=batch.num_frames,
         parts=cpu_parts(dev, batch.num_values, PASS_GRAIN, batch.num_frames),
-        inputs=[0, batch.arrays, step, int(parity), wp.float64(limit), wp.float64(shell), int(kind), unit_table,
+        inputs=[0, batch.arrays, step, int(parity), wp.float64(limit), wp.float64(shell), int(kind), cost_table(dev),
                 *tables, q_in, s.cand, s.saved, s.err_units, s.rank, s.err_before, s.err_after, s.pos[0], s.rot[0],
                 s.pos[1], s.rot[1]],
         outputs=[q_out],
@@ -740,9 +732,9 @@ def _refine_clip(q0: np.ndarray, frames: _ClipFrames, a: np.ndarray, e: np.ndarr
             best, best_bits = np.where(better, base + dv, best), np.where(better, bits, best_bits)
         changed = best != base
         rows = np.flatnonzero(changed.any(axis=1))
-        new = q.copy()
         if not len(rows):
             continue
+        new = q.copy()
         ok = frames.frame_error(best[rows], f[rows]) <= limit
         new[f[rows[ok]]] = best[rows[ok]]
         bad = rows[~ok]
