@@ -6,8 +6,11 @@ the repository (``$MOCAP_ARCHIVE_DATA_CACHE`` or ``~/.cache/mocap-archive``), ne
 
 from __future__ import annotations
 
+import hashlib
 import os
+import shutil
 import tarfile
+from functools import lru_cache
 from pathlib import Path
 
 __all__ = ["dev_archive_path", "dev_bvh_root", "dev_bvh_files", "DEV_DATA_MISSING"]
@@ -30,16 +33,31 @@ def dev_bvh_root() -> Path | None:
     if archive is None:
         return None
     cache = Path(os.environ.get("MOCAP_ARCHIVE_DATA_CACHE", Path.home() / ".cache" / "mocap-archive"))
-    stamp = f"{archive.stat().st_size}-{int(archive.stat().st_mtime)}"
-    target = cache / f"dev-{stamp}"
+    st = archive.stat()
+    target = cache / f"dev-{_content_stamp(str(archive), st.st_size, st.st_mtime_ns)}"
     if not (target / ".complete").exists():
         tmp = cache / f".unpack-{os.getpid()}"
-        tmp.mkdir(parents=True, exist_ok=True)
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
         with tarfile.open(archive, "r:xz") as tar:
             tar.extractall(tmp, filter="data")
-        tmp.rename(target) if not target.exists() else None
+        try:
+            tmp.rename(target)
+        except OSError:  # another process unpacked it first: keep theirs
+            shutil.rmtree(tmp, ignore_errors=True)
         (target / ".complete").touch()
     return target / "bvh"
+
+
+@lru_cache(maxsize=8)
+def _content_stamp(path: str, size: int, mtime_ns: int) -> str:
+    """Size and digest of the tarball: a copy of the same file (a new mtime) reuses its unpacked
+    folder instead of unpacking another 50 MB beside it. Hashed once a process and file version."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return f"{size}-{digest.hexdigest()[:16]}"
 
 
 def dev_bvh_files(subset: str | None = None) -> list[Path]:
