@@ -403,7 +403,7 @@ def rdoq_pass_kernel(
     cand: wp.array(dtype=wp.int64),
     saved: wp.array(dtype=wp.int64),
     err_units: wp.array(dtype=wp.int64),
-    rank: wp.array(dtype=wp.int32),
+    order: wp.array(dtype=wp.int32),
     err_before: wp.array(dtype=wp.float64),
     err_after: wp.array(dtype=wp.float64),
     base_pos: wp.array(dtype=wp.vec3d),
@@ -485,25 +485,32 @@ def rdoq_pass_kernel(
                 units = error_units(err, limit)
                 passing += 1
         err_units[vb + s] = units
-    for s in range(streams):  # rank among the passing changes: more bits saved per error first
-        r = streams
+    # the passing changes in ``order[vb : vb + passing]``, most bits saved per error first (exact
+    # integer ratios; ties: the lower stream first), inserted as they come in stream order: a
+    # frame's few dozen passing changes, not a count over all pairs of its streams (S**2: that
+    # took an eighth of a pass on the 105 streams of a CMU clip)
+    n = int(0)
+    for s in range(streams):
         if err_units[vb + s] > wp.int64(0):
-            r = int(0)
-            for k in range(streams):
-                if err_units[vb + k] > wp.int64(0):
-                    lhs = saved[vb + k] * err_units[vb + s]
-                    rhs = saved[vb + s] * err_units[vb + k]
-                    if lhs > rhs or (lhs == rhs and k < s):
-                        r += 1
-        rank[vb + s] = r
+            i = n
+            while i > 0:
+                k = order[vb + i - 1]
+                if saved[vb + s] * err_units[vb + k] > saved[vb + k] * err_units[vb + s]:
+                    order[vb + i] = k
+                    i -= 1
+                else:
+                    break
+            order[vb + i] = s
+            n += 1
     lo = int(0)
     hi = passing
     while lo < hi:  # the longest passing prefix of the ranking
         mid = (lo + hi + 1) // 2
         for s in range(streams):
             q_out[vb + s] = q_in[vb + s]
-            if rank[vb + s] < mid:
-                q_out[vb + s] = cand[vb + s]
+        for i in range(mid):
+            s = order[vb + i]
+            q_out[vb + s] = cand[vb + s]
         if frame_error(b, step, q_out, vb, sb, joint_base, sample_base, joints, trial_pos, trial_rot, shell,
                        limit) <= limit:
             lo = mid
@@ -511,8 +518,9 @@ def rdoq_pass_kernel(
             hi = mid - 1
     for s in range(streams):
         q_out[vb + s] = q_in[vb + s]
-        if rank[vb + s] < lo:
-            q_out[vb + s] = cand[vb + s]
+    for i in range(lo):
+        s = order[vb + i]
+        q_out[vb + s] = cand[vb + s]
 
 
 class _Scratch:
@@ -523,7 +531,7 @@ class _Scratch:
         self.cand = wp.empty(batch.num_values, dtype=wp.int64, device=d)
         self.saved = wp.empty(batch.num_values, dtype=wp.int64, device=d)
         self.err_units = wp.empty(batch.num_values, dtype=wp.int64, device=d)
-        self.rank = wp.empty(batch.num_values, dtype=wp.int32, device=d)
+        self.order = wp.empty(batch.num_values, dtype=wp.int32, device=d)
         self.err_before = wp.empty(batch.num_samples, dtype=wp.float64, device=d)
         self.err_after = wp.empty(batch.num_samples, dtype=wp.float64, device=d)
         self.pos = [wp.empty(batch.num_samples, dtype=wp.vec3d, device=d) for _ in range(2)]
@@ -547,7 +555,7 @@ def rdoq_pass(batch: DeviceQuantizeBatch, step: wp.array, parity: int, limit: fl
         dim=batch.num_frames,
         parts=cpu_parts(dev, batch.num_values, PASS_GRAIN, batch.num_frames),
         inputs=[0, batch.arrays, step, int(parity), wp.float64(limit), wp.float64(shell), int(kind), cost_table(dev),
-                *tables, q_in, s.cand, s.saved, s.err_units, s.rank, s.err_before, s.err_after, s.pos[0], s.rot[0],
+                *tables, q_in, s.cand, s.saved, s.err_units, s.order, s.err_before, s.err_after, s.pos[0], s.rot[0],
                 s.pos[1], s.rot[1]],
         outputs=[q_out],
         device=dev,
@@ -697,8 +705,8 @@ def _window_bits(q, f, v, a, e, pred, kind: int, table: np.ndarray) -> np.ndarra
 
 
 def _ranks(saved: np.ndarray, units: np.ndarray, chunk: int = 64) -> np.ndarray:
-    """The kernel's ranks of each frame's passing changes (``units > 0``), by exact integer
-    ratios ``saved / units`` (larger first, then the lower stream); others rank ``S``."""
+    """Each frame's passing changes (``units > 0``) ranked as the kernel orders them, by exact
+    integer ratios ``saved / units`` (larger first, then the lower stream); others rank ``S``."""
     n, streams = saved.shape
     rank = np.full((n, streams), streams, np.int64)
     order = np.arange(streams)
