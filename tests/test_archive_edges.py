@@ -755,3 +755,17 @@ def test_real_120hz_files_match_fps_120(dev_root: Path, tmp_path: Path) -> None:
     assert sorted(a.query("fps == 120", ["clip_id"]).column("clip_id").to_pylist()) == ["c0", "c1"]
     if ntsc:
         assert a.query("fps == 119.88", ["clip_id"]).column("clip_id").to_pylist() == ["ntsc"]
+
+
+def test_a_shard_swapped_for_a_symlink_after_a_read_is_not_followed(archive: Path, outside: Path) -> None:
+    """The reader checks each shard's real path once; a shard replaced by a symlink to a file
+    outside the archive afterwards is refused, not read."""
+    a = Archive.open(archive)
+    a.decode("run")
+    shard = archive / a.row("run")["shard"]
+    target = outside / "elsewhere.bin"
+    shutil.copy(shard, target)
+    shard.unlink()
+    shard.symlink_to(target)
+    with pytest.raises(CorruptClipError, match="cannot read|outside"):
+        a.decode("run")

@@ -244,9 +244,10 @@ def resolve_inside(root: Path, rel: str, folder: str, what: str) -> Path:
 
 def open_regular(path: Path, what: str) -> tuple[int, int]:
     """Open ``path`` read-only: (fd, size); refuses what is not a regular file (a device,
-    a FIFO), whose "size" says nothing about how much a read returns."""
+    a FIFO), whose "size" says nothing about how much a read returns. Callers pass real paths
+    (:func:`resolve_inside`), so a symlink found there was swapped in since: not followed."""
     try:
-        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_NOFOLLOW", 0))
     except OSError as exc:
         raise CorruptArchiveError(f"cannot read {what} {path}: {exc.strerror}") from None
     st = os.fstat(fd)

@@ -67,6 +67,9 @@ class Archive:
         if len(self._row) != index.num_rows:
             raise CorruptArchiveError(f"{root}: the index lists a clip id more than once")
         self._shards = {s.file: s for s in manifest.shards}
+        #: each shard's real path, checked to lie in shards/ once (a resolve is a few lstat calls
+        #: a path component: about a tenth of a millisecond, a third of a by-id read)
+        self._shard_paths: dict[str, Path] = {}
         self._hierarchies = dict(
             zip(skeletons.column("skeleton_id").to_pylist(), skeletons.column("hierarchy_text").to_pylist())
         )
@@ -217,10 +220,12 @@ class Archive:
             raise CorruptClipError(
                 f"clip {cid!r}: bytes {offset}..{offset + length} lie outside {shard} ({entry.bytes} bytes)"
             )
-        try:
-            path = resolve_inside(self.root, shard, SHARD_DIR, "shard")
-        except CorruptArchiveError as exc:
-            raise CorruptClipError(f"clip {cid!r}: {exc}") from None
+        path = self._shard_paths.get(shard)
+        if path is None:
+            try:
+                path = self._shard_paths[shard] = resolve_inside(self.root, shard, SHARD_DIR, "shard")
+            except CorruptArchiveError as exc:
+                raise CorruptClipError(f"clip {cid!r}: {exc}") from None
         return read_range(path, offset, length, digest)
 
     def decode(self, clip_id: str, frames: slice | None = None) -> DecodedClip:
