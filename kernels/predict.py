@@ -17,8 +17,10 @@ true log by under 0.0014 bit), and summed as integers, so the kernel and its num
 very same costs and choices on every device, with a table load instead of a ``log2`` per
 residual.
 
-The numpy functions work on one clip's ``(F, S)`` array. The Warp kernels run one thread per
-stream over a flat batch: stream ``i`` has ``stream_length[i]`` values at
+The numpy functions work on one clip's ``(F, S)`` array. The Warp kernel works over a flat
+batch, one thread a stream on a GPU and eight side by side on the CPU (its loop is a native
+snippet, whose integer arithmetic is :func:`cost_units` and :func:`floor_half`'s; those two
+serve ``kernels.rdoq``): stream ``i`` has ``stream_length[i]`` values at
 ``stream_start[i] + n * stream_stride[i]`` (stride 1 for streams laid end to end; ``S_c`` for
 a clip's frame-major ``(F, S)`` block, as ``kernels.quantize`` writes ``q``). Residuals use the
 same layout: position ``n = 0`` holds the first value ``q[0]`` itself and position ``n >= 1``
@@ -27,6 +29,8 @@ integration (the inverse) runs in ``kernels.reconstruct``, over its own batch la
 """
 
 from __future__ import annotations
+
+import string
 
 import numpy as np
 import warp as wp
@@ -53,7 +57,8 @@ _TABLE_BITS = 11
 #: ``rint(log2(v) * COST_UNIT)`` for ``v < 2 ** _TABLE_BITS`` (entry 0 unused)
 COST_TABLE = np.rint(np.log2(np.maximum(np.arange(1 << _TABLE_BITS), 1)) * COST_UNIT).astype(np.int64)
 _COST_TABLES: dict[str, wp.array] = {}  # COST_TABLE on each device, uploaded once
-_BITS_PER_UNIT = wp.constant(wp.float64(1.0 / COST_UNIT))
+#: streams a CPU thread of :func:`choose_predictors` takes (a frame's 8 int64 values fill a cache line)
+CPU_WIDTH = 8
 
 
 def residuals_numpy(q: np.ndarray, predictor: int) -> np.ndarray:
@@ -145,14 +150,98 @@ def cost_units(r: wp.int64, table: wp.array(dtype=wp.int64)) -> wp.int64:
     return table[wp.int32(v >> shift)] + shift * wp.int64(COST_UNIT)
 
 
-@wp.func
-def predictor_residual(predictor: int, n: int, d: wp.int64, prev_d: wp.int64) -> wp.int64:
-    """Residual of frame ``n >= 1`` given the frame's delta ``d`` and the previous delta."""
-    if n == 1 or predictor == LAST:
-        return d
-    if predictor == LINEAR:
-        return d - prev_d
-    return d - floor_half(prev_d)
+_CHOOSE_RUN = """
+// streams [s0, s1): runs of up to RUN streams side by side in memory (consecutive starts, one
+// length and stride: a clip's frame-major block), so that a run reads a frame's cache line at
+// a time; per stream the costs of the three predictors (COST_TABLE units, as cost_units), the
+// cheapest (lowest id on ties, as np.argmin) or forced, and its residuals.
+// A GPU thread takes one stream (its neighbours read the rest of the line): RUN 1 keeps its
+// state in registers.
+#if defined(__CUDA_ARCH__)
+#define RUN 1
+#else
+#define RUN 8
+#endif
+const long long* tab = table.data;
+int s = s0;
+while (s < s1) {
+    const long long start = stream_start.data[s], length = stream_length.data[s], stride = stream_stride.data[s];
+    int w = 1;
+    while (w < RUN && s + w < s1 && stream_start.data[s + w] == start + w && stream_length.data[s + w] == length
+           && stream_stride.data[s + w] == stride) ++w;
+    const long long* qv = q.data + start;
+    long long* rv = residuals.data + start;
+    long long c[RUN][3], prev[RUN], prev_d[RUN];
+    for (int k = 0; k < w; ++k) {
+        c[k][0] = c[k][1] = c[k][2] = 0;
+        prev[k] = length > 0 ? qv[k] : 0;
+        prev_d[k] = 0;
+    }
+    for (long long n = 1; n < length; ++n) {
+        const long long* row = qv + n * stride;
+        for (int k = 0; k < w; ++k) {
+            const long long d = row[k] - prev[k];
+            prev[k] = row[k];
+            const long long pd = prev_d[k];
+            long long h = pd / 2;  // floor_half
+            if (h * 2 != pd && pd < 0) h -= 1;
+            const long long r[3] = {d, n == 1 ? d : d - pd, n == 1 ? d : d - h};
+            for (int m = 0; m < 3; ++m) {
+                const long long v = 1 + 2 * (r[m] < 0 ? -r[m] : r[m]);
+                long long shift = 0;
+                while ((v >> (shift + $BITS)) > 0) ++shift;
+                c[k][m] += tab[(int)(v >> shift)] + shift * $UNIT;
+            }
+            prev_d[k] = d;
+        }
+    }
+    int best[RUN];
+    for (int k = 0; k < w; ++k) {
+        int b = $LAST;
+        long long bc = c[k][0];
+        if (c[k][1] < bc) { b = $LINEAR; bc = c[k][1]; }
+        if (c[k][2] < bc) b = $DAMPED;
+        if (forced >= 0) b = forced;
+        best[k] = b;
+        predictor.data[s + k] = b;
+        char* co = (char*)cost.data + (long long)(s + k) * cost.strides[0];
+        for (int m = 0; m < 3; ++m) *(double*)(co + m * cost.strides[1]) = (double)c[k][m] * $PER_UNIT;
+        if (length > 0) rv[k] = qv[k];
+        prev[k] = length > 0 ? qv[k] : 0;
+        prev_d[k] = 0;
+    }
+    for (long long n = 1; n < length; ++n) {
+        const long long* row = qv + n * stride;
+        long long* out = rv + n * stride;
+        for (int k = 0; k < w; ++k) {
+            const long long d = row[k] - prev[k];
+            prev[k] = row[k];
+            const long long pd = prev_d[k];
+            long long o = d;
+            if (n > 1 && best[k] == $LINEAR) o = d - pd;
+            else if (n > 1 && best[k] == $DAMPED) {
+                long long h = pd / 2;
+                if (h * 2 != pd && pd < 0) h -= 1;
+                o = d - h;
+            }
+            out[k] = o;
+            prev_d[k] = d;
+        }
+    }
+    s += w;
+}
+#undef RUN
+"""
+
+
+@wp.func_native(string.Template(_CHOOSE_RUN).substitute(
+    BITS=_TABLE_BITS, UNIT=f"{COST_UNIT}ll", LAST=LAST, LINEAR=LINEAR, DAMPED=DAMPED, PER_UNIT=repr(1.0 / COST_UNIT)))
+def _choose_run(
+    q: wp.array(dtype=wp.int64), stream_start: wp.array(dtype=wp.int32), stream_length: wp.array(dtype=wp.int32),
+    stream_stride: wp.array(dtype=wp.int32), forced: int, table: wp.array(dtype=wp.int64),
+    residuals: wp.array(dtype=wp.int64), predictor: wp.array(dtype=wp.int32), cost: wp.array2d(dtype=wp.float64),
+    s0: int, s1: int,
+): ...
 
 
 @wp.kernel
@@ -163,55 +252,19 @@ def choose_predictors_kernel(
     stream_stride: wp.array(dtype=wp.int32),
     forced: int,
     table: wp.array(dtype=wp.int64),
+    num_streams: int,
+    width: int,
     # outputs
     residuals: wp.array(dtype=wp.int64),
     predictor: wp.array(dtype=wp.int32),
     cost: wp.array2d(dtype=wp.float64),
 ):
     """Costs of the three predictors (``table`` is :data:`COST_TABLE`), the cheapest (lowest id
-    on ties, as ``np.argmin``) or ``forced`` (when >= 0), and its residuals; one thread per stream."""
-    i = wp.tid()
-    start = stream_start[i]
-    length = stream_length[i]
-    stride = stream_stride[i]
-    c0 = wp.int64(0)
-    c1 = wp.int64(0)
-    c2 = wp.int64(0)
-    prev_d = wp.int64(0)
-    prev = wp.int64(0)
-    if length > 0:
-        prev = q[start]
-    for n in range(1, length):
-        value = q[start + n * stride]
-        d = value - prev
-        prev = value
-        c0 += cost_units(predictor_residual(LAST, n, d, prev_d), table)
-        c1 += cost_units(predictor_residual(LINEAR, n, d, prev_d), table)
-        c2 += cost_units(predictor_residual(DAMPED, n, d, prev_d), table)
-        prev_d = d
-    best = LAST
-    best_cost = c0
-    if c1 < best_cost:
-        best = LINEAR
-        best_cost = c1
-    if c2 < best_cost:
-        best = DAMPED
-    if forced >= 0:
-        best = forced
-    cost[i, 0] = wp.float64(c0) * _BITS_PER_UNIT
-    cost[i, 1] = wp.float64(c1) * _BITS_PER_UNIT
-    cost[i, 2] = wp.float64(c2) * _BITS_PER_UNIT
-    predictor[i] = best
-    if length > 0:
-        prev = q[start]
-        residuals[start] = prev
-    prev_d = wp.int64(0)
-    for n in range(1, length):
-        value = q[start + n * stride]
-        d = value - prev
-        prev = value
-        residuals[start + n * stride] = predictor_residual(best, n, d, prev_d)
-        prev_d = d
+    on ties, as ``np.argmin``) or ``forced`` (when >= 0), and its residuals; a thread takes
+    ``width`` consecutive streams."""
+    s0 = wp.tid() * width
+    _choose_run(q, stream_start, stream_length, stream_stride, forced, table, residuals, predictor, cost,
+                s0, wp.min(s0 + width, num_streams))
 
 
 def cost_table(device: wp.Device) -> wp.array:
@@ -247,10 +300,12 @@ class StreamLayout:
 
 
 def check_array(name: str, arr: wp.array, dtype, device, min_len: int) -> None:
-    """A launch wrapper's input check: a 1-d ``dtype`` array of at least ``min_len`` on ``device``."""
-    if arr.dtype != dtype or arr.device != device or arr.ndim != 1 or arr.shape[0] < min_len:
+    """A launch wrapper's input check: a contiguous 1-d ``dtype`` array of at least ``min_len``
+    on ``device`` (the kernels' native loops index its memory directly)."""
+    if (arr.dtype != dtype or arr.device != device or arr.ndim != 1 or arr.shape[0] < min_len
+            or not arr.is_contiguous):
         raise ValueError(
-            f"{name}: expected a 1-d {dtype.__name__} array of at least {min_len} on {device}; "
+            f"{name}: expected a contiguous 1-d {dtype.__name__} array of at least {min_len} on {device}; "
             f"got shape {arr.shape}, dtype {arr.dtype.__name__}, device {arr.device}"
         )
 
@@ -275,10 +330,12 @@ def choose_predictors(
     ids = wp.empty(layout.num_streams, dtype=wp.int32, device=dev)
     cost = wp.empty((layout.num_streams, 3), dtype=wp.float64, device=dev)
     table = cost_table(dev)
+    width = CPU_WIDTH if dev.is_cpu else 1
+    n = layout.num_streams
     wp.launch(
         choose_predictors_kernel,
-        dim=layout.num_streams,
-        inputs=[q, layout.start, layout.length, layout.stride, forced, table],
+        dim=-(-n // width),
+        inputs=[q, layout.start, layout.length, layout.stride, forced, table, n, width],
         outputs=[residuals, ids, cost],
         device=dev,
     )

@@ -500,3 +500,35 @@ def test_values_too_large_for_the_grid_fail_cleanly(warp_cpu, clips):
             got = enc.encode_batch([huge, clips[1]], device)
             assert isinstance(got[0], MocapArchiveError) and "too large" in str(got[0])
             assert not isinstance(got[1], Exception)
+
+
+def test_predictor_kernels_match_numpy_on_wide_blocks(device):
+    """Clips of 1 to 21 streams: the CPU kernel takes eight side by side, so runs end at clip
+    edges and at thread edges alike; every stream's choice and residuals are numpy's."""
+    import warp as wp
+
+    rng = np.random.default_rng(11)
+    blocks = [np.cumsum(np.cumsum(rng.integers(-3, 4, size=(int(rng.integers(2, 40)), s)), axis=0), axis=0)
+              * rng.integers(1, 50) for s in (1, 7, 8, 9, 13, 16, 21, 3)]
+    flat, layout = frame_major_layout(blocks, device)
+    r, ids, cost = choose_predictors(wp.array(flat, dtype=wp.int64, device=device), layout)
+    r, ids, cost = r.numpy(), ids.numpy(), cost.numpy()
+    k = off = 0
+    for q in blocks:
+        f, s = q.shape
+        ref_ids, ref_r = choose_predictors_numpy(q)
+        np.testing.assert_array_equal(ids[k : k + s], ref_ids)
+        got = r[off : off + f * s].reshape(f, s)
+        np.testing.assert_array_equal(got[1:], ref_r)
+        np.testing.assert_array_equal(got[:1], q[:1])
+        k += s
+        off += f * s
+
+
+def test_predictor_kernel_refuses_a_strided_view():
+    import warp as wp
+
+    flat = wp.array(np.arange(40, dtype=np.int64), dtype=wp.int64, device="cpu")
+    layout = StreamLayout([0], [10], [1], device="cpu")
+    with pytest.raises(ValueError, match="contiguous"):
+        choose_predictors(flat[::2], layout)
