@@ -326,62 +326,87 @@ class JointScan:
     off_axis_length: np.ndarray
 
 
+#: joints a CPU thread of :func:`scan_joints` walks side by side (a frame's samples of them lie
+#: together; one joint a thread read a cache line a value, a frame of 57 joints apart)
+SCAN_CPU_WIDTH = 8
+_vec8d = wp.types.vector(length=SCAN_CPU_WIDTH, dtype=wp.float64)
+_vec8i = wp.types.vector(length=SCAN_CPU_WIDTH, dtype=wp.int32)
+
+
 @wp.kernel
 def scan_joints_kernel(
     b: ChannelArrays,
     lrot: wp.array(dtype=wp.quatd),
     ltrans: wp.array(dtype=wp.vec3d),
+    num_joints: int,
+    width: int,
     # outputs
     rot_constant: wp.array(dtype=wp.int32),
     pos_constant: wp.array(dtype=wp.int32),
     link_length: wp.array(dtype=wp.float64),
     off_axis_length: wp.array(dtype=wp.float64),
 ):
-    """One thread per joint; ``lrot`` is made hemisphere-continuous in place."""
-    jj = wp.tid()
-    c = b.joint_clip[jj]
-    j = jj - b.joint_start[c]
-    joints = b.joint_start[c + 1] - b.joint_start[c]
-    frames = b.frame_start[c + 1] - b.frame_start[c]
-    channels = b.channel_count[c]
-    sb = b.sample_start[c] + j
-    vb = b.value_start[c]
-    has_rot = int(0)
-    has_pos = int(0)
-    rot_same = int(1)
-    pos_same = int(1)
-    longest = wp.float64(0.0)
-    longest_off = wp.float64(0.0)
-    axis = offset_direction(b.offsets[jj])
-    sign = wp.float64(1.0)
-    prev = lrot[sb]
-    for f in range(frames):
-        i = sb + f * joints
-        if f > 0:  # quat_unroll: the sign flips with every consecutive pair in opposite hemispheres
-            raw = lrot[i]
-            if wp.dot(raw, prev) < wp.float64(0.0):
-                sign = -sign
-            prev = raw
-            lrot[i] = raw * sign
-        t = ltrans[i]
-        longest = wp.max(longest, wp.length(t))
-        along = t[0] * axis[0] + t[1] * axis[1] + t[2] * axis[2]
-        longest_off = wp.max(longest_off, wp.length(t - axis * along))
-        for k in range(3):
-            ch = b.rot_chan[jj, k]
-            if ch >= 0:
-                has_rot = 1
-                if b.motion[vb + f * channels + ch] != b.motion[vb + ch]:
-                    rot_same = 0
-            ch = b.pos_chan[jj, k]
-            if ch >= 0:
-                has_pos = 1
-                if b.motion[vb + f * channels + ch] != b.motion[vb + ch]:
-                    pos_same = 0
-    rot_constant[jj] = has_rot * rot_same
-    pos_constant[jj] = has_pos * pos_same
-    link_length[jj] = longest
-    off_axis_length[jj] = longest_off
+    """A thread takes ``width`` (at most :data:`SCAN_CPU_WIDTH`) consecutive joints, frame after
+    frame, each as if alone; ``lrot`` is made hemisphere-continuous in place."""
+    j0 = wp.tid() * width
+    j_end = wp.min(j0 + width, num_joints)
+    one = wp.float64(1.0)
+    while j0 < j_end:
+        c = b.joint_clip[j0]
+        first = b.joint_start[c]
+        joints = b.joint_start[c + 1] - first
+        w = wp.min(j_end, first + joints) - j0  # this clip's joints of the range
+        frames = b.frame_start[c + 1] - b.frame_start[c]
+        channels = b.channel_count[c]
+        sb = b.sample_start[c] + j0 - first
+        vb = b.value_start[c]
+        sign = _vec8d(one, one, one, one, one, one, one, one)
+        longest = _vec8d()
+        longest_off = _vec8d()
+        has_rot = _vec8i()
+        has_pos = _vec8i()
+        rot_same = _vec8i(1, 1, 1, 1, 1, 1, 1, 1)
+        pos_same = _vec8i(1, 1, 1, 1, 1, 1, 1, 1)
+        ax = _vec8d()
+        ay = _vec8d()
+        az = _vec8d()
+        for k in range(w):
+            axis = offset_direction(b.offsets[j0 + k])
+            ax[k] = axis[0]
+            ay[k] = axis[1]
+            az[k] = axis[2]
+        for f in range(frames):
+            for k in range(w):
+                jj = j0 + k
+                i = sb + k + f * joints
+                if f > 0:  # quat_unroll: the sign flips with every consecutive pair in opposite hemispheres
+                    raw = lrot[i]
+                    prev = lrot[i - joints] * sign[k]  # the previous frame as it came (signs are exact)
+                    if wp.dot(raw, prev) < wp.float64(0.0):
+                        sign[k] = -sign[k]
+                    lrot[i] = raw * sign[k]
+                t = ltrans[i]
+                axis = wp.vec3d(ax[k], ay[k], az[k])
+                longest[k] = wp.max(longest[k], wp.length(t))
+                along = t[0] * axis[0] + t[1] * axis[1] + t[2] * axis[2]
+                longest_off[k] = wp.max(longest_off[k], wp.length(t - axis * along))
+                for m in range(3):
+                    ch = b.rot_chan[jj, m]
+                    if ch >= 0:
+                        has_rot[k] = 1
+                        if b.motion[vb + f * channels + ch] != b.motion[vb + ch]:
+                            rot_same[k] = 0
+                    ch = b.pos_chan[jj, m]
+                    if ch >= 0:
+                        has_pos[k] = 1
+                        if b.motion[vb + f * channels + ch] != b.motion[vb + ch]:
+                            pos_same[k] = 0
+        for k in range(w):
+            rot_constant[j0 + k] = has_rot[k] * rot_same[k]
+            pos_constant[j0 + k] = has_pos[k] * pos_same[k]
+            link_length[j0 + k] = longest[k]
+            off_axis_length[j0 + k] = longest_off[k]
+        j0 += w
 
 
 @wp.func
@@ -434,7 +459,9 @@ def scan_joints(b: ChannelBatch | DeviceChannels, lrot, ltrans) -> JointScan:
     pos = wp.empty(n, dtype=wp.int32, device=dev)
     link = wp.empty(n, dtype=wp.float64, device=dev)
     off = wp.empty(n, dtype=wp.float64, device=dev)
-    wp.launch(scan_joints_kernel, dim=n, inputs=[b.arrays, lrot, ltrans], outputs=[rot, pos, link, off], device=dev)
+    width = SCAN_CPU_WIDTH if dev.is_cpu else 1  # a GPU: a thread a joint
+    wp.launch(scan_joints_kernel, dim=-(-n // width), inputs=[b.arrays, lrot, ltrans, n, width],
+              outputs=[rot, pos, link, off], device=dev)
     return JointScan(rot.numpy().astype(bool), pos.numpy().astype(bool), link.numpy(), off.numpy())
 
 
