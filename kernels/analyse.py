@@ -17,9 +17,9 @@ the same bits, but for Warp's ``atan2``, which can differ from numpy's in the la
 
 1. :func:`local_transforms` (one thread per frame): Euler channels (degrees, intrinsic, in file
    order) to local quaternions (xyzw) and the offsets with position channels in place;
-2. :func:`scan_joints` (one thread per joint, a loop over its frames): makes the quaternions
-   hemisphere-continuous in time, finds constant rotation / position channels and each link's
-   largest length;
+2. :func:`scan_joints` (a loop over each joint's frames: a GPU thread a joint, a CPU thread
+   eight side by side): makes the quaternions hemisphere-continuous in time, finds constant
+   rotation / position channels and each link's largest length;
 3. :func:`mocap_archive.kernels.fk.fk` gives the true world transforms;
 4. :func:`direction_moments` (one thread per joint): ``sum_f u u^T`` of each axis-link world
    direction ``u``, from which the host picks the two-angle poles (a 3 x 3 eigenproblem);
@@ -350,7 +350,6 @@ def scan_joints_kernel(
     frame, each as if alone; ``lrot`` is made hemisphere-continuous in place."""
     j0 = wp.tid() * width
     j_end = wp.min(j0 + width, num_joints)
-    one = wp.float64(1.0)
     while j0 < j_end:
         c = b.joint_clip[j0]
         first = b.joint_start[c]
@@ -360,17 +359,20 @@ def scan_joints_kernel(
         channels = b.channel_count[c]
         sb = b.sample_start[c] + j0 - first
         vb = b.value_start[c]
-        sign = _vec8d(one, one, one, one, one, one, one, one)
+        sign = _vec8d()
         longest = _vec8d()
         longest_off = _vec8d()
         has_rot = _vec8i()
         has_pos = _vec8i()
-        rot_same = _vec8i(1, 1, 1, 1, 1, 1, 1, 1)
-        pos_same = _vec8i(1, 1, 1, 1, 1, 1, 1, 1)
+        rot_same = _vec8i()
+        pos_same = _vec8i()
         ax = _vec8d()
         ay = _vec8d()
         az = _vec8d()
         for k in range(w):
+            sign[k] = wp.float64(1.0)
+            rot_same[k] = 1
+            pos_same[k] = 1
             axis = offset_direction(b.offsets[j0 + k])
             ax[k] = axis[0]
             ay[k] = axis[1]

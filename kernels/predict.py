@@ -163,6 +163,22 @@ _CHOOSE_RUN = """
 #define RUN 8
 #endif
 const long long* tab = table.data;
+// the residual of frame n >= 1 under predictor p, from the frame's delta d and the one before
+auto residual = [](int p, long long n, long long d, long long pd) -> long long {
+    if (n == 1 || p == $LAST) return d;
+    if (p == $LINEAR) return d - pd;
+    long long h = pd / 2;  // floor_half
+    if (h * 2 != pd && pd < 0) h -= 1;
+    return d - h;
+};
+// cost_units
+auto units = [tab](long long r) -> long long {
+    const long long v = 1 + 2 * (r < 0 ? -r : r);
+    long long shift = 0;
+    while ((v >> (shift + $BITS)) > 0) ++shift;
+    return tab[(int)(v >> shift)] + shift * $UNIT;
+};
+const int ids[3] = {$LAST, $LINEAR, $DAMPED};  // the cost columns
 int s = s0;
 while (s < s1) {
     const long long start = stream_start.data[s], length = stream_length.data[s], stride = stream_stride.data[s];
@@ -182,28 +198,17 @@ while (s < s1) {
         for (int k = 0; k < w; ++k) {
             const long long d = row[k] - prev[k];
             prev[k] = row[k];
-            const long long pd = prev_d[k];
-            long long h = pd / 2;  // floor_half
-            if (h * 2 != pd && pd < 0) h -= 1;
-            const long long r[3] = {d, n == 1 ? d : d - pd, n == 1 ? d : d - h};
-            for (int m = 0; m < 3; ++m) {
-                const long long v = 1 + 2 * (r[m] < 0 ? -r[m] : r[m]);
-                long long shift = 0;
-                while ((v >> (shift + $BITS)) > 0) ++shift;
-                c[k][m] += tab[(int)(v >> shift)] + shift * $UNIT;
-            }
+            for (int m = 0; m < 3; ++m) c[k][m] += units(residual(ids[m], n, d, prev_d[k]));
             prev_d[k] = d;
         }
     }
     int best[RUN];
     for (int k = 0; k < w; ++k) {
-        int b = $LAST;
-        long long bc = c[k][0];
-        if (c[k][1] < bc) { b = $LINEAR; bc = c[k][1]; }
-        if (c[k][2] < bc) b = $DAMPED;
-        if (forced >= 0) b = forced;
-        best[k] = b;
-        predictor.data[s + k] = b;
+        int b = 0;  // the first cheapest column
+        if (c[k][1] < c[k][b]) b = 1;
+        if (c[k][2] < c[k][b]) b = 2;
+        best[k] = forced >= 0 ? forced : ids[b];
+        predictor.data[s + k] = best[k];
         char* co = (char*)cost.data + (long long)(s + k) * cost.strides[0];
         for (int m = 0; m < 3; ++m) *(double*)(co + m * cost.strides[1]) = (double)c[k][m] * $PER_UNIT;
         if (length > 0) rv[k] = qv[k];
@@ -216,15 +221,7 @@ while (s < s1) {
         for (int k = 0; k < w; ++k) {
             const long long d = row[k] - prev[k];
             prev[k] = row[k];
-            const long long pd = prev_d[k];
-            long long o = d;
-            if (n > 1 && best[k] == $LINEAR) o = d - pd;
-            else if (n > 1 && best[k] == $DAMPED) {
-                long long h = pd / 2;
-                if (h * 2 != pd && pd < 0) h -= 1;
-                o = d - h;
-            }
-            out[k] = o;
+            out[k] = residual(best[k], n, d, prev_d[k]);
             prev_d[k] = d;
         }
     }
