@@ -9,7 +9,7 @@ Two sets:
 Rows, each adding one lever to the row above:
 
 1. the paper's coding: two-angle form, last-frame prediction (SPBLF), no gain search, zstd-19;
-2. + per-stream predictor choice (last / linear / damped);
+2. + per-stream predictor choice (last / linear / damped / accel / half-accel);
 3. + the verified gain search (one gain per clip loosens every step while the bound holds);
 4. + the representation per clip (local rotation vectors or two-angle, the smaller);
 5. + seekable segments (``codec.segments``: a cost in bytes, bought for partial decodes);

@@ -2,7 +2,7 @@
 
 On the cmu-cgspeed-120hz dev clips (``--all``: a sample of ``--per-set`` clips of every dev
 set), for representation local / two-angle, predictor last (the paper's SPBLF), linear, damped,
-auto, ik (the paper's IKBP) and ik-velocity (IK only on two-angle), over a range of bounds eps
+accel, half-accel, auto, ik (the paper's IKBP) and ik-velocity (IK only on two-angle), over a range of bounds eps
 (file units, position metric). All predictors of one representation share the quantization
 grid (the steps depend on eps only), so the grid is searched once per (clip, representation,
 eps) and each predictor codes the same integers; the first clip checks that these bytes equal
@@ -40,8 +40,8 @@ from mocap_archive.codec.chains import motion_chains  # noqa: E402
 from mocap_archive.codec.entropy import per_stream_entropy_bits  # noqa: E402
 from mocap_archive.codec.stages import analyse, code, plan, predict, search_gains  # noqa: E402
 
-PREDICTORS = {"local": ["last", "linear", "damped", "auto"],
-              "two-angle": ["last", "linear", "damped", "auto", "ik", "ik-velocity"]}
+PREDICTORS = {"local": ["last", "linear", "damped", "accel", "half-accel", "auto"],
+              "two-angle": ["last", "linear", "damped", "accel", "half-accel", "auto", "ik", "ik-velocity"]}
 POSITIONS = ("root", "child", "grandchild", "end effector")
 SPBLF, IKBP = ("two-angle", "last"), ("two-angle", "ik")
 

@@ -323,7 +323,7 @@ def _codec_args(p: argparse.ArgumentParser, *, defaults: bool = True) -> None:
                         "smaller per clip; the default)")
     p.add_argument("--predictor", choices=PREDICTORS, default=default(d.predictor), metavar="NAME",
                    help=f"temporal predictor, one of {', '.join(PREDICTORS)} (default {d.predictor}: the "
-                        "cheapest of last/linear/damped per stream; ik and ik-velocity need two-angle)")
+                        "cheapest of last/linear/damped/accel/half-accel per stream; ik and ik-velocity need two-angle)")
     p.add_argument("--coder", type=_coder, choices=coder_names(), default=default(d.coder),
                    help=f"entropy coder of the residual streams (default {d.coder}; rans needs "
                         "pip install 'mocap-archive[rans]')")

@@ -2,13 +2,19 @@
 
 Values are quantized onto an absolute grid first, so every prediction is made from decoded
 integers and encoder and decoder agree bit for bit on any device. Predictor ids are format
-constants (see :mod:`mocap_archive.ids`):
+constants (see :mod:`mocap_archive.ids`); each predicts the frame's delta from the two previous
+ones, ``d1 = q[n-1] - q[n-2]`` and ``d2 = q[n-2] - q[n-3]``, as ``(b1 d1 + b2 d2 + r) >> 4``
+(:data:`~mocap_archive.ids.PREDICTOR_TAPS`):
 
 - 0 ``last``   (SPBLF, the paper's baseline): ``q[n-1]``
 - 1 ``linear``: ``2 q[n-1] - q[n-2]``
-- 2 ``damped``: ``q[n-1] + floor((q[n-1] - q[n-2]) / 2)``
+- 2 ``damped``: ``q[n-1] + floor(d1 / 2)``
+- 5 ``accel``: ``q[n-1] + round(d1 + 7/8 (d1 - d2))``
+- 6 ``half-accel``: ``q[n-1] + round(d1 + 1/2 (d1 - d2))``
 
-The first frame is sent as is; frame 1 is predicted by ``q[0]`` for every predictor.
+The first frame is sent as is; frame 1 is predicted by ``q[0]`` for every predictor, and frame
+2 takes ``d2 = 0``. Integer products and sums wrap like numpy's int64 (only hostile bytes reach
+that far), so every device and the numpy twins agree on any input.
 
 The choice among them costs each stream's residuals ``sum log2(1 + 2|r|)`` bits, a smooth proxy
 of code length, counted in fixed point (:data:`COST_UNIT` units a bit) from one table: exact
@@ -19,8 +25,8 @@ residual.
 
 The numpy functions work on one clip's ``(F, S)`` array. The Warp kernel works over a flat
 batch, one thread a stream on a GPU and eight side by side on the CPU (its loop is a native
-snippet, whose integer arithmetic is :func:`cost_units` and :func:`floor_half`'s; those two
-serve ``kernels.rdoq``): stream ``i`` has ``stream_length[i]`` values at
+snippet, whose integer arithmetic is :func:`cost_units` and :func:`predicted_delta`'s; those
+two serve ``kernels.rdoq``): stream ``i`` has ``stream_length[i]`` values at
 ``stream_start[i] + n * stream_stride[i]`` (stride 1 for streams laid end to end; ``S_c`` for
 a clip's frame-major ``(F, S)`` block, as ``kernels.quantize`` writes ``q``). Residuals use the
 same layout: position ``n = 0`` holds the first value ``q[0]`` itself and position ``n >= 1``
@@ -35,10 +41,12 @@ import string
 import numpy as np
 import warp as wp
 
-from mocap_archive.ids import DAMPED, LAST, LINEAR, TEMPORAL_PREDICTORS
+from mocap_archive.ids import LAST, LINEAR, PREDICTOR_TAPS, TEMPORAL_PREDICTORS
 
 __all__ = [
     "COST_UNIT",
+    "NUM_TEMPORAL",
+    "predicted_delta_numpy",
     "residuals_numpy",
     "integrate_numpy",
     "residual_units",
@@ -46,6 +54,8 @@ __all__ = [
     "choose_predictors_numpy",
     "choose_predictors_kernel",
     "cost_table",
+    "predicted_delta",
+    "taps_c",
     "StreamLayout",
     "check_array",
     "choose_predictors",
@@ -61,19 +71,34 @@ _COST_TABLES: dict[str, wp.array] = {}  # COST_TABLE on each device, uploaded on
 CPU_WIDTH = 8
 
 
+#: columns of the predictor costs: one a temporal predictor, in :data:`TEMPORAL_PREDICTORS` order
+NUM_TEMPORAL = len(TEMPORAL_PREDICTORS)
+
+
+def _taps(predictor: int) -> tuple[int, int, int]:
+    if predictor not in TEMPORAL_PREDICTORS:
+        raise ValueError(f"unknown temporal predictor {predictor}")
+    return PREDICTOR_TAPS[predictor]
+
+
+def predicted_delta_numpy(predictor: int, d1: np.ndarray, d2: np.ndarray) -> np.ndarray:
+    """The delta ``predictor`` predicts from the two previous ones (int64, wrapping)."""
+    b1, b2, r = _taps(predictor)
+    with np.errstate(over="ignore"):
+        return (np.int64(b1) * d1 + np.int64(b2) * d2 + np.int64(r)) >> 4
+
+
 def residuals_numpy(q: np.ndarray, predictor: int) -> np.ndarray:
     """Residuals ``(F - 1, S)`` of int64 streams ``q (F, S)`` under one predictor."""
     q = np.asarray(q, dtype=np.int64)
     d = np.diff(q, axis=0)
-    if predictor == LAST or len(d) == 0:
-        return d
-    r = d.copy()
-    if predictor == LINEAR:
-        r[1:] = d[1:] - d[:-1]
-    elif predictor == DAMPED:
-        r[1:] = d[1:] - np.floor_divide(d[:-1], 2)
-    else:
-        raise ValueError(f"unknown temporal predictor {predictor}")
+    _taps(predictor)
+    d1 = np.zeros_like(d)
+    d1[1:] = d[:-1]
+    d2 = np.zeros_like(d)
+    d2[2:] = d[:-2]
+    r = d - predicted_delta_numpy(predictor, d1, d2)
+    r[:1] = d[:1]  # frame 1: q[0]
     return r
 
 
@@ -86,20 +111,22 @@ def integrate_numpy(first: np.ndarray, r: np.ndarray, predictors: np.ndarray) ->
     for pid in np.unique(predictors):
         cols = predictors == pid
         rc = r[:, cols]
-        if pid == LAST:
+        _taps(int(pid))
+        if pid == LAST:  # the deltas are the residuals
             d[:, cols] = rc
-        elif pid == LINEAR:
+            continue
+        if pid == LINEAR:  # each delta adds its residual to the one before
             d[:, cols] = np.cumsum(rc, axis=0)
-        elif pid == DAMPED:
-            dc = np.empty_like(rc)
-            prev = np.zeros(rc.shape[1], dtype=np.int64)
-            for n in range(len(rc)):  # nonlinear recursion; the Warp kernel runs it per stream
-                prev = (np.floor_divide(prev, 2) if n else prev) + rc[n]
-                dc[n] = prev
-            d[:, cols] = dc
-        else:
-            raise ValueError(f"unknown temporal predictor {pid}")
-    return np.concatenate([first[None, :], first[None, :] + np.cumsum(d, axis=0)], axis=0)
+            continue
+        dc = np.empty_like(rc)
+        d1 = np.zeros(rc.shape[1], dtype=np.int64)
+        d2 = np.zeros(rc.shape[1], dtype=np.int64)
+        for n in range(len(rc)):  # a recursion; the Warp kernel runs it per stream
+            cur = rc[n] + (predicted_delta_numpy(int(pid), d1, d2) if n else 0)
+            dc[n], d1, d2 = cur, cur, d1
+        d[:, cols] = dc
+    with np.errstate(over="ignore"):
+        return np.concatenate([first[None, :], first[None, :] + np.cumsum(d, axis=0)], axis=0)
 
 
 def residual_units(r: np.ndarray) -> np.ndarray:
@@ -123,21 +150,31 @@ def choose_predictors_numpy(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per stream, the cheapest temporal predictor: (ids uint8 (S,), residuals (F-1, S))."""
     cands = [residuals_numpy(q, p) for p in TEMPORAL_PREDICTORS]
     costs = np.stack([residual_cost(r) for r in cands])
-    best = np.argmin(costs, axis=0).astype(np.uint8)
-    r = np.choose(best[None, :], cands) if len(cands[0]) else cands[0]
-    return best, r
+    column = np.argmin(costs, axis=0)
+    r = np.choose(column[None, :], cands) if len(cands[0]) else cands[0]
+    return np.asarray(TEMPORAL_PREDICTORS, np.uint8)[column], r
 
 
 # ---- Warp kernels: one thread per stream ------------------------------------------------
 
 
+def taps_c(name: str = "TAPS") -> str:
+    """C text of :data:`~mocap_archive.ids.PREDICTOR_TAPS` as ``long long name[ids][3]``, for
+    the native loops that predict (here and ``kernels.reconstruct``)."""
+    rows = ", ".join("{%d, %d, %d}" % t for t in PREDICTOR_TAPS)
+    return f"const long long {name}[{len(PREDICTOR_TAPS)}][3] = {{{rows}}};"
+
+
+_TAPS = wp.constant(wp.types.matrix(shape=(len(PREDICTOR_TAPS), 3), dtype=wp.int64)(*[v for t in PREDICTOR_TAPS for v in t]))
+
+
 @wp.func
-def floor_half(x: wp.int64) -> wp.int64:
-    """``floor(x / 2)`` for signed integers (``np.floor_divide(x, 2)``)."""
-    h = x / wp.int64(2)  # truncates towards zero
-    if h * wp.int64(2) != x and x < wp.int64(0):
-        h = h - wp.int64(1)
-    return h
+def predicted_delta(predictor: int, d1: wp.int64, d2: wp.int64) -> wp.int64:
+    """:func:`predicted_delta_numpy` of one frame (products wrap as unsigned)."""
+    b1 = wp.uint64(_TAPS[predictor, 0])
+    b2 = wp.uint64(_TAPS[predictor, 1])
+    s = b1 * wp.uint64(d1) + b2 * wp.uint64(d2) + wp.uint64(_TAPS[predictor, 2])
+    return wp.int64(s) >> wp.int64(4)
 
 
 @wp.func
@@ -153,7 +190,7 @@ def cost_units(r: wp.int64, table: wp.array(dtype=wp.int64)) -> wp.int64:
 _CHOOSE_RUN = """
 // streams [s0, s1): runs of up to RUN streams side by side in memory (consecutive starts, one
 // length and stride: a clip's frame-major block), so that a run reads a frame's cache line at
-// a time; per stream the costs of the three predictors (COST_TABLE units, as cost_units), the
+// a time; per stream the costs of the temporal predictors (COST_TABLE units, as cost_units), the
 // cheapest (lowest id on ties, as np.argmin) or forced, and its residuals.
 // A GPU thread takes one stream (its neighbours read the rest of the line): RUN 1 keeps its
 // state in registers.
@@ -163,13 +200,14 @@ _CHOOSE_RUN = """
 #define RUN 8
 #endif
 const long long* tab = table.data;
-// the residual of frame n >= 1 under predictor p, from the frame's delta d and the one before
-auto residual = [](int p, long long n, long long d, long long pd) -> long long {
-    if (n == 1 || p == $LAST) return d;
-    if (p == $LINEAR) return d - pd;
-    long long h = pd / 2;  // floor_half
-    if (h * 2 != pd && pd < 0) h -= 1;
-    return d - h;
+$TAPS
+// the residual of frame n >= 1 under predictor p from the frame's delta d and the two before
+// (ids.PREDICTOR_TAPS; unsigned products and sums wrap like numpy's int64)
+auto residual = [&TAPS](int p, long long n, long long d, long long d1, long long d2) -> long long {
+    if (n == 1) return d;
+    const unsigned long long s = (unsigned long long)TAPS[p][0] * (unsigned long long)d1
+        + (unsigned long long)TAPS[p][1] * (unsigned long long)d2 + (unsigned long long)TAPS[p][2];
+    return (long long)((unsigned long long)d - (unsigned long long)((long long)s >> 4));
 };
 // cost_units
 auto units = [tab](long long r) -> long long {
@@ -178,7 +216,7 @@ auto units = [tab](long long r) -> long long {
     while ((v >> (shift + $BITS)) > 0) ++shift;
     return tab[(int)(v >> shift)] + shift * $UNIT;
 };
-const int ids[3] = {$LAST, $LINEAR, $DAMPED};  // the cost columns
+const int ids[$N] = {$IDS};  // the cost columns
 int s = s0;
 while (s < s1) {
     const long long start = stream_start.data[s], length = stream_length.data[s], stride = stream_stride.data[s];
@@ -187,33 +225,33 @@ while (s < s1) {
            && stream_stride.data[s + w] == stride) ++w;
     const long long* qv = q.data + start;
     long long* rv = residuals.data + start;
-    long long c[RUN][3], prev[RUN], prev_d[RUN];
+    long long c[RUN][$N], prev[RUN], d1[RUN], d2[RUN];
     for (int k = 0; k < w; ++k) {
-        c[k][0] = c[k][1] = c[k][2] = 0;
+        for (int m = 0; m < $N; ++m) c[k][m] = 0;
         prev[k] = length > 0 ? qv[k] : 0;
-        prev_d[k] = 0;
+        d1[k] = d2[k] = 0;
     }
     for (long long n = 1; n < length; ++n) {
         const long long* row = qv + n * stride;
         for (int k = 0; k < w; ++k) {
             const long long d = row[k] - prev[k];
             prev[k] = row[k];
-            for (int m = 0; m < 3; ++m) c[k][m] += units(residual(ids[m], n, d, prev_d[k]));
-            prev_d[k] = d;
+            for (int m = 0; m < $N; ++m) c[k][m] += units(residual(ids[m], n, d, d1[k], d2[k]));
+            d2[k] = d1[k];
+            d1[k] = d;
         }
     }
     int best[RUN];
     for (int k = 0; k < w; ++k) {
         int b = 0;  // the first cheapest column
-        if (c[k][1] < c[k][b]) b = 1;
-        if (c[k][2] < c[k][b]) b = 2;
+        for (int m = 1; m < $N; ++m) if (c[k][m] < c[k][b]) b = m;
         best[k] = forced >= 0 ? forced : ids[b];
         predictor.data[s + k] = best[k];
         char* co = (char*)cost.data + (long long)(s + k) * cost.strides[0];
-        for (int m = 0; m < 3; ++m) *(double*)(co + m * cost.strides[1]) = (double)c[k][m] * $PER_UNIT;
+        for (int m = 0; m < $N; ++m) *(double*)(co + m * cost.strides[1]) = (double)c[k][m] * $PER_UNIT;
         if (length > 0) rv[k] = qv[k];
         prev[k] = length > 0 ? qv[k] : 0;
-        prev_d[k] = 0;
+        d1[k] = d2[k] = 0;
     }
     for (long long n = 1; n < length; ++n) {
         const long long* row = qv + n * stride;
@@ -221,8 +259,9 @@ while (s < s1) {
         for (int k = 0; k < w; ++k) {
             const long long d = row[k] - prev[k];
             prev[k] = row[k];
-            out[k] = residual(best[k], n, d, prev_d[k]);
-            prev_d[k] = d;
+            out[k] = residual(best[k], n, d, d1[k], d2[k]);
+            d2[k] = d1[k];
+            d1[k] = d;
         }
     }
     s += w;
@@ -232,7 +271,8 @@ while (s < s1) {
 
 
 @wp.func_native(string.Template(_CHOOSE_RUN).substitute(
-    BITS=_TABLE_BITS, UNIT=f"{COST_UNIT}ll", LAST=LAST, LINEAR=LINEAR, DAMPED=DAMPED, PER_UNIT=repr(1.0 / COST_UNIT)))
+    BITS=_TABLE_BITS, UNIT=f"{COST_UNIT}ll", TAPS=taps_c(), N=NUM_TEMPORAL,
+    IDS=", ".join(map(str, TEMPORAL_PREDICTORS)), PER_UNIT=repr(1.0 / COST_UNIT)))
 def _choose_run(
     q: wp.array(dtype=wp.int64), stream_start: wp.array(dtype=wp.int32), stream_length: wp.array(dtype=wp.int32),
     stream_stride: wp.array(dtype=wp.int32), forced: int, table: wp.array(dtype=wp.int64),
@@ -256,9 +296,9 @@ def choose_predictors_kernel(
     predictor: wp.array(dtype=wp.int32),
     cost: wp.array2d(dtype=wp.float64),
 ):
-    """Costs of the three predictors (``table`` is :data:`COST_TABLE`), the cheapest (lowest id
-    on ties, as ``np.argmin``) or ``forced`` (when >= 0), and its residuals; a thread takes
-    ``width`` consecutive streams."""
+    """Costs of the temporal predictors (``table`` is :data:`COST_TABLE`), the cheapest (the
+    first in :data:`TEMPORAL_PREDICTORS` order on ties, as ``np.argmin``) or ``forced`` (when
+    >= 0), and its residuals; a thread takes ``width`` consecutive streams."""
     s0 = wp.tid() * width
     _choose_run(q, stream_start, stream_length, stream_stride, forced, table, residuals, predictor, cost,
                 s0, wp.min(s0 + width, num_streams))
@@ -313,7 +353,7 @@ def choose_predictors(
     """Per stream the cheapest predictor (or ``predictor`` for all), on ``q``'s device.
 
     Returns ``residuals`` (int64, ``q``'s shape and layout; entry ``n = 0`` of a stream is its
-    first value), ``predictor`` ids (int32 ``(N,)``) and ``cost`` (float64 ``(N, 3)``, bits as
+    first value), ``predictor`` ids (int32 ``(N,)``) and ``cost`` (float64 ``(N, NUM_TEMPORAL)``, bits as
     :func:`residual_cost`, equal to it). A 16 KiB cost table is uploaded once per device.
     """
     dev = q.device
@@ -325,7 +365,7 @@ def choose_predictors(
     if forced not in (-1,) + TEMPORAL_PREDICTORS:
         raise ValueError(f"unknown temporal predictor {predictor}")
     ids = wp.empty(layout.num_streams, dtype=wp.int32, device=dev)
-    cost = wp.empty((layout.num_streams, 3), dtype=wp.float64, device=dev)
+    cost = wp.empty((layout.num_streams, NUM_TEMPORAL), dtype=wp.float64, device=dev)
     table = cost_table(dev)
     width = CPU_WIDTH if dev.is_cpu else 1
     n = layout.num_streams

@@ -11,7 +11,7 @@ fixed, for :data:`ROUNDS` rounds (on the CPU a pass is split over cores by frame
 thread reads its neighbours from ``q_in`` and writes only its own row of ``q_out``:
 
 1. per stream, the integer in ``{q - 1, q, q + 1}`` whose estimated bits are fewest (the first
-   of equals in that order): the residuals it touches (its frame's and the next two frames',
+   of equals in that order): the residuals it touches (its frame's and the next three frames',
    under the predictor the predict stage chose for the stream's segment) and the contexts of
    the two after. Two estimates (``kind``): :data:`UNITS`, the predictor choice's
    ``log2(1 + 2|r|)`` (``kernels.predict.cost_units``: zstd's kind of cost), and
@@ -39,7 +39,7 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
-from mocap_archive.ids import DAMPED, LAST, LINEAR
+from mocap_archive.ids import PREDICTOR_TAPS
 from mocap_archive.kernels.geometry import (
     direction_reference,
     direction_rotation,
@@ -49,7 +49,7 @@ from mocap_archive.kernels.geometry import (
     spherical_to_unit_numpy,
 )
 from mocap_archive.kernels.launch import cpu_parts, launch
-from mocap_archive.kernels.predict import COST_UNIT, cost_table, cost_units, floor_half, residual_units
+from mocap_archive.kernels.predict import COST_UNIT, cost_table, cost_units, predicted_delta, residual_units
 from mocap_archive.kernels.quantize import (
     DIRECTION,
     FIXED,
@@ -236,56 +236,61 @@ def context_costs(counts: np.ndarray) -> np.ndarray:
 # ---- the pass -----------------------------------------------------------------------------
 
 
-#: a stream's integers at frames ``f - 4 .. f + 4``: all that the residuals frame ``f`` touches read
-window9 = wp.types.vector(length=9, dtype=wp.int64)
+_TAP_TABLE = np.array(PREDICTOR_TAPS, np.int64)  # predicted_delta's taps, by predictor id
+#: a stream's integers at frames ``f - 5 .. f + 5``: all that the residuals frame ``f`` touches read
+window11 = wp.types.vector(length=11, dtype=wp.int64)
+#: frames after ``f`` whose estimated bits its integer changes: its own residual and the next
+#: three (a predictor reads three integers back), then two whose contexts hold those residuals
+_AFTER = 6
 
 
 @wp.func
-def stream_window(q: wp.array(dtype=wp.int64), row0: int, streams: int, s: int, f: int, a: int, e: int) -> window9:
-    """Stream ``s``'s integers at frames ``f - 4 .. f + 4`` (0 outside the segment ``[a, e)``)."""
-    x = window9()
-    for k in range(9):
-        g = f - 4 + k
+def stream_window(q: wp.array(dtype=wp.int64), row0: int, streams: int, s: int, f: int, a: int, e: int) -> window11:
+    """Stream ``s``'s integers at frames ``f - 5 .. f + 5`` (0 outside the segment ``[a, e)``)."""
+    x = window11()
+    for k in range(11):
+        g = f - 5 + k
         if g >= a and g < e:
             x[k] = q[row0 + g * streams + s]
     return x
 
 
 @wp.func
-def window_at(x: window9, v: wp.int64, i: int) -> wp.int64:
-    """Entry ``i`` of the window, frame ``f`` (entry 4) taking ``v``."""
-    if i == 4:
+def window_at(x: window11, v: wp.int64, i: int) -> wp.int64:
+    """Entry ``i`` of the window, frame ``f`` (entry 5) taking ``v``."""
+    if i == 5:
         return v
     return x[i]
 
 
 @wp.func
-def residual_at(x: window9, v: wp.int64, f: int, g: int, a: int, e: int, predictor: int) -> wp.int64:
-    """Residual of clip-local frame ``g`` (``f - 2 .. f + 4``) from the window ``x`` around
+def residual_at(x: window11, v: wp.int64, f: int, g: int, a: int, e: int, predictor: int) -> wp.int64:
+    """Residual of clip-local frame ``g`` (``f - 2 .. f + 5``) from the window ``x`` around
     frame ``f``, with frame ``f`` at ``v`` (0 outside the segment ``[a, e)`` and at its first
     frame, stored as it is)."""
     if g <= a or g >= e:
         return wp.int64(0)
-    i = g - f + 4
+    i = g - f + 5
     x1 = window_at(x, v, i - 1)
     d = window_at(x, v, i) - x1
-    if g == a + 1 or predictor == LAST:
+    if g == a + 1:
         return d
-    prev_d = x1 - window_at(x, v, i - 2)
-    if predictor == LINEAR:
-        return d - prev_d
-    return d - floor_half(prev_d)
+    x2 = window_at(x, v, i - 2)
+    d2 = wp.int64(0)
+    if g >= a + 3:
+        d2 = x2 - window_at(x, v, i - 3)
+    return d - predicted_delta(predictor, x1 - x2, d2)
 
 
 @wp.func
-def window_bits(x: window9, f: int, v: wp.int64, a: int, e: int, predictor: int, kind: int,
+def window_bits(x: window11, f: int, v: wp.int64, a: int, e: int, predictor: int, kind: int,
                 costs: wp.array(dtype=wp.int64), cost_base: int, unit_table: wp.array(dtype=wp.int64)) -> wp.int64:
-    """Estimated bits (``COST_UNIT`` units) of the residuals of frames ``f .. f + 4`` with frame
+    """Estimated bits (``COST_UNIT`` units) of the residuals of frames ``f .. f + 5`` with frame
     ``f`` at ``v``: all that its integer changes."""
     c2 = magnitude_class(residual_at(x, v, f, f - 2, a, e, predictor))
     c1 = magnitude_class(residual_at(x, v, f, f - 1, a, e, predictor))
     total = wp.int64(0)
-    for k in range(5):
+    for k in range(_AFTER):
         r = residual_at(x, v, f, f + k, a, e, predictor)
         c = magnitude_class(r)
         if f + k < e:
@@ -435,7 +440,7 @@ def rdoq_pass_kernel(
     for s in range(streams):
         pred = predictors[pred_base[t] + s]
         x = stream_window(q_in, row0, streams, s, f, a, e)
-        v0 = x[4]
+        v0 = x[5]
         bits0 = window_bits(x, f, v0, a, e, pred, kind, costs, cost_base, unit_table)
         best = v0
         best_bits = bits0
@@ -682,10 +687,12 @@ def _residuals(q: np.ndarray, f: np.ndarray, v: np.ndarray, g: np.ndarray, a: np
     def row(h: np.ndarray) -> np.ndarray:
         return np.where((h == f)[:, None], v, q[np.clip(h, 0, last)])
 
-    x0, x1, x2 = row(g), row(g - 1), row(g - 2)
-    d, prev_d = x0 - x1, x1 - x2
-    r = np.where(pred == LINEAR, d - prev_d, np.where(pred == DAMPED, d - np.floor_divide(prev_d, 2), d))
-    r = np.where((g == a + 1)[:, None], d, r)
+    x0, x1, x2, x3 = row(g), row(g - 1), row(g - 2), row(g - 3)
+    d2 = np.where((g >= a + 3)[:, None], x2 - x3, 0)
+    b1, b2, r0 = (_TAP_TABLE[pred, k] for k in range(3))
+    with np.errstate(over="ignore"):
+        r = (x0 - x1) - ((b1 * (x1 - x2) + b2 * d2 + r0) >> 4)  # predicted_delta_numpy, per stream
+    r = np.where((g == a + 1)[:, None], x0 - x1, r)
     return np.where(((g > a) & (g < e))[:, None], r, 0)
 
 
@@ -693,7 +700,7 @@ def _window_bits(q, f, v, a, e, pred, kind: int, table: np.ndarray) -> np.ndarra
     """:func:`window_bits` of frames ``f`` at ``v (n, S)``."""
     r2, r1 = _residuals(q, f, v, f - 2, a, e, pred), _residuals(q, f, v, f - 1, a, e, pred)
     total = np.zeros(v.shape, np.int64)
-    for k in range(5):
+    for k in range(_AFTER):
         r = _residuals(q, f, v, f + k, a, e, pred)
         if kind == UNITS:
             term = residual_units(r)

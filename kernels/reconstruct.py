@@ -62,6 +62,7 @@ import numpy as np
 import warp as wp
 
 from mocap_archive.kernels.launch import Launcher, cpu_parts, launch as plain_launch
+from mocap_archive.kernels.predict import taps_c
 from mocap_archive.kernels.quantize import (
     DIRECTION,
     FIXED,
@@ -155,10 +156,11 @@ def rotvec_to_quat(r: wp.vec3d) -> wp.quatd:
 _INTEGRATE_RUN = string.Template("""
 // streams [s0, s0 + n) of one clip, up to 8 at a time held in registers; a stream's residuals
 // are int64 rows of res (rank < 0) or zstd symbols in content, escapes from esc_value
+$TAPS
 double* v = vals.data + base;
 for (int k0 = s0; k0 < s0 + n; k0 += 8) {
     const int w = (s0 + n - k0) < 8 ? (s0 + n - k0) : 8;
-    unsigned long long val[8], d[8];
+    unsigned long long val[8], d1[8], d2[8];
     const long long* rows[8];
     const unsigned char* syms[8];
     int p[8], cur[8];
@@ -170,7 +172,7 @@ for (int k0 = s0; k0 < s0 + n; k0 += 8) {
         cur[k] = r >= 0 ? esc_start.data[r] : 0;
         val[k] = length > 0 ? (unsigned long long)(r >= 0 ? first.data[s] : rows[k][0]) : 0ull;
         if (r >= 0) rows[k] = 0;
-        d[k] = 0ull;
+        d1[k] = d2[k] = 0ull;
         p[k] = predictor.data[s];
         sc[k] = step.data[s];
         if (length > 0) v[k0 + k] = (double)(long long)val[k] * sc[k];
@@ -185,18 +187,23 @@ for (int k0 = s0; k0 < s0 + n; k0 += 8) {
                 const unsigned long long b = syms[k][f];
                 x = b == $ESC ? (unsigned long long)esc_value.data[cur[k]++] : (b >> 1) ^ (0ull - (b & 1ull));
             }
-            // kernels.predict: frame 1 and "last" add the residual to the previous value,
-            // "linear" the residual plus the previous delta, "damped" plus floor(delta / 2);
-            // unsigned adds wrap like numpy's int64 (a signed overflow would be undefined)
-            const unsigned long long dd = (f == 1 || p[k] == 0) ? x
-                : (p[k] == 1 ? d[k] + x : (unsigned long long)((long long)d[k] >> 1) + x);
-            d[k] = dd;
-            val[k] += dd;
+            // kernels.predict: frame 1 adds the residual to the previous value, later frames
+            // the residual plus the delta predicted from the two before (ids.PREDICTOR_TAPS);
+            // unsigned arithmetic wraps like numpy's int64 (a signed overflow would be undefined)
+            if (f > 1) {
+                const long long* t = TAPS[p[k]];
+                const unsigned long long s = (unsigned long long)t[0] * d1[k] + (unsigned long long)t[1] * d2[k]
+                    + (unsigned long long)t[2];
+                x += (unsigned long long)((long long)s >> 4);
+            }
+            d2[k] = d1[k];
+            d1[k] = x;
+            val[k] += x;
             row[k0 + k] = (double)(long long)val[k] * sc[k];
         }
     }
 }
-""").substitute(ESC=ESC)
+""").substitute(ESC=ESC, TAPS=taps_c())
 
 
 @wp.func_native(_INTEGRATE_RUN)

@@ -17,7 +17,10 @@ __all__ = [
     "DAMPED",
     "IK",
     "IK_VELOCITY",
+    "ACCEL",
+    "HALF_ACCEL",
     "TEMPORAL_PREDICTORS",
+    "PREDICTOR_TAPS",
     "PREDICTOR_IDS",
     "REPRESENTATION_IDS",
     "ZSTD_ESCAPE",
@@ -51,10 +54,19 @@ class StreamKind(IntEnum):
     TRANS = 4
 
 
-#: temporal predictors of the integer streams (see kernels.predict) and the IK ones (kernels.ik)
-LAST, LINEAR, DAMPED, IK, IK_VELOCITY = 0, 1, 2, 3, 4
-TEMPORAL_PREDICTORS = (LAST, LINEAR, DAMPED)
-PREDICTOR_IDS = {"last": LAST, "linear": LINEAR, "damped": DAMPED, "ik": IK, "ik-velocity": IK_VELOCITY}
+#: temporal predictors of the integer streams (see kernels.predict) and the IK ones (kernels.ik);
+#: ACCEL and HALF_ACCEL from container version 5 on
+LAST, LINEAR, DAMPED, IK, IK_VELOCITY, ACCEL, HALF_ACCEL = 0, 1, 2, 3, 4, 5, 6
+TEMPORAL_PREDICTORS = (LAST, LINEAR, DAMPED, ACCEL, HALF_ACCEL)
+PREDICTOR_IDS = {"last": LAST, "linear": LINEAR, "damped": DAMPED, "ik": IK, "ik-velocity": IK_VELOCITY,
+                 "accel": ACCEL, "half-accel": HALF_ACCEL}
+#: every temporal predictor as integer taps on the two previous deltas ``d1 = q[n-1] - q[n-2]``
+#: and ``d2 = q[n-2] - q[n-3]``: the predicted delta is ``(b1 d1 + b2 d2 + r) >> 4`` (floor),
+#: indexed by predictor id (the IK rows are unused). ``damped`` is ``floor(d1 / 2)``; ``accel``
+#: and ``half-accel`` add 7/8 and 1/2 of the last change of delta ``d1 - d2`` to ``d1``, rounded
+#: (on the dev clips' final integers a per-stream choice that includes them coded the zstd
+#: payload about 6 % smaller; order-2 taps other than these gained under 0.5 %).
+PREDICTOR_TAPS = ((0, 0, 0), (16, 0, 0), (8, 0, 0), (0, 0, 0), (0, 0, 0), (30, -14, 8), (24, -8, 8))
 REPRESENTATION_IDS = {"local": 0, "two-angle": 1}
 
 #: the zstd stream coder's escape byte: ``min(zigzag(v), 255)``, 255 announcing an escaped value

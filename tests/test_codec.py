@@ -52,7 +52,7 @@ def test_steps_loosen_with_the_bound(walk):
     assert sizes[0] > sizes[1] > sizes[2]
 
 
-@pytest.mark.parametrize("predictor", ["last", "linear", "damped", "auto"])
+@pytest.mark.parametrize("predictor", ["last", "linear", "damped", "accel", "half-accel", "auto"])
 def test_each_predictor_decodes_what_it_encoded(walk, predictor):
     settings = CodecSettings(error_bound=0.01, predictor=predictor)
     coded = encode(walk, settings)
@@ -62,8 +62,9 @@ def test_each_predictor_decodes_what_it_encoded(walk, predictor):
 
 
 def test_auto_predictor_is_no_larger_than_any_single_one(walk):
-    sizes = {p: encode(walk, CodecSettings(predictor=p)).size for p in ("last", "linear", "damped", "auto")}
-    assert sizes["auto"] <= min(sizes["last"], sizes["linear"], sizes["damped"]) * 1.02
+    single = ("last", "linear", "damped", "accel", "half-accel")
+    sizes = {p: encode(walk, CodecSettings(predictor=p)).size for p in single + ("auto",)}
+    assert sizes["auto"] <= min(sizes[p] for p in single) * 1.02
 
 
 def test_auto_representation_keeps_the_smaller(walk):
@@ -190,11 +191,11 @@ def test_damaged_bytes_raise(walk):
 
 def test_format_constants_are_pinned():
     assert MAGIC == b"MCAC"
-    assert FORMAT_VERSION == 4
+    assert FORMAT_VERSION == 5
     assert SEGMENTS_VERSION == 3
     assert SEGMENTED == 1
     assert REPRESENTATION_IDS == {"local": 0, "two-angle": 1}
-    assert PREDICTOR_IDS == {"last": 0, "linear": 1, "damped": 2, "ik": 3, "ik-velocity": 4}
+    assert PREDICTOR_IDS == {"last": 0, "linear": 1, "damped": 2, "ik": 3, "ik-velocity": 4, "accel": 5, "half-accel": 6}
 
 
 @pytest.mark.parametrize(

@@ -31,7 +31,7 @@ from mocap_archive.codec.entropy import (
     coder_names,
     get_coder,
 )
-from mocap_archive.codec.format import unpack_container
+from mocap_archive.codec.format import FORMAT_VERSION, unpack_container
 from mocap_archive.errors import CorruptClipError, SettingsError
 from mocap_archive.synthetic import humanoid_skeleton, synthetic_humanoid
 from test_codec import _max_error  # the error the settings bound, as the codec's tests measure it
@@ -178,10 +178,11 @@ def test_a_version_1_header_keeps_its_fixed_values_and_poles() -> None:
         cols = slice(int(sk.channel_start[j]), int(sk.channel_start[j + 1]))
         motion[:, cols] = motion[0, cols] + np.array([0.5, 0.0, -12.25])[: cols.stop - cols.start]
     clip = type(clip)(sk, motion, clip.frame_time, frame_time_text=clip.frame_time_text)
-    new = Encoder(CodecSettings(representation="two-angle")).encode(clip).data
+    # the predictors of that time (accel and half-accel came with version 5)
+    new = Encoder(CodecSettings(representation="two-angle", predictor="linear")).encode(clip).data
     c = unpack_container(new)
     coded = parse_clip(new, sk)
-    assert c.version == 4 and not c.segmented  # version 2's header body
+    assert c.version == FORMAT_VERSION and not c.segmented  # version 2's header body
     assert len(coded.fixed) and (coded.layout.rot_mode == RotMode.DIRECTION).any()
     r, w = ByteReader(c.header), ByteWriter()
     w.text(r.text())
@@ -243,9 +244,9 @@ def test_a_v3_clip_decodes_within_its_bound_whole_and_in_part(name: str, kernels
     np.testing.assert_array_equal(decoder.decode(data, clip.skeleton, frames=part).rotations, whole.rotations[part])
 
 
-def test_a_v3_archive_verifies_decodes_and_takes_version_4_clips(tmp_path: Path) -> None:
+def test_a_v3_archive_verifies_decodes_and_takes_todays_clips(tmp_path: Path) -> None:
     """An archive of version 2 and 3 zstd clips (id 1) opens and verifies; an append writes
-    version 4 (zstd id 5) beside them; one batch decodes all of them within their bound."""
+    today's version (zstd id 5) beside them; one batch decodes all of them within their bound."""
     root = shutil.copytree(V3 / "archive", tmp_path / "v3")
     spec = V3_LEGACY["archive"]
     settings = CodecSettings.from_dict(spec["settings"])
@@ -259,7 +260,7 @@ def test_a_v3_archive_verifies_decodes_and_takes_version_4_clips(tmp_path: Path)
     append(root, [tmp_path / "extra.bvh"])
     archive = Archive.open(root)
     new = unpack_container(archive.coded_bytes("extra"))
-    assert (new.version, new.coder_id) == (4, CODER_IDS["zstd"]) == (4, 5) and archive.verify().ok
+    assert (new.version, new.coder_id) == (FORMAT_VERSION, CODER_IDS["zstd"]) == (5, 5) and archive.verify().ok
     ids = sorted(originals)
     batch = archive.decode_many(ids)
     for c, cid in enumerate(ids):
@@ -267,11 +268,11 @@ def test_a_v3_archive_verifies_decodes_and_takes_version_4_clips(tmp_path: Path)
         assert _max_error(originals[cid], batch.clip(c), settings) <= settings.error_bound
 
 
-def test_zstd_now_writes_version_4_magicless_and_zstd1_only_decodes() -> None:
+def test_zstd_now_writes_magicless_frames_and_zstd1_only_decodes() -> None:
     clip = synthetic_humanoid(seed=6, frames=40, fps=30.0)
     data = Encoder(CodecSettings()).encode(clip).data
     c = unpack_container(data)
-    assert (c.version, c.coder_id) == (4, 5)
+    assert (c.version, c.coder_id) == (FORMAT_VERSION, 5)
     assert b"\x28\xb5\x2f\xfd" not in data  # no zstd frame keeps its magic
     assert "zstd1" not in coder_names() and "zstd" in coder_names()
     for refuse in (lambda: get_coder("zstd1").encode([np.arange(5)]),
@@ -279,3 +280,21 @@ def test_zstd_now_writes_version_4_magicless_and_zstd1_only_decodes() -> None:
                    lambda: CodecSettings(coder="zstd1")):
         with pytest.raises(SettingsError, match="read-only legacy format.*use 'zstd'"):
             refuse()
+
+
+def test_only_version_5_clips_may_name_the_accel_predictors() -> None:
+    """A clip that uses accel or half-accel is written as version 5; the same bytes labelled
+    version 4 (which never had those ids) are refused."""
+    from mocap_archive.codec.format import Container, pack_container
+    from mocap_archive.ids import ACCEL, HALF_ACCEL
+
+    clip = synthetic_humanoid(seed=3, frames=120, fps=120.0, style="run")
+    data = Encoder(CodecSettings()).encode(clip).data
+    coded = parse_clip(data, clip.skeleton)
+    assert np.isin(coded.predictors, [ACCEL, HALF_ACCEL]).any()
+    c = unpack_container(data)
+    assert c.version == FORMAT_VERSION == 5
+    as_v4 = pack_container(Container(c.coder_id, c.representation_id, c.frames, c.header, c.payload, version=4,
+                                     segmented=c.segmented))
+    with pytest.raises(CorruptClipError, match="unknown predictor id"):
+        parse_clip(as_v4, clip.skeleton)

@@ -19,6 +19,7 @@ from mocap_archive.codec.layout import RotMode, TransMode
 from mocap_archive.codec.stages import analyse, plan
 from mocap_archive.codec.format import decode_step, encode_step
 from mocap_archive.errors import MocapArchiveError
+from mocap_archive.ids import ACCEL, DAMPED, HALF_ACCEL, LAST, LINEAR, TEMPORAL_PREDICTORS
 from mocap_archive.kernels.fk import fk_numpy
 from mocap_archive.kernels.predict import (
     StreamLayout,
@@ -225,7 +226,7 @@ def frame_major_layout(blocks: list[np.ndarray], device) -> tuple[np.ndarray, St
     return flat, StreamLayout(starts, lengths, strides, device=device)
 
 
-@pytest.mark.parametrize("forced", [None, 0, 1, 2])
+@pytest.mark.parametrize("forced", [None, *TEMPORAL_PREDICTORS])
 def test_predictor_kernels_match_numpy(device, forced):
     import warp as wp
 
@@ -258,9 +259,31 @@ def test_predictor_costs_match_numpy(device):
     flat, layout = frame_major_layout(blocks, device)
     _, _, cost = choose_predictors(wp.array(flat, dtype=wp.int64, device=device), layout)
     ref = np.concatenate(
-        [np.stack([residual_cost(residuals_numpy(q, p)) for p in range(3)], axis=1) for q in blocks]
+        [np.stack([residual_cost(residuals_numpy(q, p)) for p in TEMPORAL_PREDICTORS], axis=1) for q in blocks]
     )
     np.testing.assert_array_equal(cost.numpy(), ref)
+
+
+def test_predictors_predict_the_delta_their_taps_say():
+    """Each predictor's residuals, against its definition written out in q: last q[n-1], linear
+    2 q[n-1] - q[n-2], damped q[n-1] + floor(d1 / 2), accel and half-accel q[n-1] plus d1 and
+    7/8 or 1/2 of d1 - d2 (rounded half up); frame 1 predicted by q[0], frame 2 with d2 = 0."""
+    rng = np.random.default_rng(4)
+    q = np.cumsum(np.cumsum(rng.integers(-50, 51, size=(40, 6)), axis=0), axis=0).astype(np.int64)
+    d = np.diff(q, axis=0)
+    d1 = np.vstack([np.zeros((1, 6), np.int64), d[:-1]])
+    d2 = np.vstack([np.zeros((2, 6), np.int64), d[:-2]])
+    expected = {
+        LAST: np.zeros_like(d1), LINEAR: d1, DAMPED: np.floor_divide(d1, 2),
+        ACCEL: np.floor(d1 + 0.875 * (d1 - d2) + 0.5).astype(np.int64),
+        HALF_ACCEL: np.floor(d1 + 0.5 * (d1 - d2) + 0.5).astype(np.int64),
+    }
+    assert set(expected) == set(TEMPORAL_PREDICTORS)
+    for pid, pred in expected.items():
+        r = residuals_numpy(q, pid)
+        np.testing.assert_array_equal(r[1:], (d - pred)[1:])
+        np.testing.assert_array_equal(r[0], d[0])
+        np.testing.assert_array_equal(integrate_numpy(q[0], r, np.full(6, pid)), q)
 
 
 def test_residual_cost_is_log2_in_fixed_point():

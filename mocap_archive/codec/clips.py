@@ -14,6 +14,7 @@ from mocap_archive.clip import Clip
 from mocap_archive.codec.chains import Chain, chain_table, motion_chains
 from mocap_archive.codec.entropy import StreamCoder, coder_from_id
 from mocap_archive.codec.format import (
+    ACCEL_VERSION,
     MAX_CLIP_VALUES,
     PREDICTOR_IDS,
     REPRESENTATION_IDS,
@@ -27,7 +28,7 @@ from mocap_archive.codec.format import (
 from mocap_archive.codec.layout import Layout, RotMode, StreamKind, TransMode
 from mocap_archive.codec.reconstruct import reconstruct
 from mocap_archive.errors import CorruptClipError
-from mocap_archive.ids import TEMPORAL_PREDICTORS
+from mocap_archive.ids import ACCEL, HALF_ACCEL, TEMPORAL_PREDICTORS
 from mocap_archive.kernels.fk import fk_numpy
 from mocap_archive.kernels.ik import ik_integrate_numpy
 from mocap_archive.kernels.predict import integrate_numpy
@@ -158,6 +159,25 @@ class CodedClip:
         return _integrate_ik(self, resid)
 
 
+def _allowed_predictors(newer: bool, cut: bool) -> np.ndarray:
+    """bool ``(256,)``: the predictor ids a clip may name (IK-predicted clips are never cut;
+    ``accel`` and ``half-accel`` from :data:`~mocap_archive.codec.format.ACCEL_VERSION` on)."""
+    ids = set(TEMPORAL_PREDICTORS if cut else PREDICTOR_IDS.values())
+    if not newer:
+        ids -= {ACCEL, HALF_ACCEL}
+    table = np.zeros(256, bool)
+    table[sorted(ids)] = True
+    return table
+
+
+_ALLOWED = {(newer, cut): _allowed_predictors(newer, cut) for newer in (False, True) for cut in (False, True)}
+
+
+def _check_predictors(ids: np.ndarray, version: int, *, cut: bool) -> None:
+    if not _ALLOWED[(version >= ACCEL_VERSION, cut)][ids].all():
+        raise CorruptClipError("unknown predictor id")
+
+
 def parse_clip(
     data: bytes, skeleton: Skeleton, layouts: dict[tuple[str, bytes], Layout] | None = None, *, checked: bool = False
 ) -> CodedClip:
@@ -188,12 +208,10 @@ def parse_clip(
     segments = read_segments(r, c.frames, layout.num_streams, len(c.payload)) if c.segmented else ()
     if segments:
         pred_ids, first = segments[1][0], segments[2][0]
-        if segments[1].max(initial=0) > max(TEMPORAL_PREDICTORS):  # IK-predicted clips are never cut
-            raise CorruptClipError("unknown predictor id")
+        _check_predictors(segments[1], c.version, cut=True)
     else:
         pred_ids = r.array(layout.num_streams, "u1")
-        if pred_ids.max(initial=0) > max(PREDICTOR_IDS.values()):
-            raise CorruptClipError("unknown predictor id")
+        _check_predictors(pred_ids, c.version, cut=False)
         first = r.ints(layout.num_streams)
     direction = _layout_fact(layout, "direction", lambda: np.flatnonzero(layout.rot_mode == RotMode.DIRECTION))
     poles = np.zeros((skeleton.num_joints, 3))

@@ -1,6 +1,6 @@
 """The coded-clip container: magic, version, header, payload, checksum.
 
-Byte layout (little endian), version 4::
+Byte layout (little endian), versions 4 and 5::
 
     magic "MCAC" | u8 version | u8 coder id | u8 representation id | u8 flags
     varint frames | varint header bytes | varint payload bytes
@@ -23,10 +23,12 @@ octahedral code (:func:`encode_poles`); 3 (:data:`SEGMENTS_VERSION`, written onl
 into seekable segments, ``codec.segments``) writes every segment's predictor ids and first
 integers, with the segment length and payload lengths, where version 2 has the clip's
 (:func:`write_segments`), the payload then being the segments' payloads one after the other;
-4 (:data:`FORMAT_VERSION`) is version 2's body, or version 3's where flag :data:`SEGMENTED`
+4 is version 2's body, or version 3's where flag :data:`SEGMENTED`
 is set, in the smaller framing above: varint lengths, a magicless header frame and a 4-byte
 digest, 12-13 bytes a clip (0.2 % of the dev corpus; the zstd coder's payload frames dropped
-their magic at the same time, as coder id 5).
+their magic at the same time, as coder id 5); 5 (:data:`FORMAT_VERSION`, :data:`ACCEL_VERSION`)
+is version 4 whose streams may also name the ``accel`` and ``half-accel`` predictors
+(``mocap_archive.ids``), so that a reader of version 4 refuses such clips as newer.
 """
 
 from __future__ import annotations
@@ -49,6 +51,7 @@ __all__ = [
     "MAX_CLIP_VALUES",
     "MAGIC",
     "FORMAT_VERSION",
+    "ACCEL_VERSION",
     "REPRESENTATION_IDS",
     "PREDICTOR_IDS",
     "Container",
@@ -74,7 +77,9 @@ __all__ = [
 MAX_CLIP_VALUES = 1 << 26
 
 MAGIC = b"MCAC"
-FORMAT_VERSION = 4
+FORMAT_VERSION = 5
+#: the first version whose streams may name the ``accel`` and ``half-accel`` predictors
+ACCEL_VERSION = 5
 #: the first version whose clips may be cut into segments (version 3: always; 4: by its flag)
 SEGMENTS_VERSION = 3
 #: version 4's flag bits: the header body holds segments (version 3's layout of that part)

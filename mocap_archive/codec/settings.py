@@ -14,8 +14,8 @@ __all__ = ["CodecSettings", "REPRESENTATIONS", "PREDICTORS", "METRICS", "RDOQ"]
 
 #: "auto" codes both forms and keeps the smaller (twice the encode time).
 REPRESENTATIONS = ("local", "two-angle", "auto")
-#: "auto" picks per stream among last / linear / damped; the IK predictors are opt-in.
-PREDICTORS = ("auto", "last", "linear", "damped", "ik", "ik-velocity")
+#: "auto" picks per stream among last / linear / damped / accel / half-accel; the IK predictors are opt-in.
+PREDICTORS = ("auto", "last", "linear", "damped", "accel", "half-accel", "ik", "ik-velocity")
 METRICS = ("position", "shell")
 #: RDO quantisation (``stages.rdoq``): off, one bit estimate, or both (the smaller coding kept)
 RDOQ = ("off", "units", "context", "both")

@@ -1,8 +1,8 @@
 """Stage 4, prediction: integer streams -> residual streams, a temporal predictor per stream.
 
 Each seekable segment (``codec.segments``) is predicted on its own: its first frame is sent
-as is. ``predictor="auto"`` picks per stream and segment the cheapest of last (the paper's SPBLF), linear and
-damped (:func:`mocap_archive.kernels.predict.choose_predictors`: one thread per stream of the
+as is. ``predictor="auto"`` picks per stream and segment the cheapest of last (the paper's SPBLF), linear,
+damped, accel and half-accel (:func:`mocap_archive.kernels.predict.choose_predictors`: one thread per stream of the
 whole batch, closed loop in the integer domain); a named temporal predictor forces it. The
 IK predictors (``"ik"``, ``"ik-velocity"``, two-angle only, opt-in: on the dev clips they
 never paid for their end-effector streams, see benchmarks/results/rd.md) run per clip on the
