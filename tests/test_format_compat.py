@@ -2,7 +2,8 @@
 
 The clips and the archive there were coded by commit bc0a4c8 (``tests/data/make_legacy.py``):
 ctx payloads of the first ctx format (coder id 3, now "ctx1") and zstd ones (id 1, now "zstd1");
-those in ``formats/v3`` by commit 055dd7f: containers of versions 2 and 3 (segments). Every test
+those in ``formats/v3`` by commit 055dd7f: containers of versions 2 and 3 (segments); those in
+``formats/v4`` by commit 7d2e796: version 4, before the accel predictors. Every test
 regenerates the seeded synthetic clips they were coded from and checks the decode against them
 with the bound they were coded at; none holds a decoded number.
 """
@@ -202,17 +203,21 @@ def test_a_version_1_header_keeps_its_fixed_values_and_poles() -> None:
     np.testing.assert_allclose(a.rotations, b.rotations, atol=1e-5)
 
 
-# ---- containers of versions 2 and 3 (commit 055dd7f, ``formats/v3``): zstd frames with their magic
+# ---- containers of versions 2 and 3 (commit 055dd7f, ``formats/v3``): zstd frames with their
+# magic; of version 4 (commit 7d2e796, ``formats/v4``): the predictors before accel / half-accel
 
-V3 = FORMATS / "v3"
-V3_LEGACY = json.loads((V3 / "legacy.json").read_text())
+SETS = {v: (FORMATS / v, json.loads((FORMATS / v / "legacy.json").read_text())) for v in ("v3", "v4")}
+V3_LEGACY = SETS["v3"][1]
 V3_CLIPS = sorted(V3_LEGACY["clips"])
+SET_CLIPS = [(v, name) for v, (_, legacy) in SETS.items() for name in sorted(legacy["clips"])]
 
 
-def _v3_source(name: str):
-    spec = V3_LEGACY["clips"][name]
+def _set_source(version: str, name: str):
+    """A clip of set ``version``: the synthetic clip it was coded from, its settings, its bytes."""
+    root, legacy = SETS[version]
+    spec = legacy["clips"][name]
     clip = synthetic_humanoid(**spec["synthetic"], skeleton=humanoid_skeleton(**spec["skeleton"]))
-    return clip, CodecSettings.from_dict(spec["settings"]), (V3 / "clips" / f"{name}.mca").read_bytes()
+    return clip, CodecSettings.from_dict(spec["settings"]), (root / "clips" / f"{name}.mca").read_bytes()
 
 
 def test_the_v3_files_are_versions_2_and_3_with_zstd1_and_ctx() -> None:
@@ -220,7 +225,7 @@ def test_the_v3_files_are_versions_2_and_3_with_zstd1_and_ctx() -> None:
     payloads under coder id 1 (frames with their magic: today's zstd, id 5, refuses them)."""
     assert V3_LEGACY["written_by"].startswith("055dd7f") and V3_LEGACY["coder_ids"]["zstd"] == 1
     for name in V3_CLIPS:
-        clip, _, data = _v3_source(name)
+        clip, _, data = _set_source("v3", name)
         c = unpack_container(data)
         assert c.coder_id == V3_LEGACY["clips"][name]["coder_id"]
         assert (c.version, c.segmented) == ((3, True) if "segmented" in name else (2, False))
@@ -232,10 +237,24 @@ def test_the_v3_files_are_versions_2_and_3_with_zstd1_and_ctx() -> None:
                 ZstdStreamCoder().decode(coded.segment(0).payload, [coded.segment(0).frames - 1] * coded.num_streams)
 
 
+def test_the_v4_files_are_version_4_with_the_first_three_predictors() -> None:
+    """Version 4 containers (cut into segments by their flag or not), zstd (id 5) and ctx (id 4),
+    every stream on last, linear or damped."""
+    _, legacy = SETS["v4"]
+    assert legacy["written_by"].startswith("7d2e796")
+    for name in sorted(legacy["clips"]):
+        clip, _, data = _set_source("v4", name)
+        c = unpack_container(data)
+        assert (c.version, c.coder_id, c.segmented) == (4, legacy["clips"][name]["coder_id"], "segmented" in name)
+        coded = parse_clip(data, clip.skeleton)
+        ids = np.concatenate([coded.segment(k).predictors for k in range(coded.num_segments)])
+        assert set(ids.tolist()) <= {0, 1, 2} and len(set(ids.tolist())) > 1
+
+
 @pytest.mark.parametrize("kernels", [True, False], ids=["kernels", "numpy"])
-@pytest.mark.parametrize("name", V3_CLIPS)
-def test_a_v3_clip_decodes_within_its_bound_whole_and_in_part(name: str, kernels: bool) -> None:
-    clip, settings, data = _v3_source(name)
+@pytest.mark.parametrize("version,name", SET_CLIPS)
+def test_an_old_clip_decodes_within_its_bound_whole_and_in_part(version: str, name: str, kernels: bool) -> None:
+    clip, settings, data = _set_source(version, name)
     decoder = Decoder(use_kernels=kernels)
     whole = decoder.decode(data, clip.skeleton)
     assert whole.rotations.shape[:2] == (clip.num_frames, clip.skeleton.num_joints)
@@ -244,16 +263,19 @@ def test_a_v3_clip_decodes_within_its_bound_whole_and_in_part(name: str, kernels
     np.testing.assert_array_equal(decoder.decode(data, clip.skeleton, frames=part).rotations, whole.rotations[part])
 
 
-def test_a_v3_archive_verifies_decodes_and_takes_todays_clips(tmp_path: Path) -> None:
-    """An archive of version 2 and 3 zstd clips (id 1) opens and verifies; an append writes
-    today's version (zstd id 5) beside them; one batch decodes all of them within their bound."""
-    root = shutil.copytree(V3 / "archive", tmp_path / "v3")
-    spec = V3_LEGACY["archive"]
+@pytest.mark.parametrize("version,old", [("v3", {2, 3}), ("v4", {4})])
+def test_an_old_archive_verifies_decodes_and_takes_todays_clips(tmp_path: Path, version: str, old: set[int]) -> None:
+    """An archive of older containers (zstd id 1 in v3, id 5 in v4) opens and verifies; an
+    append writes today's version (zstd id 5) beside them; one batch decodes all of them within
+    their bound."""
+    src, legacy = SETS[version]
+    root = shutil.copytree(src / "archive", tmp_path / version)
+    spec = legacy["archive"]
     settings = CodecSettings.from_dict(spec["settings"])
     archive = Archive.open(root)
     assert sorted(archive.clip_ids) == sorted(spec["clips"]) and archive.verify().ok
     versions = {cid: unpack_container(archive.coded_bytes(cid)) for cid in spec["clips"]}
-    assert {c.coder_id for c in versions.values()} == {1} and {c.version for c in versions.values()} == {2, 3}
+    assert {c.coder_id for c in versions.values()} == {spec["coder_id"]} and {c.version for c in versions.values()} == old
     originals = {cid: synthetic_humanoid(**args) for cid, args in spec["clips"].items()}
     originals["extra"] = synthetic_humanoid(seed=8, frames=60, fps=30.0, style="walk")
     write_bvh(originals["extra"], tmp_path / "extra.bvh")

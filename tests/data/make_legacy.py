@@ -8,8 +8,9 @@ ctx binary range coder (coder id 3) shipped at commit bc0a4c8 (set "bc0a4c8", wr
     PYTHONPATH=../shipped python tests/data/make_legacy.py ../shipped tests/data/formats bc0a4c8
     git worktree remove ../shipped
 
-and for containers of versions 2 and 3 with zstd frames that keep their magic (coder id 1),
-before container version 4, set "055dd7f" into ``tests/data/formats/v3``.
+for containers of versions 2 and 3 with zstd frames that keep their magic (coder id 1),
+before container version 4, set "055dd7f" into ``tests/data/formats/v3``, and for the last
+version 4 containers, before the accel predictors, set "7d2e796" into ``tests/data/formats/v4``.
 
 It writes, from the seeded synthetic clips of the set's :data:`SETS` entry (``mocap_archive.synthetic``):
 
@@ -59,10 +60,23 @@ V3_ARCHIVE: dict[str, dict] = {
     "long": {"seed": 41, "frames": 420, "fps": 60.0, "style": "run"},
     "short": {"seed": 42, "frames": 80, "fps": 30.0, "style": "walk"},
 }
+#: the last containers of version 4 (commit 7d2e796): the predictors last, linear and damped only,
+#: zstd (id 5) and ctx (id 4), cut into segments or not
+V4_CLIPS: dict[str, tuple[dict, dict, dict]] = {
+    "zstd_run": ({"seed": 51, "frames": 240, "fps": 120.0, "style": "run"}, {"fingers": True}, {"coder": "zstd"}),
+    "zstd_segmented": ({"seed": 52, "frames": 500, "fps": 60.0, "style": "walk"}, {},
+                       {"coder": "zstd", "segment_frames": 200}),
+    "ctx_walk": ({"seed": 53, "frames": 150, "fps": 60.0, "style": "walk"}, {}, {"coder": "ctx", "rdoq": "both"}),
+}
+V4_ARCHIVE: dict[str, dict] = {
+    "long": {"seed": 61, "frames": 450, "fps": 120.0, "style": "run"},
+    "short": {"seed": 62, "frames": 90, "fps": 30.0, "style": "walk"},
+}
 #: set name (the writing commit) -> (clips, archive clips, archive settings)
 SETS = {
     "bc0a4c8": (CLIPS, ARCHIVE, ARCHIVE_SETTINGS),
     "055dd7f": (V3_CLIPS, V3_ARCHIVE, {"coder": "zstd", "segment_frames": 200}),
+    "7d2e796": (V4_CLIPS, V4_ARCHIVE, {"coder": "zstd", "segment_frames": 200}),
 }
 
 
