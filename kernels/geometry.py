@@ -14,6 +14,9 @@ The pole of each joint's frame is the direction its link visits least, so phi st
 
 from __future__ import annotations
 
+import math
+import string
+
 import numpy as np
 import warp as wp
 
@@ -27,6 +30,7 @@ __all__ = [
     "direction_rotation",
     "spherical_to_unit",
     "rotvec_to_quat",
+    "rotvec_c",
     "continuous_rotvec",
     "atan_ratio",
     "pole_frame_axes",
@@ -98,17 +102,59 @@ def spherical_to_unit(theta: wp.float64, phi: wp.float64, frame: wp.mat33d) -> w
     return (st * wp.cos(phi)) * frame[0] + (st * wp.sin(phi)) * frame[1] + wp.cos(theta) * frame[2]
 
 
-@wp.func
+def _poly(coefficients: list[float], x: str, x2: str, x4: str, x8: str) -> str:
+    """C text of ``sum c_n x**n`` (n < 16) in Estrin form: short dependency chains, so the
+    rotations of consecutive joints overlap in the CPU's pipelines."""
+    terms = [repr(v) for v in coefficients]
+    level = [f"({terms[i]} + {terms[i + 1]} * {x})" if i + 1 < len(terms) else terms[i] for i in range(0, len(terms), 2)]
+    for power in (x2, x4, x8):
+        level = [f"({level[i]} + {level[i + 1]} * {power})" if i + 1 < len(level) else level[i]
+                 for i in range(0, len(level), 2)]
+    assert len(level) == 1, "at most 16 coefficients"
+    return level[0]
+
+
+_ROTVEC = string.Template("""{
+    const double a2_ = $x0 * $x0 + $x1 * $x1 + $x2 * $x2;
+    if (a2_ <= 64.0) {
+        const double x_ = a2_ * 0.0625, x2_ = x_ * x_, x4_ = x2_ * x2_, x8_ = x4_ * x4_;
+        const bool small_ = a2_ <= 4.0;  // most joints: fewer terms reach the same accuracy
+        const double s_ = small_ ? $S_SMALL : $S, c_ = small_ ? $C_SMALL : $C;
+        const double k_ = 0.5 * s_ * c_;
+        $out[0] = $x0 * k_; $out[1] = $x1 * k_; $out[2] = $x2 * k_; $out[3] = c_ * c_ - x_ * s_ * s_;
+    } else {
+        const double a_ = wp::sqrt(a2_), k_ = wp::sin(0.5 * a_) / a_;
+        $out[0] = $x0 * k_; $out[1] = $x1 * k_; $out[2] = $x2 * k_; $out[3] = wp::cos(0.5 * a_);
+    }
+}""").safe_substitute(
+    # angle <= 8 (x <= 4): remainders below 1e-18; angle <= 2 (x <= 1/4): below 5e-17 with 7 and 8 terms
+    S=_poly([(-1) ** n / math.factorial(2 * n + 1) for n in range(12)], "x_", "x2_", "x4_", "x8_"),
+    C=_poly([(-1) ** n / math.factorial(2 * n) for n in range(13)], "x_", "x2_", "x4_", "x8_"),
+    S_SMALL=_poly([(-1) ** n / math.factorial(2 * n + 1) for n in range(7)], "x_", "x2_", "x4_", "x8_"),
+    C_SMALL=_poly([(-1) ** n / math.factorial(2 * n) for n in range(8)], "x_", "x2_", "x4_", "x8_"),
+)
+
+
+def rotvec_c(x0: str, x1: str, x2: str, out: str) -> str:
+    """C block writing the quaternion of rotation vector ``(x0, x1, x2)`` to ``out[0..3]``
+    (:func:`rotvec_to_quat`; the decoder's native loops inline it)."""
+    return string.Template(_ROTVEC).substitute(x0=x0, x1=x1, x2=x2, out=out)
+
+
+@wp.func_native(
+    "double o[4];\n" + rotvec_c("r[0]", "r[1]", "r[2]", "o") + "\nreturn wp::quat_t<double>(o[0], o[1], o[2], o[3]);"
+)
 def rotvec_to_quat(r: wp.vec3d) -> wp.quatd:
-    """``rotations.rotvec_to_quat``."""
-    angle = wp.length(r)
-    half = wp.float64(0.5) * angle
-    k = wp.float64(0.0)
-    if angle < wp.float64(1e-12):
-        k = wp.float64(0.5) - angle * angle / wp.float64(48.0)
-    else:
-        k = wp.sin(half) / angle
-    return wp.quatd(r[0] * k, r[1] * k, r[2] * k, wp.cos(half))
+    """``rotations.rotvec_to_quat`` without trigonometric calls: with ``h = angle / 4`` and
+    ``x = h**2``, ``sin(h) / h`` and ``cos(h)`` are even Taylor series in ``x``; on
+    ``angle <= 8`` their first 12 and 13 terms leave a remainder below 1e-18 (7 and 8 terms
+    below 5e-17 on ``angle <= 2``, most joints), and two double-angle steps give
+    ``sin(angle / 2) / angle = S C / 2`` and ``cos(angle / 2) = C**2 - x S**2``: the libm form
+    to a few ulps (tests: 2e-15). Longer vectors (only from hostile bytes) take the libm form.
+    The encoder's verification (``kernels.quantize``, ``kernels.rdoq``) and the decoder
+    (``kernels.reconstruct``) run this same code; in the encoder it replaced three libm calls
+    (sqrt, sin, cos) a LOCAL joint a frame a trial."""
+    ...
 
 
 #: ``atan(t) / t = sum_k (-1)**k t**(2k) / (2k + 1)``: on ``t**2 <= 1/16`` (rotations of up to

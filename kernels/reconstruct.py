@@ -42,25 +42,19 @@ Segments (a clip's streams restarting at segment boundaries, each with its own f
 fit as integration tasks over frame ranges: a task's recursion starts at its segment's first
 frame, the values layout stays as it is, and a window needs only the segments it touches.
 
-Rotation vectors become quaternions without trigonometric calls (two libm calls a joint a frame
-were the decoder's costliest maths): with ``h = angle / 4`` and ``x = h**2``, ``sin(h) / h``
-and ``cos(h)`` are even Taylor series in ``x``; on ``angle <= 8`` their first 12 and 13 terms
-leave a remainder below 1e-18 (7 and 8 terms below 5e-17 on ``angle <= 2``, most joints), and
-two double-angle steps give ``sin(angle / 2) / angle = S C / 2`` and
-``cos(angle / 2) = C**2 - x S**2``. That matches the libm form of
-``kernels.quantize.rotvec_to_quat`` to a few ulps (tests: 2e-15). Decoded rotation vectors stay
-below 2 pi plus a step; longer ones (only from hostile bytes) take the libm form.
+Rotation vectors become quaternions without trigonometric calls (``kernels.geometry.
+rotvec_to_quat``, the encoder's verification using the same code).
 """
 
 from __future__ import annotations
 
-import math
 import string
 from dataclasses import dataclass
 
 import numpy as np
 import warp as wp
 
+from mocap_archive.kernels.geometry import rotvec_c
 from mocap_archive.kernels.launch import Launcher, cpu_parts, launch as plain_launch
 from mocap_archive.kernels.predict import taps_c
 from mocap_archive.kernels.quantize import (
@@ -80,7 +74,6 @@ __all__ = [
     "CLIP_FIELDS",
     "CPU_WIDTH",
     "CPU_BLOCK",
-    "rotvec_to_quat",
     "joint_codes",
     "DecodeArrays",
     "integrate_clips_kernel",
@@ -104,53 +97,6 @@ CPU_WIDTH, CPU_BLOCK = 8, 64
 INTEGRATE_GRAIN, RECONSTRUCT_GRAIN = 600_000, 200_000
 
 # ---- native snippets -------------------------------------------------------------------------
-
-
-def _poly(coefficients: list[float], x: str, x2: str, x4: str, x8: str) -> str:
-    """C text of ``sum c_n x**n`` (n < 16) in Estrin form: short dependency chains, so the
-    rotations of consecutive joints overlap in the CPU's pipelines."""
-    terms = [repr(v) for v in coefficients]
-    level = [f"({terms[i]} + {terms[i + 1]} * {x})" if i + 1 < len(terms) else terms[i] for i in range(0, len(terms), 2)]
-    for power in (x2, x4, x8):
-        level = [f"({level[i]} + {level[i + 1]} * {power})" if i + 1 < len(level) else level[i]
-                 for i in range(0, len(level), 2)]
-    assert len(level) == 1, "at most 16 coefficients"
-    return level[0]
-
-
-_ROTVEC = string.Template("""{
-    const double a2_ = $x0 * $x0 + $x1 * $x1 + $x2 * $x2;
-    if (a2_ <= 64.0) {
-        const double x_ = a2_ * 0.0625, x2_ = x_ * x_, x4_ = x2_ * x2_, x8_ = x4_ * x4_;
-        const bool small_ = a2_ <= 4.0;  // most joints: fewer terms reach the same accuracy
-        const double s_ = small_ ? $S_SMALL : $S, c_ = small_ ? $C_SMALL : $C;
-        const double k_ = 0.5 * s_ * c_;
-        $out[0] = $x0 * k_; $out[1] = $x1 * k_; $out[2] = $x2 * k_; $out[3] = c_ * c_ - x_ * s_ * s_;
-    } else {
-        const double a_ = wp::sqrt(a2_), k_ = wp::sin(0.5 * a_) / a_;
-        $out[0] = $x0 * k_; $out[1] = $x1 * k_; $out[2] = $x2 * k_; $out[3] = wp::cos(0.5 * a_);
-    }
-}""").safe_substitute(
-    # angle <= 8 (x <= 4): remainders below 1e-18; angle <= 2 (x <= 1/4): below 5e-17 with 7 and 8 terms
-    S=_poly([(-1) ** n / math.factorial(2 * n + 1) for n in range(12)], "x_", "x2_", "x4_", "x8_"),
-    C=_poly([(-1) ** n / math.factorial(2 * n) for n in range(13)], "x_", "x2_", "x4_", "x8_"),
-    S_SMALL=_poly([(-1) ** n / math.factorial(2 * n + 1) for n in range(7)], "x_", "x2_", "x4_", "x8_"),
-    C_SMALL=_poly([(-1) ** n / math.factorial(2 * n) for n in range(8)], "x_", "x2_", "x4_", "x8_"),
-)
-
-
-def _rotvec_c(x0: str, x1: str, x2: str, out: str) -> str:
-    """C block writing the quaternion of rotation vector ``(x0, x1, x2)`` to ``out[0..3]``."""
-    return string.Template(_ROTVEC).substitute(x0=x0, x1=x1, x2=x2, out=out)
-
-
-@wp.func_native(
-    "double o[4];\n" + _rotvec_c("r[0]", "r[1]", "r[2]", "o") + "\nreturn wp::quat_t<double>(o[0], o[1], o[2], o[3]);"
-)
-def rotvec_to_quat(r: wp.vec3d) -> wp.quatd:
-    """``rotations.rotvec_to_quat`` for one rotation vector, trig-free (see the module docstring).
-    The same code as the decoder's loops: kernels that call it reconstruct what it decodes."""
-    ...
 
 
 _INTEGRATE_RUN = string.Template("""
@@ -245,7 +191,7 @@ for (int i = 0; i < n; ++i) {
 """
 
 
-@wp.func_native(string.Template(_LOCAL_RUN).substitute(LOCAL=LOCAL, FIXED=FIXED, ROTVEC=_rotvec_c("x[0]", "x[1]", "x[2]", "lr")))
+@wp.func_native(string.Template(_LOCAL_RUN).substitute(LOCAL=LOCAL, FIXED=FIXED, ROTVEC=rotvec_c("x[0]", "x[1]", "x[2]", "lr")))
 def _local_run(
     vals: wp.array(dtype=wp.float64), base: int, streams: int, frame0: int, frame_step: int, k0: int, n: int,
     joint_code: wp.array(dtype=JointCode), fixed_rot: wp.array(dtype=wp.quatd), base_trans: wp.array(dtype=wp.vec3d),

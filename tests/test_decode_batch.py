@@ -1,7 +1,7 @@
 """The decoder's batch path: kernels against their numpy references, on the CPU and (when
 present) CUDA; the layout of DecodedBatch; damaged clips in a batch.
 
-- ``kernels.reconstruct``: the trig-free rotation vector vs ``rotations.rotvec_to_quat``;
+- ``kernels.geometry``: the trig-free rotation vector vs ``rotations.rotvec_to_quat``; ``kernels.reconstruct``:
   integration vs ``kernels.predict.integrate_numpy``; geometry + FK vs the numpy decoder;
   the CPU's task sizes and a GPU's (one stream / one frame a task) give the same bits, and
   ctx clips decoded by the kernels straight into the residual rows equal their host decode;
@@ -58,7 +58,7 @@ def coded_items():
 def test_rotvec_to_quat_matches_trig_form(device):
     import warp as wp
 
-    from mocap_archive.kernels.reconstruct import rotvec_to_quat
+    from mocap_archive.kernels.geometry import rotvec_to_quat
     from mocap_archive.rotations import rotvec_to_quat as reference
 
     @wp.kernel
