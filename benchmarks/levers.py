@@ -9,16 +9,17 @@ Two sets:
 Rows, each adding one lever to the row above:
 
 1. the paper's coding: two-angle form, last-frame prediction (SPBLF), no gain search, zstd-19;
-2. + per-stream predictor choice (last / linear / damped / accel / half-accel);
+2. + per-stream predictor choice (last / linear / damped: ``format_version=4``);
 3. + the verified gain search (one gain per clip loosens every step while the bound holds);
 4. + the representation per clip (local rotation vectors or two-angle, the smaller);
-5. + seekable segments (``codec.segments``: a cost in bytes, bought for partial decodes);
-6. + RDO quantisation (``CodecSettings(rdoq="both")``: each frame's integers moved by one where
+5. + the accel and half-accel predictors in that choice (container version 5);
+6. + seekable segments (``codec.segments``: a cost in bytes, bought for partial decodes);
+7. + RDO quantisation (``CodecSettings(rdoq="both")``: each frame's integers moved by one where
    that saves estimated bits and the frame stays within the bound; two estimates, the smaller
    coding kept);
-7. + the ctx coder (context-modelled adaptive rANS) in place of zstd-19.
+8. + the ctx coder (context-modelled adaptive rANS) in place of zstd-19.
 
-Rows 1-5 end at the default settings; the off-axis twist lever (``codec.steps``) is on in every
+Rows 1-6 end at the default settings; the off-axis twist lever (``codec.steps``) is on in every
 row. Only sizes are measured (``bounds.py`` checks the bound). Writes ``results/levers.{json,md}``.
 
     python benchmarks/levers.py [--device cpu]
@@ -41,10 +42,12 @@ from mocap_archive.errors import MocapArchiveError
 TARGET_CM = 0.01
 LEVERS = [
     ("paper: two-angle, last-frame prediction, no gain search, zstd-19",
-     dict(representation="two-angle", predictor="last", gain_search=False, segment_frames=0)),
-    ("+ predictor per stream (auto)", dict(representation="two-angle", gain_search=False, segment_frames=0)),
-    ("+ verified gain search", dict(representation="two-angle", segment_frames=0)),
-    ("+ representation per clip (auto)", dict(segment_frames=0)),
+     dict(representation="two-angle", predictor="last", gain_search=False, segment_frames=0, format_version=4)),
+    ("+ predictor per stream (auto among last, linear, damped)",
+     dict(representation="two-angle", gain_search=False, segment_frames=0, format_version=4)),
+    ("+ verified gain search", dict(representation="two-angle", segment_frames=0, format_version=4)),
+    ("+ representation per clip (auto)", dict(segment_frames=0, format_version=4)),
+    ("+ accel and half-accel predictors (container version 5)", dict(segment_frames=0)),
     ("+ seekable segments (K = 1024 frames; a cost, for seeks): the default", dict()),
     ("+ RDO quantisation (rdoq=both)", dict(rdoq="both")),
     ("+ ctx coder", dict(coder="ctx", rdoq="both")),

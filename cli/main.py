@@ -30,7 +30,7 @@ from typing import IO, TYPE_CHECKING, Any
 
 from mocap_archive import __version__
 from mocap_archive.codec.entropy import CODER_IDS, check_encoder, coder_names
-from mocap_archive.codec.settings import METRICS, PREDICTORS, RDOQ, REPRESENTATIONS, CodecSettings
+from mocap_archive.codec.settings import METRICS, PREDICTORS, RDOQ, REPRESENTATIONS, WRITABLE_VERSIONS, CodecSettings
 from mocap_archive.errors import ArchiveExistsError, ClipNotFoundError, MocapArchiveError, SettingsError
 
 if TYPE_CHECKING:
@@ -335,8 +335,13 @@ def _codec_args(p: argparse.ArgumentParser, *, defaults: bool = True) -> None:
                    help="rate-distortion-optimised quantisation: move each frame's integers by one where "
                         "that saves bits and the frame stays within the bound; priced as 'units' (zstd's "
                         "kind of estimate), 'context' (ctx's) or 'both' (two codings, the smaller kept). "
-                        "With both, 8 %% smaller on the ACL clips and 8-10 %% on dev clips, at 5-6x the "
+                        "With both and zstd, 10-11 %% smaller on the ACL and dev clips, at about 5x the "
                         f"encode time on a CPU (default {d.rdoq})")
+    p.add_argument("--format-version", type=int, choices=WRITABLE_VERSIONS, default=default(d.format_version),
+                   metavar="N", help="the newest clip format the archive may need: 4 leaves out the accel "
+                                     "predictors, so that readers of clip format 4 decode every clip "
+                                     f"(3-6 %% larger); default {d.format_version}, each clip in the oldest "
+                                     "format that holds it")
 
 
 def _codec_values(args: argparse.Namespace) -> dict[str, Any]:
@@ -348,7 +353,7 @@ def _codec_values(args: argparse.Namespace) -> dict[str, Any]:
         values["shell_distance"] = _in_file_units(args.shell_distance, args.units, "--shell-distance")
     elif args.units is not None and (args.metric == "shell"):
         values["shell_distance"] = ACL_SHELL_DISTANCE_M / UNITS[args.units]
-    for name in ("metric", "representation", "predictor", "coder", "segment_frames", "rdoq"):
+    for name in ("metric", "representation", "predictor", "coder", "segment_frames", "rdoq", "format_version"):
         if getattr(args, name) is not None:
             values[name] = getattr(args, name)
     return values

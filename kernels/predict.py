@@ -146,9 +146,10 @@ def residual_cost(r: np.ndarray) -> np.ndarray:
     return np.sum(residual_units(r), axis=0) / COST_UNIT
 
 
-def choose_predictors_numpy(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per stream, the cheapest temporal predictor: (ids uint8 (S,), residuals (F-1, S))."""
-    cands = [residuals_numpy(q, p) for p in TEMPORAL_PREDICTORS]
+def choose_predictors_numpy(q: np.ndarray, columns: int = NUM_TEMPORAL) -> tuple[np.ndarray, np.ndarray]:
+    """Per stream, the cheapest of the first ``columns`` temporal predictors: (ids uint8 (S,),
+    residuals (F-1, S))."""
+    cands = [residuals_numpy(q, p) for p in TEMPORAL_PREDICTORS[:columns]]
     costs = np.stack([residual_cost(r) for r in cands])
     column = np.argmin(costs, axis=0)
     r = np.choose(column[None, :], cands) if len(cands[0]) else cands[0]
@@ -243,8 +244,8 @@ while (s < s1) {
     }
     int best[RUN];
     for (int k = 0; k < w; ++k) {
-        int b = 0;  // the first cheapest column
-        for (int m = 1; m < $N; ++m) if (c[k][m] < c[k][b]) b = m;
+        int b = 0;  // the first cheapest of the allowed columns
+        for (int m = 1; m < columns; ++m) if (c[k][m] < c[k][b]) b = m;
         best[k] = forced >= 0 ? forced : ids[b];
         predictor.data[s + k] = best[k];
         char* co = (char*)cost.data + (long long)(s + k) * cost.strides[0];
@@ -275,7 +276,7 @@ while (s < s1) {
     IDS=", ".join(map(str, TEMPORAL_PREDICTORS)), PER_UNIT=repr(1.0 / COST_UNIT)))
 def _choose_run(
     q: wp.array(dtype=wp.int64), stream_start: wp.array(dtype=wp.int32), stream_length: wp.array(dtype=wp.int32),
-    stream_stride: wp.array(dtype=wp.int32), forced: int, table: wp.array(dtype=wp.int64),
+    stream_stride: wp.array(dtype=wp.int32), forced: int, columns: int, table: wp.array(dtype=wp.int64),
     residuals: wp.array(dtype=wp.int64), predictor: wp.array(dtype=wp.int32), cost: wp.array2d(dtype=wp.float64),
     s0: int, s1: int,
 ): ...
@@ -288,6 +289,7 @@ def choose_predictors_kernel(
     stream_length: wp.array(dtype=wp.int32),
     stream_stride: wp.array(dtype=wp.int32),
     forced: int,
+    columns: int,
     table: wp.array(dtype=wp.int64),
     num_streams: int,
     width: int,
@@ -296,11 +298,11 @@ def choose_predictors_kernel(
     predictor: wp.array(dtype=wp.int32),
     cost: wp.array2d(dtype=wp.float64),
 ):
-    """Costs of the temporal predictors (``table`` is :data:`COST_TABLE`), the cheapest (the
-    first in :data:`TEMPORAL_PREDICTORS` order on ties, as ``np.argmin``) or ``forced`` (when
-    >= 0), and its residuals; a thread takes ``width`` consecutive streams."""
+    """Costs of the temporal predictors (``table`` is :data:`COST_TABLE`), the cheapest of the
+    first ``columns`` (the first in :data:`TEMPORAL_PREDICTORS` order on ties, as ``np.argmin``)
+    or ``forced`` (when >= 0), and its residuals; a thread takes ``width`` consecutive streams."""
     s0 = wp.tid() * width
-    _choose_run(q, stream_start, stream_length, stream_stride, forced, table, residuals, predictor, cost,
+    _choose_run(q, stream_start, stream_length, stream_stride, forced, columns, table, residuals, predictor, cost,
                 s0, wp.min(s0 + width, num_streams))
 
 
@@ -348,9 +350,11 @@ def check_array(name: str, arr: wp.array, dtype, device, min_len: int) -> None:
 
 
 def choose_predictors(
-    q: wp.array, layout: StreamLayout, predictor: int | None = None, residuals: wp.array | None = None
+    q: wp.array, layout: StreamLayout, predictor: int | None = None, residuals: wp.array | None = None,
+    columns: int = NUM_TEMPORAL,
 ) -> tuple[wp.array, wp.array, wp.array]:
-    """Per stream the cheapest predictor (or ``predictor`` for all), on ``q``'s device.
+    """Per stream the cheapest of the first ``columns`` temporal predictors (or ``predictor``
+    for all), on ``q``'s device.
 
     Returns ``residuals`` (int64, ``q``'s shape and layout; entry ``n = 0`` of a stream is its
     first value), ``predictor`` ids (int32 ``(N,)``) and ``cost`` (float64 ``(N, NUM_TEMPORAL)``, bits as
@@ -364,6 +368,8 @@ def choose_predictors(
     forced = -1 if predictor is None else int(predictor)
     if forced not in (-1,) + TEMPORAL_PREDICTORS:
         raise ValueError(f"unknown temporal predictor {predictor}")
+    if not 1 <= columns <= NUM_TEMPORAL:
+        raise ValueError(f"columns must be 1..{NUM_TEMPORAL}, got {columns}")
     ids = wp.empty(layout.num_streams, dtype=wp.int32, device=dev)
     cost = wp.empty((layout.num_streams, NUM_TEMPORAL), dtype=wp.float64, device=dev)
     table = cost_table(dev)
@@ -372,7 +378,7 @@ def choose_predictors(
     wp.launch(
         choose_predictors_kernel,
         dim=-(-n // width),
-        inputs=[q, layout.start, layout.length, layout.stride, forced, table, n, width],
+        inputs=[q, layout.start, layout.length, layout.stride, forced, int(columns), table, n, width],
         outputs=[residuals, ids, cost],
         device=dev,
     )

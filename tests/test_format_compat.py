@@ -183,7 +183,7 @@ def test_a_version_1_header_keeps_its_fixed_values_and_poles() -> None:
     new = Encoder(CodecSettings(representation="two-angle", predictor="linear")).encode(clip).data
     c = unpack_container(new)
     coded = parse_clip(new, sk)
-    assert c.version == FORMAT_VERSION and not c.segmented  # version 2's header body
+    assert c.version == 4 and not c.segmented  # version 2's header body; no accel predictor
     assert len(coded.fixed) and (coded.layout.rot_mode == RotMode.DIRECTION).any()
     r, w = ByteReader(c.header), ByteWriter()
     w.text(r.text())
@@ -282,7 +282,10 @@ def test_an_old_archive_verifies_decodes_and_takes_todays_clips(tmp_path: Path, 
     append(root, [tmp_path / "extra.bvh"])
     archive = Archive.open(root)
     new = unpack_container(archive.coded_bytes("extra"))
-    assert (new.version, new.coder_id) == (FORMAT_VERSION, CODER_IDS["zstd"]) == (5, 5) and archive.verify().ok
+    extra = parse_clip(archive.coded_bytes("extra"), archive.skeleton(archive.row("extra")["skeleton_id"]))
+    newer = np.isin(extra.predictors, [5, 6]).any()  # the oldest version that holds the clip
+    assert (new.version, new.coder_id) == (5 if newer else 4, CODER_IDS["zstd"]) == (new.version, 5)
+    assert archive.verify().ok
     ids = sorted(originals)
     batch = archive.decode_many(ids)
     for c, cid in enumerate(ids):
@@ -294,7 +297,7 @@ def test_zstd_now_writes_magicless_frames_and_zstd1_only_decodes() -> None:
     clip = synthetic_humanoid(seed=6, frames=40, fps=30.0)
     data = Encoder(CodecSettings()).encode(clip).data
     c = unpack_container(data)
-    assert (c.version, c.coder_id) == (FORMAT_VERSION, 5)
+    assert c.version in (4, FORMAT_VERSION) and c.coder_id == 5
     assert b"\x28\xb5\x2f\xfd" not in data  # no zstd frame keeps its magic
     assert "zstd1" not in coder_names() and "zstd" in coder_names()
     for refuse in (lambda: get_coder("zstd1").encode([np.arange(5)]),
@@ -320,3 +323,28 @@ def test_only_version_5_clips_may_name_the_accel_predictors() -> None:
                                      segmented=c.segmented))
     with pytest.raises(CorruptClipError, match="unknown predictor id"):
         parse_clip(as_v4, clip.skeleton)
+
+
+def test_format_version_4_writes_clips_a_version_4_reader_decodes() -> None:
+    """``format_version=4`` codes with last, linear and damped only and writes version 4; by
+    default each clip takes the oldest version that holds it (5 only where it names accel or
+    half-accel), and refusing accel under version 4 is a settings error."""
+    from mocap_archive.ids import ACCEL, HALF_ACCEL
+
+    clip = synthetic_humanoid(seed=3, frames=120, fps=120.0, style="run")
+    new = Encoder(CodecSettings()).encode(clip)
+    old = Encoder(CodecSettings(format_version=4)).encode(clip)
+    uses = np.isin(parse_clip(new.data, clip.skeleton).predictors, [ACCEL, HALF_ACCEL]).any()
+    assert uses and unpack_container(new.data).version == 5
+    coded = parse_clip(old.data, clip.skeleton)
+    assert unpack_container(old.data).version == 4 and set(coded.predictors.tolist()) <= {0, 1, 2}
+    assert old.size > new.size
+    settings = CodecSettings(format_version=4)
+    assert _max_error(clip, Decoder().decode(old.data, clip.skeleton), settings) <= settings.error_bound
+    idle = synthetic_humanoid(seed=4, frames=3, fps=30.0, style="idle")  # too short for accel to pay
+    short = Encoder(CodecSettings()).encode(idle).data
+    assert unpack_container(short).version == (5 if np.isin(parse_clip(short, idle.skeleton).predictors,
+                                                             [ACCEL, HALF_ACCEL]).any() else 4)
+    for bad in (dict(format_version=3), dict(format_version=4, predictor="accel")):
+        with pytest.raises(SettingsError):
+            CodecSettings(**bad)

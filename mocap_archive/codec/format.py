@@ -28,7 +28,8 @@ is set, in the smaller framing above: varint lengths, a magicless header frame a
 digest, 12-13 bytes a clip (0.2 % of the dev corpus; the zstd coder's payload frames dropped
 their magic at the same time, as coder id 5); 5 (:data:`FORMAT_VERSION`, :data:`ACCEL_VERSION`)
 is version 4 whose streams may also name the ``accel`` and ``half-accel`` predictors
-(``mocap_archive.ids``), so that a reader of version 4 refuses such clips as newer.
+(``mocap_archive.ids``), so that a reader of version 4 refuses such clips as newer; the encoder
+writes version 5 only for clips that name them.
 """
 
 from __future__ import annotations

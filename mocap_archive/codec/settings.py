@@ -7,10 +7,12 @@ from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
 from mocap_archive.codec.entropy import check_encoder
+from mocap_archive.codec.format import ACCEL_VERSION, FORMAT_VERSION
 from mocap_archive.codec.segments import DEFAULT_SEGMENT_FRAMES
 from mocap_archive.errors import SettingsError
+from mocap_archive.ids import ACCEL, TEMPORAL_PREDICTORS
 
-__all__ = ["CodecSettings", "REPRESENTATIONS", "PREDICTORS", "METRICS", "RDOQ"]
+__all__ = ["CodecSettings", "REPRESENTATIONS", "PREDICTORS", "METRICS", "RDOQ", "WRITABLE_VERSIONS"]
 
 #: "auto" codes both forms and keeps the smaller (twice the encode time).
 REPRESENTATIONS = ("local", "two-angle", "auto")
@@ -19,6 +21,9 @@ PREDICTORS = ("auto", "last", "linear", "damped", "accel", "half-accel", "ik", "
 METRICS = ("position", "shell")
 #: RDO quantisation (``stages.rdoq``): off, one bit estimate, or both (the smaller coding kept)
 RDOQ = ("off", "units", "context", "both")
+#: the newest container version clips may need: today's, or 4 (what readers before the accel
+#: predictors decode: the clips then use last, linear and damped only)
+WRITABLE_VERSIONS = (ACCEL_VERSION - 1, FORMAT_VERSION)
 _TYPE_WORDS = {"bool": "true or false", "int": "an integer", "float": "a finite number", "str": "a string"}
 
 
@@ -50,6 +55,10 @@ class CodecSettings:
             the frame stays within the bound, priced by "units" (zstd's kind of estimate),
             "context" (ctx's) or "both" (two codings, the smaller kept). Needs a temporal
             predictor; off by default while it costs encode time (benchmarks/results/rdoq.md).
+        format_version: the newest container version a clip may need (``WRITABLE_VERSIONS``;
+            each clip is written in the oldest that holds it): 4 leaves out the ``accel`` and
+            ``half-accel`` predictors, so that readers of version 4 decode every clip, 3-6 %
+            larger (benchmarks/results/levers.md).
     """
 
     error_bound: float = 0.01
@@ -63,6 +72,7 @@ class CodecSettings:
     ik_ee_step: float = 1.0
     segment_frames: int = DEFAULT_SEGMENT_FRAMES
     rdoq: str = "off"
+    format_version: int = FORMAT_VERSION
 
     def __post_init__(self) -> None:
         self._check_types()
@@ -87,6 +97,10 @@ class CodecSettings:
             raise SettingsError("zstd_level must be in 1..22")
         if not self.ik_ee_step > 0:
             raise SettingsError("ik_ee_step must be positive")
+        if self.format_version not in WRITABLE_VERSIONS:
+            raise SettingsError(f"format_version must be one of {WRITABLE_VERSIONS}, got {self.format_version}")
+        if self.format_version < ACCEL_VERSION and self.predictor in ("accel", "half-accel"):
+            raise SettingsError(f"the {self.predictor} predictor needs format_version {ACCEL_VERSION} or later")
         if self.segment_frames < 0:
             raise SettingsError(f"segment_frames must be 0 (no segments) or positive, got {self.segment_frames}")
 
@@ -112,6 +126,12 @@ class CodecSettings:
                 ok = isinstance(v, str)
             if not ok:
                 raise SettingsError(f"{f.name} must be {_TYPE_WORDS[f.type]}, got {getattr(self, f.name)!r}")
+
+    @property
+    def temporal_predictors(self) -> int:
+        """How many of ``ids.TEMPORAL_PREDICTORS`` ``predictor="auto"`` picks among: all, or
+        (``format_version`` 4) those before ``accel``, which came with version 5."""
+        return len(TEMPORAL_PREDICTORS) if self.format_version >= ACCEL_VERSION else TEMPORAL_PREDICTORS.index(ACCEL)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

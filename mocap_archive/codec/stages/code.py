@@ -8,7 +8,9 @@ streams, each one frame shorter than its segment, one after the other), sealed i
 coder) codes every clip's residuals where they are, in one launch, and only coded bytes and
 first integers come back to the host; other coders get each clip's residual block on a thread
 pool (zstd releases the GIL). Both give the same bytes. Of two candidate representations
-(``auto``) each clip keeps the smaller; zstd first ranks them with a cheap estimate.
+(``auto``) each clip keeps the smaller; zstd first ranks them with a cheap estimate. A clip is
+written in the oldest container version that holds it (4, or 5 where it names the accel
+predictors), so a reader of version 4 decodes every clip it can.
 """
 
 from __future__ import annotations
@@ -21,11 +23,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mocap_archive.codec.entropy import CODER_IDS, StreamCoder
-from mocap_archive.codec.format import ByteWriter, Container, pack_container, write_fixed, write_segments
+from mocap_archive.codec.format import ACCEL_VERSION, ByteWriter, Container, pack_container, write_fixed, write_segments
 from mocap_archive.codec.layout import RotMode
 from mocap_archive.codec.stages.predict import Predicted
 from mocap_archive.errors import MocapArchiveError
-from mocap_archive.ids import PREDICTOR_IDS, REPRESENTATION_IDS
+from mocap_archive.ids import ACCEL, HALF_ACCEL, PREDICTOR_IDS, REPRESENTATION_IDS
 from mocap_archive.metrics import acl_raw_bytes
 
 __all__ = ["EncodedClip", "EncodeError", "REPRESENTATION_MARGIN", "DEVICE_CODED_WORKERS", "code"]
@@ -136,7 +138,7 @@ class _Candidate:
         header = w.getvalue() + (ik.header if ik is not None else b"")
         payload = b"".join(payloads)
         data = pack_container(Container(CODER_IDS[coder.name], self.representation, clip.num_frames, header, payload,
-                                        segmented=len(segments) > 1))
+                                        version=_version(ids), segmented=len(segments) > 1))
         tally = np.bincount(np.concatenate(ids)).tolist()
         counts = {_PREDICTOR_NAMES[i]: n for i, n in enumerate(tally) if n}
         return EncodedClip(
@@ -208,6 +210,13 @@ def code(
         return [one(c) for c in range(count)]
     with ThreadPoolExecutor(workers) as pool:
         return list(pool.map(one, range(count)))
+
+
+def _version(ids: list[np.ndarray]) -> int:
+    """The oldest container version that holds a clip of these predictor ids, so that older
+    readers decode every clip they can: 5 only for the accel predictors."""
+    newer = any(np.isin(i, (ACCEL, HALF_ACCEL)).any() for i in ids)
+    return ACCEL_VERSION if newer else ACCEL_VERSION - 1
 
 
 def _size(r: EncodedClip | EncodeError) -> float:

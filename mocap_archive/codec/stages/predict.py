@@ -110,7 +110,7 @@ def predict(quantized: Quantized, settings: CodecSettings) -> Predicted:
         for c, a, n in zip(segments.clip, segments.frame0, segments.frames):
             q, r = blocks[c][0][a : a + n], blocks[c][1][a : a + n]
             if forced is None:
-                pid, res = choose_predictors_numpy(q)
+                pid, res = choose_predictors_numpy(q, settings.temporal_predictors)
             else:
                 pid, res = np.full(q.shape[1], forced, np.uint8), residuals_numpy(q, forced)
             r[:1], r[1:] = q[:1], res
@@ -118,7 +118,7 @@ def predict(quantized: Quantized, settings: CodecSettings) -> Predicted:
         predictors = np.concatenate(ids or [np.zeros(0, np.uint8)])
     else:
         layout = StreamLayout(*segments.streams(b.value_start, streams, 0), device=plan.device)
-        residuals, ids_dev, _ = choose_predictors(quantized.q, layout, forced)
+        residuals, ids_dev, _ = choose_predictors(quantized.q, layout, forced, columns=settings.temporal_predictors)
         predictors = ids_dev.numpy().astype(np.uint8)
     ik = _ik_streams(quantized, settings) if name.startswith("ik") else {}
     return Predicted(quantized, segments, predictors, residuals, ik)
@@ -148,7 +148,7 @@ def _ik_streams(quantized: Quantized, settings: CodecSettings) -> dict[int, IkSt
         base = [ch.base for ch in chains]
         ee = np.rint((pos[:, tip] - pos[:, base]) / s_ee).astype(np.int64)
         ee_res = residuals_numpy(ee.reshape(len(q), -1), LINEAR)
-        ids, temporal = choose_predictors_numpy(q)
+        ids, temporal = choose_predictors_numpy(q, settings.temporal_predictors)
         residuals = ik_residuals_numpy(q, table, ee, s_ee, np.full(len(chains), mode), out=temporal)
         for k in range(len(chains)):
             ids[table.columns(k)] = mode
