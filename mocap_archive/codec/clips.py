@@ -171,6 +171,7 @@ def _allowed_predictors(newer: bool, cut: bool) -> np.ndarray:
 
 
 _ALLOWED = {(newer, cut): _allowed_predictors(newer, cut) for newer in (False, True) for cut in (False, True)}
+_IK_IDS = np.isin(np.arange(256), [PREDICTOR_IDS["ik"], PREDICTOR_IDS["ik-velocity"]])  # bool (256,) by id
 
 
 def _check_predictors(ids: np.ndarray, version: int, *, cut: bool) -> None:
@@ -227,7 +228,7 @@ def parse_clip(
             raise CorruptClipError("bad two-angle pole (a zero vector)")
         poles[direction] = p / norm
     ik = None
-    chains, modes = _ik_chains(layout, pred_ids) if pred_ids.max(initial=0) >= PREDICTOR_IDS["ik"] else ([], ())
+    chains, modes = _ik_chains(layout, pred_ids) if _IK_IDS[pred_ids].any() else ([], ())
     if len(modes):
         s_ee = float(r.array(1, "<f8")[0])
         if not s_ee > 0:

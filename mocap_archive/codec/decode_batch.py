@@ -473,7 +473,8 @@ def decode_coded(
     failed: dict[int, str] = {}
     for p, reason in sorted(streams.failed.items()):
         failed.setdefault(int(sel[p]), reason)
-    count = np.where(np.isin(sel, list(failed)), 0, count)
+    if failed:  # their pieces get no frames
+        count = np.where(np.isin(sel, list(failed)), 0, count)
     out = streams.reconstruct(np.arange(len(parts)), first, step, count, world)
     clip_piece = np.searchsorted(sel, np.arange(len(coded) + 1))
     joints = np.array([c.layout.skeleton.num_joints for c in coded], np.int64)
