@@ -56,6 +56,7 @@ __all__ = [
     "cost_table",
     "predicted_delta",
     "taps_c",
+    "predicted_delta_c",
     "StreamLayout",
     "check_array",
     "choose_predictors",
@@ -75,24 +76,25 @@ CPU_WIDTH = 8
 NUM_TEMPORAL = len(TEMPORAL_PREDICTORS)
 
 
-def _taps(predictor: int) -> tuple[int, int, int]:
-    if predictor not in TEMPORAL_PREDICTORS:
+_TAP_TABLE = np.array(PREDICTOR_TAPS, np.int64)
+_TEMPORAL = np.isin(np.arange(len(PREDICTOR_TAPS)), TEMPORAL_PREDICTORS)
+
+
+def predicted_delta_numpy(predictor: int | np.ndarray, d1: np.ndarray, d2: np.ndarray) -> np.ndarray:
+    """The delta ``predictor`` (an id, or ids broadcasting with ``d1``) predicts from the two
+    previous ones (int64, wrapping)."""
+    ids = np.asarray(predictor)
+    if not (np.all((ids >= 0) & (ids < len(PREDICTOR_TAPS))) and _TEMPORAL[ids].all()):
         raise ValueError(f"unknown temporal predictor {predictor}")
-    return PREDICTOR_TAPS[predictor]
-
-
-def predicted_delta_numpy(predictor: int, d1: np.ndarray, d2: np.ndarray) -> np.ndarray:
-    """The delta ``predictor`` predicts from the two previous ones (int64, wrapping)."""
-    b1, b2, r = _taps(predictor)
+    b1, b2, r = (_TAP_TABLE[ids, k] for k in range(3))
     with np.errstate(over="ignore"):
-        return (np.int64(b1) * d1 + np.int64(b2) * d2 + np.int64(r)) >> 4
+        return (b1 * d1 + b2 * d2 + r) >> 4
 
 
 def residuals_numpy(q: np.ndarray, predictor: int) -> np.ndarray:
     """Residuals ``(F - 1, S)`` of int64 streams ``q (F, S)`` under one predictor."""
     q = np.asarray(q, dtype=np.int64)
     d = np.diff(q, axis=0)
-    _taps(predictor)
     d1 = np.zeros_like(d)
     d1[1:] = d[:-1]
     d2 = np.zeros_like(d)
@@ -111,7 +113,7 @@ def integrate_numpy(first: np.ndarray, r: np.ndarray, predictors: np.ndarray) ->
     for pid in np.unique(predictors):
         cols = predictors == pid
         rc = r[:, cols]
-        _taps(int(pid))
+        predicted_delta_numpy(int(pid), rc[:0], rc[:0])  # refuses an unknown id
         if pid == LAST:  # the deltas are the residuals
             d[:, cols] = rc
             continue
@@ -159,11 +161,19 @@ def choose_predictors_numpy(q: np.ndarray, columns: int = NUM_TEMPORAL) -> tuple
 # ---- Warp kernels: one thread per stream ------------------------------------------------
 
 
-def taps_c(name: str = "TAPS") -> str:
-    """C text of :data:`~mocap_archive.ids.PREDICTOR_TAPS` as ``long long name[ids][3]``, for
-    the native loops that predict (here and ``kernels.reconstruct``)."""
+def taps_c() -> str:
+    """C text of :data:`~mocap_archive.ids.PREDICTOR_TAPS` as ``long long TAPS[ids][3]``, for
+    the native loops that predict (here and ``kernels.reconstruct``; :func:`predicted_delta_c`)."""
     rows = ", ".join("{%d, %d, %d}" % t for t in PREDICTOR_TAPS)
-    return f"const long long {name}[{len(PREDICTOR_TAPS)}][3] = {{{rows}}};"
+    return f"const long long TAPS[{len(PREDICTOR_TAPS)}][3] = {{{rows}}};"
+
+
+def predicted_delta_c(p: str, d1: str, d2: str) -> str:
+    """C expression (``long long``) of :func:`predicted_delta` for predictor ``p`` and previous
+    deltas ``d1``, ``d2``, over :func:`taps_c`'s table; unsigned products and sums wrap like
+    numpy's int64."""
+    u = "(unsigned long long)"
+    return f"((long long)({u}TAPS[{p}][0] * {u}({d1}) + {u}TAPS[{p}][1] * {u}({d2}) + {u}TAPS[{p}][2]) >> 4)"
 
 
 _TAPS = wp.constant(wp.types.matrix(shape=(len(PREDICTOR_TAPS), 3), dtype=wp.int64)(*[v for t in PREDICTOR_TAPS for v in t]))
@@ -206,9 +216,7 @@ $TAPS
 // (ids.PREDICTOR_TAPS; unsigned products and sums wrap like numpy's int64)
 auto residual = [&TAPS](int p, long long n, long long d, long long d1, long long d2) -> long long {
     if (n == 1) return d;
-    const unsigned long long s = (unsigned long long)TAPS[p][0] * (unsigned long long)d1
-        + (unsigned long long)TAPS[p][1] * (unsigned long long)d2 + (unsigned long long)TAPS[p][2];
-    return (long long)((unsigned long long)d - (unsigned long long)((long long)s >> 4));
+    return (long long)((unsigned long long)d - (unsigned long long)$DELTA);
 };
 // cost_units
 auto units = [tab](long long r) -> long long {
@@ -272,7 +280,7 @@ while (s < s1) {
 
 
 @wp.func_native(string.Template(_CHOOSE_RUN).substitute(
-    BITS=_TABLE_BITS, UNIT=f"{COST_UNIT}ll", TAPS=taps_c(), N=NUM_TEMPORAL,
+    BITS=_TABLE_BITS, UNIT=f"{COST_UNIT}ll", TAPS=taps_c(), DELTA=predicted_delta_c("p", "d1", "d2"), N=NUM_TEMPORAL,
     IDS=", ".join(map(str, TEMPORAL_PREDICTORS)), PER_UNIT=repr(1.0 / COST_UNIT)))
 def _choose_run(
     q: wp.array(dtype=wp.int64), stream_start: wp.array(dtype=wp.int32), stream_length: wp.array(dtype=wp.int32),

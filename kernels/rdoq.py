@@ -39,7 +39,6 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
-from mocap_archive.ids import PREDICTOR_TAPS
 from mocap_archive.kernels.geometry import (
     direction_reference,
     direction_rotation,
@@ -49,7 +48,14 @@ from mocap_archive.kernels.geometry import (
     spherical_to_unit_numpy,
 )
 from mocap_archive.kernels.launch import cpu_parts, launch
-from mocap_archive.kernels.predict import COST_UNIT, cost_table, cost_units, predicted_delta, residual_units
+from mocap_archive.kernels.predict import (
+    COST_UNIT,
+    cost_table,
+    cost_units,
+    predicted_delta,
+    predicted_delta_numpy,
+    residual_units,
+)
 from mocap_archive.kernels.quantize import (
     DIRECTION,
     FIXED,
@@ -236,7 +242,6 @@ def context_costs(counts: np.ndarray) -> np.ndarray:
 # ---- the pass -----------------------------------------------------------------------------
 
 
-_TAP_TABLE = np.array(PREDICTOR_TAPS, np.int64)  # predicted_delta's taps, by predictor id
 #: a stream's integers at frames ``f - 5 .. f + 5``: all that the residuals frame ``f`` touches read
 window11 = wp.types.vector(length=11, dtype=wp.int64)
 #: frames after ``f`` whose estimated bits its integer changes: its own residual and the next
@@ -689,9 +694,7 @@ def _residuals(q: np.ndarray, f: np.ndarray, v: np.ndarray, g: np.ndarray, a: np
 
     x0, x1, x2, x3 = row(g), row(g - 1), row(g - 2), row(g - 3)
     d2 = np.where((g >= a + 3)[:, None], x2 - x3, 0)
-    b1, b2, r0 = (_TAP_TABLE[pred, k] for k in range(3))
-    with np.errstate(over="ignore"):
-        r = (x0 - x1) - ((b1 * (x1 - x2) + b2 * d2 + r0) >> 4)  # predicted_delta_numpy, per stream
+    r = (x0 - x1) - predicted_delta_numpy(pred, x1 - x2, d2)
     r = np.where((g == a + 1)[:, None], x0 - x1, r)
     return np.where(((g > a) & (g < e))[:, None], r, 0)
 

@@ -56,7 +56,7 @@ import warp as wp
 
 from mocap_archive.kernels.geometry import rotvec_c
 from mocap_archive.kernels.launch import Launcher, cpu_parts, launch as plain_launch
-from mocap_archive.kernels.predict import taps_c
+from mocap_archive.kernels.predict import predicted_delta_c, taps_c
 from mocap_archive.kernels.quantize import (
     DIRECTION,
     FIXED,
@@ -136,12 +136,7 @@ for (int k0 = s0; k0 < s0 + n; k0 += 8) {
             // kernels.predict: frame 1 adds the residual to the previous value, later frames
             // the residual plus the delta predicted from the two before (ids.PREDICTOR_TAPS);
             // unsigned arithmetic wraps like numpy's int64 (a signed overflow would be undefined)
-            if (f > 1) {
-                const long long* t = TAPS[p[k]];
-                const unsigned long long s = (unsigned long long)t[0] * d1[k] + (unsigned long long)t[1] * d2[k]
-                    + (unsigned long long)t[2];
-                x += (unsigned long long)((long long)s >> 4);
-            }
+            if (f > 1) x += (unsigned long long)$DELTA;
             d2[k] = d1[k];
             d1[k] = x;
             val[k] += x;
@@ -149,7 +144,7 @@ for (int k0 = s0; k0 < s0 + n; k0 += 8) {
         }
     }
 }
-""").substitute(ESC=ESC, TAPS=taps_c())
+""").substitute(ESC=ESC, TAPS=taps_c(), DELTA=predicted_delta_c("p[k]", "d1[k]", "d2[k]"))
 
 
 @wp.func_native(_INTEGRATE_RUN)

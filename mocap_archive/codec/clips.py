@@ -14,6 +14,7 @@ from mocap_archive.clip import Clip
 from mocap_archive.codec.chains import Chain, chain_table, motion_chains
 from mocap_archive.codec.entropy import StreamCoder, coder_from_id
 from mocap_archive.codec.format import (
+    ACCEL_PREDICTORS,
     ACCEL_VERSION,
     MAX_CLIP_VALUES,
     PREDICTOR_IDS,
@@ -28,7 +29,7 @@ from mocap_archive.codec.format import (
 from mocap_archive.codec.layout import Layout, RotMode, StreamKind, TransMode
 from mocap_archive.codec.reconstruct import reconstruct
 from mocap_archive.errors import CorruptClipError
-from mocap_archive.ids import ACCEL, HALF_ACCEL, TEMPORAL_PREDICTORS
+from mocap_archive.ids import TEMPORAL_PREDICTORS
 from mocap_archive.kernels.fk import fk_numpy
 from mocap_archive.kernels.ik import ik_integrate_numpy
 from mocap_archive.kernels.predict import integrate_numpy
@@ -164,7 +165,7 @@ def _allowed_predictors(newer: bool, cut: bool) -> np.ndarray:
     ``accel`` and ``half-accel`` from :data:`~mocap_archive.codec.format.ACCEL_VERSION` on)."""
     ids = set(TEMPORAL_PREDICTORS if cut else PREDICTOR_IDS.values())
     if not newer:
-        ids -= {ACCEL, HALF_ACCEL}
+        ids -= set(ACCEL_PREDICTORS)
     table = np.zeros(256, bool)
     table[sorted(ids)] = True
     return table

@@ -38,6 +38,7 @@ import hashlib
 import struct
 import threading
 import zlib
+from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -46,13 +47,15 @@ import zstandard
 
 from mocap_archive.codec import varint
 from mocap_archive.errors import CorruptClipError, FormatVersionError
-from mocap_archive.ids import PREDICTOR_IDS, REPRESENTATION_IDS
+from mocap_archive.ids import ACCEL, HALF_ACCEL, PREDICTOR_IDS, REPRESENTATION_IDS
 
 __all__ = [
     "MAX_CLIP_VALUES",
     "MAGIC",
     "FORMAT_VERSION",
     "ACCEL_VERSION",
+    "ACCEL_PREDICTORS",
+    "oldest_version",
     "REPRESENTATION_IDS",
     "PREDICTOR_IDS",
     "Container",
@@ -81,6 +84,8 @@ MAGIC = b"MCAC"
 FORMAT_VERSION = 5
 #: the first version whose streams may name the ``accel`` and ``half-accel`` predictors
 ACCEL_VERSION = 5
+#: the predictor ids that came with :data:`ACCEL_VERSION`
+ACCEL_PREDICTORS = (ACCEL, HALF_ACCEL)
 #: the first version whose clips may be cut into segments (version 3: always; 4: by its flag)
 SEGMENTS_VERSION = 3
 #: version 4's flag bits: the header body holds segments (version 3's layout of that part)
@@ -114,6 +119,14 @@ def _checksum(data: bytes | memoryview, version: int) -> bytes:
     if version >= 4:
         return zlib.crc32(data).to_bytes(_CHECK, "little")
     return hashlib.blake2b(data, digest_size=_OLD_CHECK).digest()
+
+
+def oldest_version(predictor_ids: Sequence[np.ndarray]) -> int:
+    """The oldest container version that holds a clip whose segments name these predictor ids,
+    so that older readers decode every clip they can: :data:`ACCEL_VERSION` only for
+    :data:`ACCEL_PREDICTORS`."""
+    newer = any(np.isin(ids, ACCEL_PREDICTORS).any() for ids in predictor_ids)
+    return ACCEL_VERSION if newer else ACCEL_VERSION - 1
 
 
 @dataclass

@@ -7,10 +7,10 @@ from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
 from mocap_archive.codec.entropy import check_encoder
-from mocap_archive.codec.format import ACCEL_VERSION, FORMAT_VERSION
+from mocap_archive.codec.format import ACCEL_PREDICTORS, ACCEL_VERSION, FORMAT_VERSION
 from mocap_archive.codec.segments import DEFAULT_SEGMENT_FRAMES
 from mocap_archive.errors import SettingsError
-from mocap_archive.ids import ACCEL, TEMPORAL_PREDICTORS
+from mocap_archive.ids import PREDICTOR_IDS, TEMPORAL_PREDICTORS
 
 __all__ = ["CodecSettings", "REPRESENTATIONS", "PREDICTORS", "METRICS", "RDOQ", "WRITABLE_VERSIONS"]
 
@@ -99,7 +99,7 @@ class CodecSettings:
             raise SettingsError("ik_ee_step must be positive")
         if self.format_version not in WRITABLE_VERSIONS:
             raise SettingsError(f"format_version must be one of {WRITABLE_VERSIONS}, got {self.format_version}")
-        if self.format_version < ACCEL_VERSION and self.predictor in ("accel", "half-accel"):
+        if self.format_version < ACCEL_VERSION and PREDICTOR_IDS.get(self.predictor) in ACCEL_PREDICTORS:
             raise SettingsError(f"the {self.predictor} predictor needs format_version {ACCEL_VERSION} or later")
         if self.segment_frames < 0:
             raise SettingsError(f"segment_frames must be 0 (no segments) or positive, got {self.segment_frames}")
@@ -130,8 +130,10 @@ class CodecSettings:
     @property
     def temporal_predictors(self) -> int:
         """How many of ``ids.TEMPORAL_PREDICTORS`` ``predictor="auto"`` picks among: all, or
-        (``format_version`` 4) those before ``accel``, which came with version 5."""
-        return len(TEMPORAL_PREDICTORS) if self.format_version >= ACCEL_VERSION else TEMPORAL_PREDICTORS.index(ACCEL)
+        (``format_version`` 4) the first ones, before those that came with version 5."""
+        if self.format_version >= ACCEL_VERSION:
+            return len(TEMPORAL_PREDICTORS)
+        return TEMPORAL_PREDICTORS.index(ACCEL_PREDICTORS[0])
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

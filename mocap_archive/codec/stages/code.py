@@ -23,11 +23,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mocap_archive.codec.entropy import CODER_IDS, StreamCoder
-from mocap_archive.codec.format import ACCEL_VERSION, ByteWriter, Container, pack_container, write_fixed, write_segments
+from mocap_archive.codec.format import ByteWriter, Container, oldest_version, pack_container, write_fixed, write_segments
 from mocap_archive.codec.layout import RotMode
 from mocap_archive.codec.stages.predict import Predicted
 from mocap_archive.errors import MocapArchiveError
-from mocap_archive.ids import ACCEL, HALF_ACCEL, PREDICTOR_IDS, REPRESENTATION_IDS
+from mocap_archive.ids import PREDICTOR_IDS, REPRESENTATION_IDS
 from mocap_archive.metrics import acl_raw_bytes
 
 __all__ = ["EncodedClip", "EncodeError", "REPRESENTATION_MARGIN", "DEVICE_CODED_WORKERS", "code"]
@@ -138,7 +138,7 @@ class _Candidate:
         header = w.getvalue() + (ik.header if ik is not None else b"")
         payload = b"".join(payloads)
         data = pack_container(Container(CODER_IDS[coder.name], self.representation, clip.num_frames, header, payload,
-                                        version=_version(ids), segmented=len(segments) > 1))
+                                        version=oldest_version(ids), segmented=len(segments) > 1))
         tally = np.bincount(np.concatenate(ids)).tolist()
         counts = {_PREDICTOR_NAMES[i]: n for i, n in enumerate(tally) if n}
         return EncodedClip(
@@ -210,13 +210,6 @@ def code(
         return [one(c) for c in range(count)]
     with ThreadPoolExecutor(workers) as pool:
         return list(pool.map(one, range(count)))
-
-
-def _version(ids: list[np.ndarray]) -> int:
-    """The oldest container version that holds a clip of these predictor ids, so that older
-    readers decode every clip they can: 5 only for the accel predictors."""
-    newer = any(np.isin(i, (ACCEL, HALF_ACCEL)).any() for i in ids)
-    return ACCEL_VERSION if newer else ACCEL_VERSION - 1
 
 
 def _size(r: EncodedClip | EncodeError) -> float:
