@@ -271,13 +271,14 @@ _float = st.one_of(
 def test_fixed_values_are_stored_exactly(rows):
     """Version 2's FIXED values (prediction / shortest decimal / float64) read back bit for bit,
     whatever the value (NaN, infinities, -0.0 against a 0.0 prediction, subnormals)."""
-    from mocap_archive.codec.format import ByteReader, ByteWriter, read_fixed, write_fixed
+    from mocap_archive.codec.format import ByteReader, ByteWriter, fixed_size, read_fixed, write_fixed
 
     values = np.array([v if not same else p for v, p, same in rows], np.float64)
     predicted = np.array([p for _, p, _ in rows], np.float64)
     w = ByteWriter()
     write_fixed(w, values, predicted)
     r = ByteReader(w.getvalue())
+    assert fixed_size(r, len(values)) == len(w.getvalue())  # what the decoder's cache keys on
     out = read_fixed(r, predicted)
     r.done()
     assert out.view(np.int64).tolist() == values.view(np.int64).tolist()
@@ -300,6 +301,43 @@ def test_fixed_values_cost_less_than_float64_and_damage_is_refused():
             read_fixed(ByteReader(bad), predicted)
     with pytest.raises(CorruptClipError):  # truncated
         read_fixed(ByteReader(data[:-1]), predicted)
+
+
+def test_a_decoder_keeps_fixed_values_by_their_bytes():
+    """A decoder keeps each FIXED section it has read by its bytes (clips of one rig repeat
+    them): a clip whose section differs in one value still decodes to that value, the kept
+    values are shared read-only, and a damaged section is refused however many good ones came
+    before it."""
+    from mocap_archive.codec.clips import parse_clip
+    from mocap_archive.codec.format import Container, pack_container, unpack_container
+
+    clip = synthetic_humanoid(seed=11, frames=60, fps=30.0)
+    sk = clip.skeleton
+    motion = clip.motion.copy()
+    j = 5
+    cols = slice(int(sk.channel_start[j]), int(sk.channel_start[j + 1]))
+    motion[:, cols] = np.array([12.5, 0.0, -3.25])[: cols.stop - cols.start]  # held still: FIXED
+    clip = type(clip)(sk, motion, clip.frame_time, frame_time_text=clip.frame_time_text)
+    data = encode(clip, CodecSettings()).data
+    c = unpack_container(data)
+    layouts: dict = {}
+    first = parse_clip(data, sk, layouts)
+    assert not first.fixed.flags.writeable and 12.5 in first.fixed.tolist()
+    assert parse_clip(data, sk, layouts).fixed is first.fixed  # kept, not read again
+
+    def with_header(header: bytes) -> bytes:
+        return pack_container(Container(c.coder_id, c.representation_id, c.frames, header, c.payload, version=c.version))
+
+    # the FIXED section starts after the frame time text and the joint modes; its first decimal
+    # mantissa (a zigzag varint) follows the packed kinds: bit 1 of its first byte moves it by 1
+    pos = 1 + len(clip.frame_time_text.encode()) + sk.num_joints
+    kinds = -(-len(first.layout.fixed_predictions) // 4)
+    m = c.header[pos + kinds]
+    other = parse_clip(with_header(c.header[: pos + kinds] + bytes([m ^ 2]) + c.header[pos + kinds + 1 :]), sk, layouts)
+    fresh = parse_clip(with_header(c.header[: pos + kinds] + bytes([m ^ 2]) + c.header[pos + kinds + 1 :]), sk)
+    assert other.fixed.tobytes() == fresh.fixed.tobytes() != first.fixed.tobytes()
+    with pytest.raises(CorruptClipError):  # the varint made non-canonical: a continuation, then a zero byte
+        parse_clip(with_header(c.header[: pos + kinds] + bytes([m | 0x80, 0]) + c.header[pos + kinds + 1 :]), sk, layouts)
 
 
 def test_pole_codes_name_unit_vectors_near_the_pole():

@@ -22,6 +22,7 @@ from mocap_archive.codec.format import (
     ByteReader,
     decode_poles,
     decode_step,
+    fixed_size,
     read_fixed,
     read_segments,
     unpack_container,
@@ -203,7 +204,7 @@ def parse_clip(
         raise CorruptClipError(f"{c.frames} frames of {layout.num_streams} streams: more values than a clip may hold "
                                f"({MAX_CLIP_VALUES:,})")
     if c.version >= 2:
-        fixed = read_fixed(r, layout.fixed_predictions)
+        fixed = _fixed_values(r, layout)
     else:
         fixed = r.array(len(layout.fixed_columns()), "<f8")
     steps = decode_step(r.array(len(layout.groups), "<u2"))
@@ -263,6 +264,28 @@ def _layout(skeleton: Skeleton, modes: np.ndarray, cache: dict[tuple[str, bytes]
         except (KeyError, IndexError, ValueError) as exc:
             raise CorruptClipError(f"coded clip does not fit this skeleton: {exc}") from None
     return layout
+
+
+_FIXED_ATTR = "_decoder_fixed"
+_FIXED_KEPT = 64  # FIXED sections kept per layout
+
+
+def _fixed_values(r: ByteReader, layout: Layout) -> np.ndarray:
+    """:func:`~mocap_archive.codec.format.read_fixed`, kept on the (cached) layout by the
+    section's bytes: clips of one rig mostly repeat them, and reading them anew was a third of a
+    header's parse. The values are read-only: clips share them."""
+    cache: dict[bytes, np.ndarray] = layout.__dict__.setdefault(_FIXED_ATTR, {})
+    raw = r.peek(fixed_size(r, len(layout.fixed_predictions)))
+    values = cache.get(raw)
+    if values is not None:
+        r.bytes(len(raw))
+        return values
+    values = read_fixed(r, layout.fixed_predictions)
+    values.flags.writeable = False
+    if len(cache) >= _FIXED_KEPT:
+        cache.clear()
+    cache[raw] = values
+    return values
 
 
 _FACTS_ATTR = "_decoder_facts"

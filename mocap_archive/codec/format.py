@@ -65,6 +65,7 @@ __all__ = [
     "ByteReader",
     "write_fixed",
     "read_fixed",
+    "fixed_size",
     "encode_poles",
     "decode_poles",
     "encode_step",
@@ -280,6 +281,22 @@ class ByteReader:
         """The next ``count`` bytes as they are."""
         return self._take(count)
 
+    def peek(self, count: int) -> bytes:
+        """The next ``count`` bytes, left unread."""
+        if count < 0 or self._pos + count > len(self._data):
+            raise CorruptClipError("coded clip header is truncated")
+        return self._data[self._pos : self._pos + count]
+
+    def varints_size(self, count: int, offset: int = 0) -> int:
+        """Bytes that ``count`` varints take from ``offset`` bytes past the position (left unread)."""
+        if count == 0:
+            return 0
+        start = self._pos + offset
+        ends = np.flatnonzero(self._buf[start : start + count * varint.MAX_BYTES] < 0x80)
+        if ends.size < count:
+            raise CorruptClipError("coded clip header is truncated")
+        return int(ends[count - 1]) + 1
+
     def done(self) -> None:
         if self._pos != len(self._data):
             raise CorruptClipError(f"coded clip header has {len(self._data) - self._pos} trailing bytes")
@@ -322,15 +339,36 @@ def write_fixed(w: ByteWriter, values: np.ndarray, predicted: np.ndarray) -> Non
     w.array(vals[kinds == _FLOAT64], "<f8")
 
 
+def fixed_size(r: ByteReader, count: int) -> int:
+    """Bytes that :func:`read_fixed` of ``count`` values would read at the reader's position
+    (left unread): the decoder keeps the values of the sections it has seen by their bytes, as
+    clips of one rig mostly share them, and reading them is a Python loop a value."""
+    head = -(-count // 4)
+    decimals, floats = _kind_counts(r.peek(head), count)
+    return head + r.varints_size(decimals, head) + decimals + 8 * floats
+
+
+@lru_cache(maxsize=1 << 12)
+def _kind_counts(packed: bytes, count: int) -> tuple[int, int]:
+    """(DECIMAL, FLOAT64) values among ``count`` packed FIXED kinds; damaged kinds raise."""
+    kinds = _fixed_kinds(packed, count).tolist()
+    return kinds.count(_DECIMAL), kinds.count(_FLOAT64)
+
+
+def _fixed_kinds(packed: bytes, count: int) -> np.ndarray:
+    """The ``count`` kinds of a FIXED section's packed bytes; damaged kinds or padding raise."""
+    kinds = varint.unpack2(packed, count, "FIXED value kinds of the coded clip header")
+    if kinds.max(initial=0) > _FLOAT64:
+        raise CorruptClipError("bad FIXED value kinds in the coded clip header")
+    return kinds
+
+
 def read_fixed(r: ByteReader, predicted: np.ndarray) -> np.ndarray:
     """Inverse of :func:`write_fixed` (``predicted`` as written). The values go through Python
     lists: a clip has tens of FIXED values, where numpy's cost a call would double the parse."""
     pred = np.asarray(predicted, np.float64).reshape(-1)
     n = pred.size
-    packed = varint.unpack2(r.bytes(-(-n // 4)), n, "FIXED value kinds of the coded clip header")
-    if packed.max(initial=0) > _FLOAT64:
-        raise CorruptClipError("bad FIXED value kinds in the coded clip header")
-    kinds = packed.tolist()
+    kinds = _fixed_kinds(r.bytes(-(-n // 4)), n).tolist()
     decimals, floats = kinds.count(_DECIMAL), kinds.count(_FLOAT64)
     if not decimals and not floats:
         return pred.copy()
