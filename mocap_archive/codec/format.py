@@ -126,8 +126,11 @@ def oldest_version(predictor_ids: Sequence[np.ndarray]) -> int:
     """The oldest container version that holds a clip whose segments name these predictor ids,
     so that older readers decode every clip they can: :data:`ACCEL_VERSION` only for
     :data:`ACCEL_PREDICTORS`."""
-    newer = any(np.isin(ids, ACCEL_PREDICTORS).any() for ids in predictor_ids)
+    newer = any(_ACCEL_IDS[ids].any() for ids in predictor_ids)
     return ACCEL_VERSION if newer else ACCEL_VERSION - 1
+
+
+_ACCEL_IDS = np.isin(np.arange(256), ACCEL_PREDICTORS)  # bool (256,) by predictor id: a lookup, not np.isin a segment
 
 
 @dataclass
@@ -323,8 +326,16 @@ def write_fixed(w: ByteWriter, values: np.ndarray, predicted: np.ndarray) -> Non
     byte), or else its 8 bytes. BVH files write such values as short decimals, most of them 0
     or the offset: 8 bytes each in version 1."""
     vals = np.asarray(values, np.float64).reshape(-1)
+    w.bytes(_fixed_section(vals.tobytes(), np.asarray(predicted, np.float64).reshape(-1).tobytes()))
+
+
+@lru_cache(maxsize=1 << 10)
+def _fixed_section(values: bytes, predicted: bytes) -> bytes:
+    """:func:`write_fixed`'s bytes of float64 ``values`` against ``predicted``, kept by both: the
+    clips of one rig repeat them, and finding the decimals is a Python loop a value."""
+    vals = np.frombuffer(values, np.float64)
     bits = vals.view(np.int64)
-    same = bits == np.asarray(predicted, np.float64).reshape(-1).view(np.int64)
+    same = bits == np.frombuffer(predicted, np.int64)
     kinds = np.where(same, _AS_PREDICTED, _FLOAT64).astype(np.uint8)
     mantissas, exponents = [], []
     for i in np.flatnonzero(~same).tolist():
@@ -333,10 +344,12 @@ def write_fixed(w: ByteWriter, values: np.ndarray, predicted: np.ndarray) -> Non
             kinds[i] = _DECIMAL
             mantissas.append(parts[0])
             exponents.append(parts[1])
+    w = ByteWriter()
     w.bytes(varint.pack2(kinds))
     w.ints(np.array(mantissas, np.int64))
     w.array(np.array(exponents, np.int8), "i1")
     w.array(vals[kinds == _FLOAT64], "<f8")
+    return w.getvalue()
 
 
 def fixed_size(r: ByteReader, count: int) -> int:
