@@ -71,9 +71,12 @@ def decode(buf: np.ndarray, count: int, what: str) -> tuple[np.ndarray, int]:
     missing values raise :class:`CorruptClipError` naming ``what`` was being read."""
     if count == 0:
         return np.zeros(0, np.uint64), 0
-    ends = np.flatnonzero(buf < 0x80)[:count]
+    ends = np.flatnonzero(buf[: count * MAX_BYTES] < 0x80)[:count]
     if ends.size < count:
         raise CorruptClipError(f"{what} is truncated")
+    n = int(ends[-1]) + 1
+    if n == count:  # every value one byte (always canonical)
+        return buf[:n].astype(np.uint64), n
     starts = np.empty(count, np.int64)
     starts[0] = 0
     starts[1:] = ends[:-1] + 1
@@ -81,9 +84,6 @@ def decode(buf: np.ndarray, count: int, what: str) -> tuple[np.ndarray, int]:
     last = buf[ends]
     if glen.max() > MAX_BYTES or np.any((glen == MAX_BYTES) & (last > 1)) or np.any((glen > 1) & (last == 0)):
         raise CorruptClipError(f"{what} holds a malformed varint")
-    n = int(ends[-1]) + 1
-    if n == count:  # every value one byte
-        return buf[:n].astype(np.uint64), n
     shift = (np.arange(n) - np.repeat(starts, glen)).astype(np.uint64) * np.uint64(7)
     parts = (buf[:n].astype(np.uint64) & np.uint64(0x7F)) << shift
     return np.bitwise_or.reduceat(parts, starts), n
