@@ -356,10 +356,14 @@ def stage_decode(archive_dir: Path, decodes: int, backends: list[str], counts: l
                 continue
             dec.decode_many(batch[:1], device=dev)  # warm
             sync(dev)
+            # the first call at a size also pays for memory the process has not touched yet (the
+            # decoder's buffers growing, the OS faulting in the outputs: on the 2-core VM a first
+            # 1.2 GB took 2 s); a training loop decodes batch after batch, so the repeat is the rate
+            first = _timed(lambda: (dec.decode_many(batch, device=dev, world=True, checked=True), sync(dev)))
             t = _timed(lambda: (dec.decode_many(batch, device=dev, world=True, checked=True), sync(dev)))
-            rows.append({**row, "seconds": t, "frames_per_s": nframes / t,
+            rows.append({**row, "seconds": t, "frames_per_s": nframes / t, "first_call_s": first,
                          "note": "numpy reference" if backend == "numpy" else "world=True, bytes in host memory"})
-            per_clip = t / n
+            per_clip = (first + t) / n
         if backend == "cuda":
             done = [r for r in rows if r["backend"] == "cuda" and "seconds" in r]
             if done:
@@ -554,9 +558,11 @@ def render(res: dict, cuda_note: str) -> str:
                         [[r["device"], r["call"], r["decodes"], r["p50_ms"], r["p99_ms"], r["min_ms"]] for r in d["by_id"]]),
                "", "## Batch decode (Decoder.decode_many of replicated clips, coded bytes already in host memory; local "
                "rotations, translations, world positions and rotations, float64)", "",
-               md_table(["backend", "clips", "frames", "seconds", "frames/s", "note"],
-                        [[r["backend"], r["clips"], r["frames"], f(r.get("seconds")), f(r.get("frames_per_s")), r.get("note", "")]
-                         for r in d["batch"]]),
+               "The rate is that of a second call of the same size; the first call's time beside it includes "
+               "the memory the process touches for the first time (buffers growing, outputs faulted in).", "",
+               md_table(["backend", "clips", "frames", "seconds", "frames/s", "first call s", "note"],
+                        [[r["backend"], r["clips"], r["frames"], f(r.get("seconds")), f(r.get("frames_per_s")),
+                          f(r.get("first_call_s")), r.get("note", "")] for r in d["batch"]]),
                "", f"Host work a clip, one thread: container + header {d['host']['parse_us_per_clip']:.0f} us, zstd "
                f"{d['host']['zstd_us_per_clip']:.0f} us (decode_many spreads both over a thread pool on large batches).",
                "", "Decode-by-id profile (cProfile over 20 decodes; self time):", "", "```", *d["profile"], "```"]
