@@ -192,9 +192,13 @@ def stage_encode(clips, counts, backends, settings, numpy_max, clock) -> list[di
             if not ok:
                 rows.append({**row, "note": why, "frames_per_s": frames / (per_clip * n), "extrapolated": True})
                 continue
-            t = _timed(lambda: enc.encode_batch(batch_clips, device=None if backend == "numpy" else backend))
-            rows.append({**row, "seconds": t, "frames_per_s": frames / t, "clips_per_s": n / t})
-            per_clip = t / n
+            device = None if backend == "numpy" else backend
+            # Warp backends: as for batch decode, the rate of a second call of the same size (a
+            # pack runs batch after batch); the first, which also grows the buffers, beside it
+            first = _timed(lambda: enc.encode_batch(batch_clips, device=device)) if device else None
+            t = _timed(lambda: enc.encode_batch(batch_clips, device=device))
+            rows.append({**row, "seconds": t, "frames_per_s": frames / t, "clips_per_s": n / t, "first_call_s": first})
+            per_clip = (t + (first or 0.0)) / n
     return rows
 
 
@@ -531,8 +535,10 @@ def render(res: dict, cuda_note: str) -> str:
                     [[r["backend"], r["clips"], r["frames"], r["frames_per_s"], f(r.get("frames_per_s_with_upload")),
                       ("extrapolated; " if r.get("extrapolated") else "") + r.get("note", "")] for r in res["fk"]]),
            "", "## Encode (frames/s, whole encoder: analysis, gain search, predictors, entropy coding)", "",
-           md_table(["backend", "clips", "frames", "seconds", "frames/s", "note"],
-                    [[r["backend"], r["clips"], r["frames"], f(r.get("seconds")), r["frames_per_s"],
+           "Warp rows: the rate of a second call of the same size; the first call's time beside it (it also grows "
+           "the buffers and touches their memory for the first time).", "",
+           md_table(["backend", "clips", "frames", "seconds", "frames/s", "first call s", "note"],
+                    [[r["backend"], r["clips"], r["frames"], f(r.get("seconds")), r["frames_per_s"], f(r.get("first_call_s")),
                       ("extrapolated; " if r.get("extrapolated") else "") + r.get("note", "")] for r in res["encode"]]),
            "", f"## Entropy coding ({res['entropy']['coder']}): encode {res['entropy']['encode_mb_per_s']:.2f} MB/s, "
            f"decode {res['entropy']['decode_mb_per_s']:.1f} MB/s, {res['entropy']['bits_per_value']:.2f} bits/value "
