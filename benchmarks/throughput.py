@@ -390,6 +390,8 @@ def main() -> None:
     parser.add_argument("--stage-budget", type=float, default=90.0, help="seconds one timed run may take")
     parser.add_argument("--deadline", type=float, default=270.0, help="seconds for the whole run")
     parser.add_argument("--decodes", type=int, default=200)
+    parser.add_argument("--skip-cpu", action="store_true",
+                        help="leave the warp-cpu rows out (on the GPU machine: its time goes to the card's rows)")
     parser.add_argument("--coder", choices=coder_names(), default=DEFAULT_CODER,
                         help="entropy coder; a non-default one writes throughput-DEVICE-CODER.*")
     parser.add_argument("--rdoq", choices=RDOQ, default="off",
@@ -404,7 +406,7 @@ def main() -> None:
     cuda_note = ""
     if args.device == "cuda":
         if cuda_available():
-            backends.append("cuda")
+            backends = ["numpy", "cuda"] if args.skip_cpu else ["numpy", "cpu", "cuda"]
         else:
             cuda_note = "CUDA requested but not available: numpy and warp-cpu only"
     settings = CodecSettings(coder=args.coder, rdoq=args.rdoq)
