@@ -34,6 +34,7 @@ Every reduction runs in a fixed order inside one thread, so results do not depen
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Sequence
 from dataclasses import dataclass, fields
 
@@ -170,9 +171,13 @@ class ChannelBatch:
         return DeviceChannels(a, wp.get_device(device), self.num_frames, self.num_joints, self.num_samples)
 
 
-class _PinnedBuffer:
-    """One growing page-locked float64 buffer: batches gather their channel values in it (page-
-    locking is slow, so it is kept); one batch at a time (the GPU encodes one group at a time)."""
+class _PinnedBuffer(threading.local):
+    """A growing page-locked float64 buffer, one a thread: batches gather their channel values
+    in it (page-locking is slow, so it is kept). Groups encoded at once on threads of their own
+    (``Encoder.encode_batch(threads=...)``, as a GPU pack does) each need their own: one shared
+    buffer let one group's values overwrite another's before they were uploaded, and the clips
+    came out coded from the wrong motion. A thread's next batch overwrites its buffer only after
+    its stages have read their results back, so its upload has finished by then."""
 
     def __init__(self) -> None:
         self.array: wp.array | None = None

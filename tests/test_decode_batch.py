@@ -408,6 +408,9 @@ def test_a_frame_count_the_payload_does_not_hold_is_an_error(device, coder, fram
     items = [(datas[0], clips[0].skeleton), (bad, clips[1].skeleton), (datas[2], clips[2].skeleton)]
     batch = Decoder().decode_many(items, device=device, errors="skip")
     assert list(batch.failed) == [1]
+    # the CPU's bits exactly; CUDA contracts multiply-adds its own way (two-angle joints' swing
+    # normalisation takes that to about 1e-12, see the test of CPU and GPU agreement above)
+    atol = 0.0 if device == "cpu" else 1e-12
     for c in (0, 2):
         want = Decoder().decode(datas[c], clips[c].skeleton)
-        np.testing.assert_array_equal(batch.clip(c).rotations, want.rotations)
+        np.testing.assert_allclose(batch.clip(c).rotations, want.rotations, rtol=0, atol=atol)

@@ -254,3 +254,32 @@ def test_gain_one_steps_hold_when_translations_leave_the_rest_axis(dev_files, me
     shell = settings.shell_distance if metric == "shell" else 0.0
     out = quantize_numpy(p.batch, p.base_steps[p.stream_group], shell_distance=shell)
     assert out.clip_err[0] <= settings.error_bound
+
+
+def test_each_thread_gathers_channel_values_into_a_buffer_of_its_own(monkeypatch):
+    """Groups encoded at once on threads of their own (a GPU pack runs two) once shared one
+    page-locked gather buffer, and one group's values overwrote another's before they were
+    uploaded: clips came out coded from the wrong motion (found on an H200 by
+    ``test_groups_in_flight_do_not_change_bytes``). Each thread now gathers into its own.
+    Page-locking needs CUDA, so plain memory stands in for it here."""
+    import threading
+
+    import warp as wp
+
+    real_empty = wp.empty
+    monkeypatch.setattr(wp, "empty", lambda *args, pinned=False, **kwargs: real_empty(*args, **kwargs))
+    both_gathered = threading.Barrier(2)
+    seen: dict[int, np.ndarray] = {}
+
+    def gather(k: int) -> None:
+        out = ka._gather_motion([np.full((10, 3), float(k))], pinned=True)
+        both_gathered.wait(timeout=10)
+        seen[k] = out.copy()
+
+    ka._gather_motion([np.zeros((10, 3))], pinned=True)  # a buffer grown before the threads start
+    threads = [threading.Thread(target=gather, args=(k,)) for k in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert [float(seen[k].min()) for k in range(2)] == [0.0, 1.0] == [float(seen[k].max()) for k in range(2)]
