@@ -23,16 +23,11 @@ from mocap_archive.codec.entropy import DEFAULT_CODER, coder_names
 from mocap_archive.codec.settings import RDOQ
 from mocap_archive.devdata import DEV_DATA_MISSING, dev_bvh_files
 from mocap_archive.errors import MocapArchiveError
-from mocap_archive.metrics import position_errors, shell_vertices
+from mocap_archive.metrics import bounded_error
 
 
 def _measured(clip, data: bytes, settings: CodecSettings) -> float:
-    tp, tr = clip.world()
-    gp, gr = decode(data, clip.skeleton).world()
-    if settings.metric == "shell":
-        d = settings.shell_distance
-        tp, gp = shell_vertices(tp, tr, d), shell_vertices(gp, gr, d)
-    return position_errors(tp, gp).max
+    return bounded_error(clip.world(), decode(data, clip.skeleton).world(), settings.metric, settings.shell_distance)
 
 
 def main() -> int:

@@ -26,7 +26,7 @@ from mocap_archive.archive import Archive, pack
 from mocap_archive.bvh import read_bvh
 from mocap_archive.codec import CodecSettings
 from mocap_archive.devdata import DEV_DATA_MISSING, dev_bvh_root
-from mocap_archive.metrics import position_errors, shell_vertices
+from mocap_archive.metrics import bounded_error
 
 SUBSETS = ("cmu-cgspeed-120hz", "bandai-namco-1", "deep-motion-editing", "mocapnet")
 
@@ -56,12 +56,7 @@ def _check(args: argparse.Namespace) -> int:
         rel = row["source_path"].split("/bvh/", 1)[-1]
         original = read_bvh(root / rel)
         decoded = lib.decode(row["clip_id"])
-        tp, tr = original.world()
-        gp, gr = decoded.world()
-        if row["metric"] == "shell":
-            d = CodecSettings().shell_distance
-            tp, gp = shell_vertices(tp, tr, d), shell_vertices(gp, gr, d)
-        err = position_errors(tp, gp).max
+        err = bounded_error(original.world(), decoded.world(), row["metric"], CodecSettings().shell_distance)
         worst_ratio = max(worst_ratio, err / row["error_bound"])
         rows.append({"clip_id": row["clip_id"], "max_error": err, "bound": row["error_bound"]})
     ok = verify.ok and worst_ratio <= 1.0

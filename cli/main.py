@@ -633,6 +633,9 @@ def _get(args: argparse.Namespace) -> int:
 
 def _verify_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("archive", metavar="ARCHIVE")
+    p.add_argument("--sources", nargs="?", const="", metavar="FOLDER",
+                   help="also decode every clip and measure it against its source BVH file with the archive's "
+                        "metric and bound: the file the index names, or the one with its SHA-256 under FOLDER")
     p.add_argument("--json", action="store_true", help="the verify report as JSON on stdout")
 
 
@@ -643,14 +646,23 @@ def _verify(args: argparse.Namespace) -> int:
     archive = Archive.open(args.archive)
     warp_device("cpu")
     report = archive.verify()
+    sources = archive.check_sources(args.sources or None) if args.sources is not None else None
     if args.json:
-        _print_json(report.to_dict())
+        _print_json({**report.to_dict(), "sources": sources.to_dict()} if sources else report.to_dict())
     for problem in report.problems:
         _message(f"problem: {problem}")
     for clip_id, reason in report.damaged.items():
         _message(f"damaged: {clip_id}: {reason}")
     _message(f"{report.archive}: {report.clips_checked} clips checked, {len(report.damaged)} damaged")
-    return EXIT_OK if report.ok else EXIT_FAILURES
+    if sources is None:
+        return EXIT_OK if report.ok else EXIT_FAILURES
+    for clip_id, (err, bound) in sources.over_bound.items():
+        _message(f"over its bound: {clip_id}: max error {err:.6g} > {bound:g} against its source")
+    for clip_id, why in sources.unchecked.items():
+        _message(f"not checked: {clip_id}: {why}")
+    _message(f"{report.archive}: {sources.checked} of {sources.clips} stored clips measured against their sources, "
+             f"{len(sources.over_bound)} over their bound (worst max error / bound {sources.worst_ratio:.4f})")
+    return EXIT_OK if report.ok and sources.ok else EXIT_FAILURES
 
 
 # ---- demo -----------------------------------------------------------------------------------

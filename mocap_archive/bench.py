@@ -23,7 +23,7 @@ from mocap_archive.bvh import read_bvh, write_bvh
 from mocap_archive.clip import Clip
 from mocap_archive.codec import CodecSettings, Encoder, decode
 from mocap_archive.errors import MocapArchiveError
-from mocap_archive.metrics import acl_raw_bytes, position_errors, shell_vertices
+from mocap_archive.metrics import acl_raw_bytes, bounded_error
 
 __all__ = ["CodecResult", "BenchReport", "run_bench", "load_clips", "error_summary"]
 
@@ -90,12 +90,7 @@ def _measured_error(clips: list[Clip], data: list[bytes], settings: CodecSetting
         t0 = time.perf_counter()
         decoded = decode(blob, clip.skeleton)
         seconds += time.perf_counter() - t0
-        tp, tr = clip.world()
-        gp, gr = decoded.world()
-        if settings.metric == "shell":
-            d = settings.shell_distance
-            tp, gp = shell_vertices(tp, tr, d), shell_vertices(gp, gr, d)
-        worst = max(worst, position_errors(tp, gp).max)
+        worst = max(worst, bounded_error(clip.world(), decoded.world(), settings.metric, settings.shell_distance))
     return worst, 1000.0 * seconds / max(len(clips), 1)
 
 

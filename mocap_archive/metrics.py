@@ -16,6 +16,7 @@ import numpy as np
 from mocap_archive.rotations import quat_angle, quat_rotate
 
 __all__ = [
+    "bounded_error",
     "shell_vertices",
     "PositionErrors",
     "position_errors",
@@ -49,6 +50,21 @@ def position_errors(original: np.ndarray, decoded: np.ndarray) -> PositionErrors
         return PositionErrors(np.zeros(d.shape[1]), 0.0, 0.0, np.zeros(d.shape[1]))
     per_joint = d.mean(axis=0)
     return PositionErrors(per_joint, float(per_joint.mean()), float(d.max()), d.max(axis=0))
+
+
+def bounded_error(
+    original: tuple[np.ndarray, np.ndarray], decoded: tuple[np.ndarray, np.ndarray], metric: str, shell_distance: float
+) -> float:
+    """The largest error of the points a codec bound holds on, between two motions given as
+    world ``(positions (F, J, 3), rotations (F, J, 4))``: joint positions (``metric="position"``)
+    or the shell vertices at ``shell_distance`` (``"shell"``). The one re-measure of a decoded
+    clip against its original (benchmarks, ``Archive.check_sources``)."""
+    (tp, tr), (gp, gr) = original, decoded
+    if metric == "shell":
+        tp, gp = shell_vertices(tp, tr, shell_distance), shell_vertices(gp, gr, shell_distance)
+    elif metric != "position":
+        raise ValueError(f"unknown metric {metric!r}")
+    return position_errors(tp, gp).max
 
 
 def rotation_error_deg(original: np.ndarray, decoded: np.ndarray) -> float:

@@ -37,11 +37,15 @@ from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from mocap_archive.errors import ArchiveWriteError, CorruptArchiveError, FormatVersionError, MocapArchiveError
+from mocap_archive.errors import ArchiveWriteError, CorruptArchiveError, FormatVersionError, MocapArchiveError, SettingsError
+
+if TYPE_CHECKING:
+    from mocap_archive.codec.settings import CodecSettings
 
 __all__ = [
+    "codec_settings",
     "ARCHIVE_FORMAT",
     "ARCHIVE_FORMAT_VERSION",
     "MANIFEST_NAME",
@@ -153,6 +157,22 @@ _FIELDS: dict[str, type] = {
 }
 _SHARD_FIELDS: dict[str, type] = {"file": str, "bytes": int, "clips": int}
 _HEX32 = re.compile(r"[0-9a-f]{32}")
+
+
+def codec_settings(manifest: Manifest) -> CodecSettings:
+    """The archive's own codec settings, from its manifest (checked: an append must not code
+    with settings the archive never had)."""
+    from dataclasses import fields
+
+    from mocap_archive.codec.settings import CodecSettings
+
+    unknown = sorted(set(manifest.codec) - {f.name for f in fields(CodecSettings)})
+    if unknown:
+        raise CorruptArchiveError(f"manifest codec has unknown settings {unknown} (written by a newer mocap-archive?)")
+    try:
+        return CodecSettings.from_dict(manifest.codec)
+    except (SettingsError, TypeError) as exc:
+        raise CorruptArchiveError(f"manifest codec settings are invalid: {exc}") from None
 
 
 def _check_keys(d: object, fields: Iterable[str], what: str, where: Path, *, optional: Iterable[str] = ()) -> None:

@@ -19,10 +19,11 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable, Sequence
-from dataclasses import fields
 from pathlib import Path
 
-from mocap_archive.archive.layout import MANIFEST_NAME, Manifest, is_layout_entry, read_manifest, writer_lock, writing
+from mocap_archive.archive.layout import (
+    MANIFEST_NAME, Manifest, codec_settings, is_layout_entry, read_manifest, writer_lock, writing,
+)
 from mocap_archive.archive.pipeline import run_pipeline
 from mocap_archive.archive.report import (
     DuplicateFile,
@@ -39,7 +40,7 @@ from mocap_archive.archive.stages import DEFAULT_BATCH_CLIPS, DEFAULT_BATCH_SAMP
 from mocap_archive.archive.state import State, begin_write
 from mocap_archive.archive.transaction import Transaction
 from mocap_archive.codec import CodecSettings
-from mocap_archive.errors import ArchiveExistsError, CorruptArchiveError, SettingsError
+from mocap_archive.errors import ArchiveExistsError, SettingsError
 
 __all__ = [
     "pack",
@@ -142,7 +143,7 @@ def append(
         committed = begin_write(root, archive_required=True)
         assert committed.manifest is not None
         txn = Transaction(
-            root, settings or _archive_settings(committed.manifest), start=committed, committed=committed, files=files,
+            root, settings or codec_settings(committed.manifest), start=committed, committed=committed, files=files,
             on_progress=on_progress,
         )
         return _run(txn, files, device, shard_bytes, Batcher(batch_samples, batch_clips), read_workers, read_processes)
@@ -168,14 +169,3 @@ def _run(
         txn.report.workers = [EncodeWorker(0, None if device is None else str(device), pid=os.getpid())]
         return txn.commit(shards)
 
-
-def _archive_settings(manifest: Manifest) -> CodecSettings:
-    """The archive's own codec settings, from its manifest (checked: an append must not code
-    with settings the archive never had)."""
-    unknown = sorted(set(manifest.codec) - {f.name for f in fields(CodecSettings)})
-    if unknown:
-        raise CorruptArchiveError(f"manifest codec has unknown settings {unknown} (written by a newer mocap-archive?)")
-    try:
-        return CodecSettings.from_dict(manifest.codec)
-    except (SettingsError, TypeError) as exc:
-        raise CorruptArchiveError(f"manifest codec settings are invalid: {exc}") from None

@@ -30,6 +30,7 @@ from mocap_archive.errors import ClipNotFoundError, CorruptArchiveError, Corrupt
 from mocap_archive.skeleton import Skeleton
 
 if TYPE_CHECKING:
+    from mocap_archive.archive.fidelity import SourceReport
     from mocap_archive.archive.training import WindowSampler
     from mocap_archive.codec import DecodedBatch, DecodedClip, Decoder
 
@@ -304,6 +305,14 @@ class Archive:
             except MocapArchiveError as exc:
                 report.damaged[cid] = str(exc)
         return report
+
+    def check_sources(self, root: str | Path | None = None) -> SourceReport:
+        """Decode every stored clip and measure it against its source BVH file (where the index
+        says, or by its SHA-256 under ``root``) with the archive's own metric: what
+        :meth:`verify` cannot see, a clip coded from the wrong motion (``archive.fidelity``)."""
+        from mocap_archive.archive.fidelity import check_sources
+
+        return check_sources(self, root)
 
     def __repr__(self) -> str:
         return f"Archive({str(self.root)!r}: {len(self)} clips, generation {self.manifest.generation})"
