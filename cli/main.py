@@ -646,7 +646,14 @@ def _verify(args: argparse.Namespace) -> int:
     archive = Archive.open(args.archive)
     warp_device("cpu")
     report = archive.verify()
-    sources = archive.check_sources(args.sources or None) if args.sources is not None else None
+    sources = None
+    if args.sources is not None:
+        progress = _Progress("verify --sources")
+        try:
+            sources = archive.check_sources(args.sources or None, on_progress=lambda r, done: progress.show(
+                f"{done}/{r.clips} clips measured, {len(r.over_bound)} over their bound"))
+        finally:
+            progress.close()
     if args.json:
         _print_json({**report.to_dict(), "sources": sources.to_dict()} if sources else report.to_dict())
     for problem in report.problems:

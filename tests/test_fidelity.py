@@ -30,8 +30,9 @@ def library(tmp_path: Path, warp_cpu) -> tuple[Path, Path]:
 
 def test_every_clip_is_measured_against_its_file_and_found_by_hash_when_moved(library, tmp_path: Path) -> None:
     src, out = library
-    report = Archive.open(out).check_sources()
-    assert report.ok and report.checked == report.clips == 3
+    seen: list[int] = []
+    report = Archive.open(out).check_sources(on_progress=lambda r, done: seen.append(done))
+    assert report.ok and report.checked == report.clips == 3 and seen == [1, 2, 3]
     assert 0.0 < report.worst_ratio <= 1.0  # the archive's metric (shell) and bound, re-measured
     moved = tmp_path / "elsewhere"
     shutil.move(src, moved)

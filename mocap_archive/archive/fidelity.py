@@ -14,6 +14,7 @@ covered by it.
 from __future__ import annotations
 
 import hashlib
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -54,16 +55,21 @@ class SourceReport:
                 "unchecked": dict(self.unchecked), "damaged": dict(self.damaged)}
 
 
-def check_sources(archive: Archive, root: str | Path | None = None) -> SourceReport:
+def check_sources(
+    archive: Archive, root: str | Path | None = None, on_progress: Callable[[SourceReport, int], None] | None = None
+) -> SourceReport:
     """Decode every stored clip of ``archive`` and measure it against its source file: the
     file at the index's ``source_path``, or with ``root`` the BVH file under ``root`` whose
-    SHA-256 is the index's ``source_sha256``."""
+    SHA-256 is the index's ``source_sha256``. ``on_progress(report, clips_done)`` is called
+    after each clip."""
     settings = codec_settings(archive.manifest)
     rows = archive.query(columns=["clip_id", "alias_of", "source_path", "source_sha256", "error_bound", "metric"])
     stored = [r for r in rows.to_pylist() if r["alias_of"] is None]
     report = SourceReport(str(archive.root), len(stored))
     by_hash = _hashes(Path(root)) if root is not None else None
-    for row in stored:
+    for done, row in enumerate(stored, 1):
+        if on_progress is not None and done > 1:
+            on_progress(report, done - 1)
         cid, sha = row["clip_id"], row["source_sha256"]
         path = by_hash.get(sha) if by_hash is not None else Path(row["source_path"])
         if path is None:
@@ -88,6 +94,8 @@ def check_sources(archive: Archive, root: str | Path | None = None) -> SourceRep
         report.worst_ratio = max(report.worst_ratio, err / row["error_bound"])
         if not err <= row["error_bound"]:  # NaN fails too
             report.over_bound[cid] = (err, row["error_bound"])
+    if on_progress is not None and stored:
+        on_progress(report, len(stored))
     return report
 
 

@@ -11,7 +11,7 @@ joints the row says.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -306,13 +306,15 @@ class Archive:
                 report.damaged[cid] = str(exc)
         return report
 
-    def check_sources(self, root: str | Path | None = None) -> SourceReport:
+    def check_sources(
+        self, root: str | Path | None = None, on_progress: Callable[[SourceReport, int], None] | None = None
+    ) -> SourceReport:
         """Decode every stored clip and measure it against its source BVH file (where the index
         says, or by its SHA-256 under ``root``) with the archive's own metric: what
         :meth:`verify` cannot see, a clip coded from the wrong motion (``archive.fidelity``)."""
         from mocap_archive.archive.fidelity import check_sources
 
-        return check_sources(self, root)
+        return check_sources(self, root, on_progress)
 
     def __repr__(self) -> str:
         return f"Archive({str(self.root)!r}: {len(self)} clips, generation {self.manifest.generation})"
