@@ -162,9 +162,9 @@ _HEX32 = re.compile(r"[0-9a-f]{32}")
 def codec_settings(manifest: Manifest) -> CodecSettings:
     """The archive's own codec settings, from its manifest (checked: an append must not code
     with settings the archive never had)."""
-    from dataclasses import fields
+    from dataclasses import fields  # (a local name: _check_keys takes a ``fields`` argument)
 
-    from mocap_archive.codec.settings import CodecSettings
+    from mocap_archive.codec.settings import CodecSettings  # the codec loads on first use
 
     unknown = sorted(set(manifest.codec) - {f.name for f in fields(CodecSettings)})
     if unknown:

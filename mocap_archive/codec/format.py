@@ -292,13 +292,7 @@ class ByteReader:
 
     def varints_size(self, count: int, offset: int = 0) -> int:
         """Bytes that ``count`` varints take from ``offset`` bytes past the position (left unread)."""
-        if count == 0:
-            return 0
-        start = self._pos + offset
-        ends = np.flatnonzero(self._buf[start : start + count * varint.MAX_BYTES] < 0x80)
-        if ends.size < count:
-            raise CorruptClipError("coded clip header is truncated")
-        return int(ends[count - 1]) + 1
+        return varint.size(self._buf[self._pos + offset :], count, "coded clip header")
 
     def done(self) -> None:
         if self._pos != len(self._data):

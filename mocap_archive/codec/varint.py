@@ -14,7 +14,7 @@ import numpy as np
 
 from mocap_archive.errors import CorruptClipError
 
-__all__ = ["MAX_BYTES", "zigzag", "unzigzag", "encode", "encode_uint", "decode", "read_uint", "read_ints", "pack2", "unpack2"]
+__all__ = ["MAX_BYTES", "zigzag", "unzigzag", "encode", "encode_uint", "size", "decode", "read_uint", "read_ints", "pack2", "unpack2"]
 
 MAX_BYTES = 10  # LEB128 bytes of a 64-bit value
 
@@ -66,14 +66,25 @@ def encode_uint(value: int) -> bytes:
     return bytes(out)
 
 
+def _ends(buf: np.ndarray, count: int, what: str) -> np.ndarray:
+    """Positions of the last bytes of the first ``count > 0`` varints of uint8 ``buf``."""
+    ends = np.flatnonzero(buf[: count * MAX_BYTES] < 0x80)[:count]
+    if ends.size < count:
+        raise CorruptClipError(f"{what} is truncated")
+    return ends
+
+
+def size(buf: np.ndarray, count: int, what: str) -> int:
+    """Bytes the first ``count`` varints of uint8 ``buf`` take (their values left unread)."""
+    return int(_ends(buf, count, what)[-1]) + 1 if count else 0
+
+
 def decode(buf: np.ndarray, count: int, what: str) -> tuple[np.ndarray, int]:
     """The first ``count`` LEB128 values of uint8 ``buf`` and the bytes they took; damaged or
     missing values raise :class:`CorruptClipError` naming ``what`` was being read."""
     if count == 0:
         return np.zeros(0, np.uint64), 0
-    ends = np.flatnonzero(buf[: count * MAX_BYTES] < 0x80)[:count]
-    if ends.size < count:
-        raise CorruptClipError(f"{what} is truncated")
+    ends = _ends(buf, count, what)
     n = int(ends[-1]) + 1
     if n == count:  # every value one byte (always canonical)
         return buf[:n].astype(np.uint64), n
