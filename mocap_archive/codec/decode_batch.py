@@ -21,7 +21,6 @@ import warp as wp
 
 from mocap_archive.codec.clips import CodedClip, DecodedClip, decode_numpy
 from mocap_archive.codec.device_entropy import prepare_residuals, res_lengths
-from mocap_archive.codec.layout import RotMode
 from mocap_archive.codec.reconstruct import joint_tables
 from mocap_archive.errors import CorruptClipError, MocapArchiveError, SettingsError
 from mocap_archive.kernels import reconstruct as K
@@ -358,7 +357,7 @@ def integrate_coded(
     )
     vals = buf.alloc("vals", wp.float64, int(q_start[-1]))
     K.integrate_clips(arrays, residuals.res, residuals.rank, residuals.first, residuals.symbols, vals, launch=buf.launch)
-    has_direction = np.array([bool(np.any(c.layout.rot_mode == RotMode.DIRECTION)) for c in coded], bool)
+    has_direction = np.array([c.layout.has_direction for c in coded], bool)
     parents = _cat([c.layout.skeleton.parents for c in coded], ()).astype(np.int32)
     return StreamBatch(list(coded), lengths, info, has_direction, parents, arrays, vals, buf, residuals.failed)
 

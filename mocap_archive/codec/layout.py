@@ -90,6 +90,11 @@ class Layout:
     def num_streams(self) -> int:
         return len(self.streams)
 
+    @cached_property
+    def has_direction(self) -> bool:
+        """Whether any joint is DIRECTION-coded (its decode needs its parents' world rotations)."""
+        return bool(np.any(self.rot_mode == RotMode.DIRECTION))
+
     def stream_groups(self) -> np.ndarray:
         """int64 (S,): step group of every stream."""
         return np.array([s.group for s in self.streams], dtype=np.int64)
