@@ -260,22 +260,30 @@ def write_replicas(inputs: list[tuple[str, bytes]], count: int, folder: Path) ->
 
 
 def stage_pack(inputs, counts, backends, settings, clock, tmp: Path, pack_max: int,
-               readers: str = "auto") -> tuple[list[dict], Path | None]:
+               readers: str = "auto", numpy_max: int = 10) -> tuple[list[dict], Path | None]:
     """``pack`` of up to ``pack_max`` distinct BVH files per backend and count, with the
     pipeline's own stage seconds and busiest lane (``PackReport.timings``); ``readers``: the
-    read pool ("auto": pack's own choice, "threads", "processes")."""
+    read pool ("auto": pack's own choice, "threads", "processes"). The numpy reference packs
+    at most ``numpy_max`` files; larger counts take its per-file rate (a second a file: on the
+    GPU machine 100 files took a third of the run's deadline)."""
     read_processes = {"auto": None, "threads": False, "processes": True}[readers]
     rows, keep = [], None
     files = write_replicas(inputs, min(max(counts), pack_max), tmp / "bvh")
     for backend in backends:
         per_clip = None
-        for n in counts:
+        cap = min(pack_max, numpy_max) if backend == "numpy" else pack_max
+        for n in sorted({min(n, cap) for n in counts} | set(counts)) if backend == "numpy" else counts:
             n_eff = min(n, pack_max)
             sub = files[:n_eff]
             mb = sum(p.stat().st_size for p in sub) / 1e6
             row = {"backend": backend, "clips": n_eff, "bvh_mb": mb}
             if n_eff < n:
                 row["note"] = f"capped at --pack-max {pack_max}"
+            if n_eff > cap:
+                if per_clip is not None:
+                    rows.append({**row, "note": f"numpy reference capped at {cap} files: per-file rate extrapolated",
+                                 "clips_per_s": 1 / per_clip, "extrapolated": True})
+                continue
             ok, why = clock.allows(per_clip, n_eff)
             if not ok or (rows and rows[-1]["backend"] == backend and rows[-1]["clips"] == n_eff):
                 if not ok:
@@ -385,6 +393,7 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=RESULTS)
     parser.add_argument("--numpy-max", type=int, default=3, help="clips the numpy reference encoder runs")
     parser.add_argument("--pack-max", type=int, default=20, help="most BVH files packed end to end")
+    parser.add_argument("--numpy-pack-max", type=int, default=10, help="most BVH files the numpy reference packs")
     parser.add_argument("--pack-readers", choices=("auto", "threads", "processes"), default="auto",
                         help="the end-to-end pack's read pool (auto: pack's own choice by cores and size)")
     parser.add_argument("--stage-budget", type=float, default=90.0, help="seconds one timed run may take")
@@ -427,7 +436,8 @@ def main() -> None:
     tmp = Path(tempfile.mkdtemp(prefix="mocap-throughput-"))
     try:
         res["shards"] = stage_shards(coded, counts, tmp)
-        res["pack"], arch = stage_pack(inputs, counts, backends, settings, clock, tmp, args.pack_max, args.pack_readers)
+        res["pack"], arch = stage_pack(inputs, counts, backends, settings, clock, tmp, args.pack_max, args.pack_readers,
+                                         args.numpy_pack_max)
         print("pack done", flush=True)
         res["decode"] = stage_decode(arch, args.decodes, backends, counts, clock) if arch else None
         pack_dev = backends[-1]
