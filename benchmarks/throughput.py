@@ -272,7 +272,9 @@ def stage_pack(inputs, counts, backends, settings, clock, tmp: Path, pack_max: i
     for backend in backends:
         per_clip = None
         cap = min(pack_max, numpy_max) if backend == "numpy" else pack_max
-        for n in sorted({min(n, cap) for n in counts} | set(counts)) if backend == "numpy" else counts:
+        # the numpy reference measures the capped count first, then extrapolates past it
+        runs = sorted({min(n, cap) for n in counts} | set(counts)) if backend == "numpy" else counts
+        for n in runs:
             n_eff = min(n, pack_max)
             sub = files[:n_eff]
             mb = sum(p.stat().st_size for p in sub) / 1e6

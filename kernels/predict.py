@@ -80,12 +80,18 @@ _TAP_TABLE = np.array(PREDICTOR_TAPS, np.int64)
 _TEMPORAL = np.isin(np.arange(len(PREDICTOR_TAPS)), TEMPORAL_PREDICTORS)
 
 
+def _temporal_ids(predictor: int | np.ndarray) -> np.ndarray:
+    """``predictor`` as an array of ids, refused unless every one is a temporal predictor."""
+    ids = np.asarray(predictor).astype(np.int64)
+    if not (np.all((ids >= 0) & (ids < len(PREDICTOR_TAPS))) and _TEMPORAL[ids].all()):
+        raise ValueError(f"unknown temporal predictor {predictor}")
+    return ids
+
+
 def predicted_delta_numpy(predictor: int | np.ndarray, d1: np.ndarray, d2: np.ndarray) -> np.ndarray:
     """The delta ``predictor`` (an id, or ids broadcasting with ``d1``) predicts from the two
     previous ones (int64, wrapping)."""
-    ids = np.asarray(predictor)
-    if not (np.all((ids >= 0) & (ids < len(PREDICTOR_TAPS))) and _TEMPORAL[ids].all()):
-        raise ValueError(f"unknown temporal predictor {predictor}")
+    ids = _temporal_ids(predictor)
     b1, b2, r = (_TAP_TABLE[ids, k] for k in range(3))
     with np.errstate(over="ignore"):
         return (b1 * d1 + b2 * d2 + r) >> 4
@@ -110,10 +116,9 @@ def integrate_numpy(first: np.ndarray, r: np.ndarray, predictors: np.ndarray) ->
     r = np.asarray(r, dtype=np.int64)
     predictors = np.asarray(predictors)
     d = np.empty_like(r)
-    for pid in np.unique(predictors):
+    for pid in np.unique(_temporal_ids(predictors)):
         cols = predictors == pid
         rc = r[:, cols]
-        predicted_delta_numpy(int(pid), rc[:0], rc[:0])  # refuses an unknown id
         if pid == LAST:  # the deltas are the residuals
             d[:, cols] = rc
             continue

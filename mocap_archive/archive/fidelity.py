@@ -68,45 +68,49 @@ def check_sources(
     report = SourceReport(str(archive.root), len(stored))
     by_hash = _hashes(Path(root)) if root is not None else None
     for done, row in enumerate(stored, 1):
-        if on_progress is not None and done > 1:
-            on_progress(report, done - 1)
-        cid, sha = row["clip_id"], row["source_sha256"]
-        path = by_hash.get(sha) if by_hash is not None else Path(row["source_path"])
-        if path is None:
-            report.unchecked[cid] = f"no file under {root} has its SHA-256 {sha[:12]}..."
-            continue
-        try:
-            data = path.read_bytes()
-        except OSError as exc:
-            report.unchecked[cid] = f"cannot read its source {path}: {exc.strerror or exc}"
-            continue
-        if hashlib.sha256(data).hexdigest() != sha:
-            report.unchecked[cid] = f"its source {path} changed since it was packed"
-            continue
-        try:
-            original = parse_bvh_text(data, path)
-            decoded = archive.decode(cid)
-        except MocapArchiveError as exc:
-            report.damaged[cid] = str(exc)
-            continue
-        err = bounded_error(original.world(), decoded.world(), row["metric"], settings.shell_distance)
-        report.checked += 1
-        report.worst_ratio = max(report.worst_ratio, err / row["error_bound"])
-        if not err <= row["error_bound"]:  # NaN fails too
-            report.over_bound[cid] = (err, row["error_bound"])
-    if on_progress is not None and stored:
-        on_progress(report, len(stored))
+        path = by_hash.get(row["source_sha256"]) if by_hash is not None else Path(row["source_path"])
+        _measure(archive, row, path, root, settings.shell_distance, report)
+        if on_progress is not None:
+            on_progress(report, done)
     return report
+
+
+def _measure(
+    archive: Archive, row: dict, path: Path | None, root: str | Path | None, shell_distance: float, report: SourceReport
+) -> None:
+    """One stored clip against its source ``path`` (None: none found under ``root``), into ``report``."""
+    cid, sha, bound = row["clip_id"], row["source_sha256"], row["error_bound"]
+    if path is None:
+        report.unchecked[cid] = f"no file under {root} has its SHA-256 {sha[:12]}..."
+        return
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        report.unchecked[cid] = f"cannot read its source {path}: {exc.strerror or exc}"
+        return
+    if hashlib.sha256(data).hexdigest() != sha:
+        report.unchecked[cid] = f"its source {path} changed since it was packed"
+        return
+    try:
+        original = parse_bvh_text(data, path)
+        decoded = archive.decode(cid)
+    except MocapArchiveError as exc:
+        report.damaged[cid] = str(exc)
+        return
+    err = bounded_error(original.world(), decoded.world(), row["metric"], shell_distance)
+    report.checked += 1
+    report.worst_ratio = max(report.worst_ratio, err / bound)
+    if not err <= bound:  # NaN fails too
+        report.over_bound[cid] = (err, bound)
 
 
 def _hashes(root: Path) -> dict[str, Path]:
     """SHA-256 -> path of every BVH file under ``root`` (the first of identical files)."""
     out: dict[str, Path] = {}
     for src in discover(root):
-        if src.problem is not None:
-            continue  # unreadable: it cannot be the source of anything checked
-        try:
-            out.setdefault(hashlib.sha256(src.path.read_bytes()).hexdigest(), src.path)
+        try:  # an unreadable file cannot be the source of anything checked
+            if src.problem is None:
+                out.setdefault(hashlib.sha256(src.path.read_bytes()).hexdigest(), src.path)
         except OSError:
-            continue  # unreadable: it cannot be the source of anything checked
+            pass
     return out

@@ -35,6 +35,7 @@ import stat
 from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
+from dataclasses import fields as dataclass_fields
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -162,11 +163,9 @@ _HEX32 = re.compile(r"[0-9a-f]{32}")
 def codec_settings(manifest: Manifest) -> CodecSettings:
     """The archive's own codec settings, from its manifest (checked: an append must not code
     with settings the archive never had)."""
-    from dataclasses import fields  # (a local name: _check_keys takes a ``fields`` argument)
-
     from mocap_archive.codec.settings import CodecSettings  # the codec loads on first use
 
-    unknown = sorted(set(manifest.codec) - {f.name for f in fields(CodecSettings)})
+    unknown = sorted(set(manifest.codec) - {f.name for f in dataclass_fields(CodecSettings)})
     if unknown:
         raise CorruptArchiveError(f"manifest codec has unknown settings {unknown} (written by a newer mocap-archive?)")
     try:

@@ -122,15 +122,15 @@ def _checksum(data: bytes | memoryview, version: int) -> bytes:
     return hashlib.blake2b(data, digest_size=_OLD_CHECK).digest()
 
 
+_ACCEL_IDS = np.isin(np.arange(256), ACCEL_PREDICTORS)  # bool (256,) by predictor id: a lookup, not np.isin a segment
+
+
 def oldest_version(predictor_ids: Sequence[np.ndarray]) -> int:
     """The oldest container version that holds a clip whose segments name these predictor ids,
     so that older readers decode every clip they can: :data:`ACCEL_VERSION` only for
     :data:`ACCEL_PREDICTORS`."""
     newer = any(_ACCEL_IDS[ids].any() for ids in predictor_ids)
     return ACCEL_VERSION if newer else ACCEL_VERSION - 1
-
-
-_ACCEL_IDS = np.isin(np.arange(256), ACCEL_PREDICTORS)  # bool (256,) by predictor id: a lookup, not np.isin a segment
 
 
 @dataclass
