@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import cProfile
-import io
 import pstats
 import shutil
 import tempfile
@@ -78,6 +77,12 @@ def base_inputs() -> tuple[list[tuple[str, bytes]], str]:
         return [(relative_path(p), p.read_bytes()) for p in files], "dev cmu-cgspeed-120hz (replicated)"
     clips = [synthetic_humanoid(seed=s, frames=2000, fps=120.0) for s in range(4)]
     return [(c.source, write_bvh(c, None).encode()) for c in clips], "synthetic 120 Hz, 2000 frames (dev data absent)"
+
+
+def base_clips() -> tuple[list, str]:
+    """:func:`base_inputs` parsed, and where they come from."""
+    inputs, source = base_inputs()
+    return [parse_bvh_text(d, n) for n, d in inputs], source
 
 
 def variant(data: bytes, k: int) -> bytes:

@@ -25,11 +25,10 @@ from pathlib import Path
 
 import warp as wp
 from _common import RESULTS, best_time, device_name, md_table, write_results
-from throughput import base_inputs, replicate, sync
+from throughput import base_clips, replicate, sync
 
 from mocap_archive.archive.pipeline import ReadPool, read_source
 from mocap_archive.archive.sources import SourceFile
-from mocap_archive.bvh import parse_bvh_text
 from mocap_archive.codec import CodecSettings, Decoder, Encoder
 from mocap_archive.codec import device_entropy
 from mocap_archive.devdata import dev_bvh_files
@@ -123,8 +122,7 @@ def main() -> None:
     args = parser.parse_args()
     wp.config.quiet = True
     wp.init()
-    inputs, source = base_inputs()
-    base = [parse_bvh_text(d, n) for n, d in inputs]
+    base, source = base_clips()
     clips = replicate(base, args.clips)
     enc = Encoder(CodecSettings(coder="ctx"))
     enc.encode_batch(base[:2], device=args.device)  # kernels loaded
