@@ -29,8 +29,8 @@ from collections.abc import Callable
 from contextlib import contextmanager
 from pathlib import Path
 
-from _common import RESULTS, device_name, md_table, write_results
-from throughput import base_clips, replicate
+from _common import RESULTS, best_time, device_name, md_table, write_results
+from throughput import base_clips, replicate, sync
 
 import warp as wp  # noqa: E402
 
@@ -58,24 +58,24 @@ def timed_stages(device: str, seconds: dict[str, float]):
     """Wrap the decoder's stage functions (and ``Decoder.parse``) so that their wall seconds add
     up in ``seconds``; restored on exit."""
 
-    def wrap(fn: Callable, label: str, sync: bool) -> Callable:
+    def wrap(fn: Callable, label: str, synced: bool) -> Callable:
         def timed(*args, **kwargs):
-            if sync:
-                wp.synchronize_device(device)
+            if synced:
+                sync(device)
             t = time.perf_counter()
             try:
                 return fn(*args, **kwargs)
             finally:
-                if sync:
-                    wp.synchronize_device(device)
+                if synced:
+                    sync(device)
                 seconds[label] += time.perf_counter() - t
 
         return timed
 
     saved = [(mod, name, getattr(mod, name)) for mod, name, _, _ in DECODE_STAGES] + [(Decoder, "parse", Decoder.parse)]
     try:
-        for mod, name, label, sync in DECODE_STAGES:
-            setattr(mod, name, wrap(getattr(mod, name), label, sync))
+        for mod, name, label, synced in DECODE_STAGES:
+            setattr(mod, name, wrap(getattr(mod, name), label, synced))
         Decoder.parse = wrap(Decoder.parse, PARSE, False)
         yield seconds
     finally:
@@ -109,7 +109,6 @@ def group_profile(enc: Encoder, clips: list, device: str, entries: int) -> list[
 
 
 def run_coder(coder: str, clips: list, counts: list[int], device: str, entries: int) -> dict:
-    sync = (lambda: wp.synchronize_device(device))  # noqa: E731
     enc = Encoder(CodecSettings(coder=coder))
     enc.encode_batch(clips[:1], device=device)  # kernels loaded
     batch = replicate(clips, max(counts))
@@ -118,29 +117,23 @@ def run_coder(coder: str, clips: list, counts: list[int], device: str, entries: 
     t = time.perf_counter()
     encoded = enc.encode_batch(batch, device=device, timings=stages)
     timed_s = time.perf_counter() - t
-    t = time.perf_counter()
-    enc.encode_batch(batch, device=device)
-    plain_s = time.perf_counter() - t
+    plain_s = best_time(lambda: enc.encode_batch(batch, device=device), repeats=1)
     print(f"[{coder}] encode {len(batch)} clips: {frames / plain_s:,.0f} frames/s; stages {stages}", flush=True)
     items = [(e.data, c.skeleton) for e, c in zip(encoded, batch)]
     dec = Decoder()
-    dec.decode_many(items[:2], device=device)
-    sync()
     decodes = []
     for n in counts:
         part, nframes = items[:n], sum(c.num_frames for c in batch[:n])
-        dec.decode_many(part, device=device, checked=True)  # buffers grown, memory touched
-        sync()
+
+        def decode() -> None:
+            dec.decode_many(part, device=device, checked=True)
+            sync(device)
+
+        decode()  # buffers grown, memory touched
         seconds: dict[str, float] = defaultdict(float)
         with timed_stages(device, seconds):
-            t = time.perf_counter()
-            dec.decode_many(part, device=device, checked=True)
-            sync()
-            staged_s = time.perf_counter() - t
-        t = time.perf_counter()
-        dec.decode_many(part, device=device, checked=True)
-        sync()
-        plain = time.perf_counter() - t
+            staged_s = best_time(decode, repeats=1)
+        plain = best_time(decode, repeats=1)
         print(f"[{coder}] decode_many {n} clips: {nframes / plain:.3g} frames/s; stages {dict(seconds)}", flush=True)
         decodes.append({"clips": n, "frames": nframes, "seconds": plain, "frames_per_s": nframes / plain,
                         "seconds_timed": staged_s, "stages": dict(seconds)})

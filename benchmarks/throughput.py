@@ -348,7 +348,7 @@ def stage_decode(archive_dir: Path, decodes: int, backends: list[str], counts: l
     # so a figure is read against the numpy reference's decode of the same bytes in the same run
     data, numpy_decoder = arc.coded_bytes(target), Decoder(use_kernels=False)
     by_id.append({"device": "cpu", "call": "numpy reference: Decoder(use_kernels=False).decode of the same bytes",
-                  **_latency(lambda: numpy_decoder.decode(data, sk), max(5, decodes // 20))})
+                  "reference": True, **_latency(lambda: numpy_decoder.decode(data, sk), max(5, decodes // 20))})
     if "cuda" in backends:
         by_id.append({"device": "cuda", "call": "Archive.decode_many([id], device='cuda', world=False) + sync",
                       **_latency(lambda: (arc.decode_many([target], device="cuda", world=False), sync("cuda")), decodes)})
@@ -525,7 +525,7 @@ def targets(res: dict, backends: list[str]) -> list[dict]:
         out.append({"target": f"decode by id < {TARGET_DECODE_P50_MS} ms p50, < {TARGET_DECODE_P99_MS} ms p99 on the CPU",
                     "measured": f"p50 {cpu['p50_ms']:.2f} ms, p99 {cpu['p99_ms']:.2f} ms ({d['frames']} frames, {d['joints']} joints)"
                                 + "".join(f"; the numpy reference's p50 in this run {r['p50_ms']:.1f} ms ({r['p50_ms'] / cpu['p50_ms']:.1f}x)"
-                                          for r in d["by_id"] if r["call"].startswith("numpy reference")),
+                                          for r in d["by_id"] if r.get("reference")),
                     "met": met,
                     "gap": None if met else
                     f"p50 {cpu['p50_ms'] / TARGET_DECODE_P50_MS:.1f}x, p99 {cpu['p99_ms'] / TARGET_DECODE_P99_MS:.1f}x the "
